@@ -1,0 +1,56 @@
+//! The `gala-train` subcommands (DESIGN §5). Each module parses its flags and calls the library.
+
+use clap::{Parser, Subcommand};
+
+pub mod bench;
+pub mod demo;
+pub mod eval;
+pub mod model;
+pub mod render;
+pub mod scene;
+pub mod synth;
+
+/// GALA: open-vocabulary Gaussian splatting — train, export, query, evaluate.
+#[derive(Parser, Debug)]
+#[command(name = "gala-train", version, about)]
+pub struct Cli {
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Top-level subcommands.
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Write a synthetic scene with ground truth.
+    Synth(synth::Args),
+    /// Inspect a scene directory.
+    #[command(subcommand)]
+    Scene(scene::Command),
+    /// Render a 3DGS PLY (or a trained run) for a set of cameras.
+    Render(render::Args),
+    /// Model files: info, import, quantize, eval, export-weights, bench.
+    #[command(subcommand)]
+    Model(model::Command),
+    /// Score results with a published protocol.
+    #[command(subcommand)]
+    Eval(eval::Command),
+    /// Benchmarks measured against a reference in the same run.
+    #[command(subcommand)]
+    Bench(bench::Command),
+    /// The embedded default job, end to end on the CPU.
+    Demo(demo::Args),
+}
+
+/// Runs a parsed command line.
+pub fn run(cli: Cli) -> crate::Result<()> {
+    match cli.command {
+        Command::Synth(a) => synth::run(a),
+        Command::Scene(c) => scene::run(c),
+        Command::Render(a) => render::run(a),
+        Command::Model(c) => model::run(c),
+        Command::Eval(c) => eval::run(c),
+        Command::Bench(c) => bench::run(c),
+        Command::Demo(a) => demo::run(a),
+    }
+}

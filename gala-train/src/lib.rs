@@ -1,0 +1,13 @@
+//! GALA host library: scene IO, Vulkan compute, the rasterizer, training, export, query,
+//! evaluation, and the `gala-train` CLI (a thin layer over these modules).
+#![deny(missing_docs)]
+
+pub mod camera;
+pub mod cli;
+pub mod data;
+pub mod error;
+pub mod gaussians;
+
+pub use camera::Camera;
+pub use error::{Error, Result};
+pub use gaussians::Gaussians;
