@@ -6,7 +6,12 @@ pub mod camera;
 pub mod cli;
 pub mod data;
 pub mod error;
+pub mod eval;
 pub mod gaussians;
+pub mod gpu;
+pub mod model;
+pub mod raster;
+pub mod synth;
 
 pub use camera::Camera;
 pub use error::{Error, Result};

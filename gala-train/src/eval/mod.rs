@@ -1,0 +1,1 @@
+//! Evaluation protocols of DESIGN §4.

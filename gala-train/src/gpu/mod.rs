@@ -1,0 +1,1 @@
+//! Vulkan compute through ash: instance/device, memory, buffers, pipelines, submission.

@@ -1,0 +1,1 @@
+//! The differentiable Gaussian rasterizer: projection, binning, sort, forward, backward; GPU kernels and their CPU twins.

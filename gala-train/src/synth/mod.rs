@@ -1,0 +1,1 @@
+//! The synthetic scene generator with ground truth.
