@@ -1,6 +1,9 @@
 //! GALA host library: scene IO, Vulkan compute, the rasterizer, training, export, query,
 //! evaluation, and the `gala-train` CLI (a thin layer over these modules).
 #![deny(missing_docs)]
+// Numeric kernels and their CPU twins index several arrays in lockstep; iterator zips
+// would hide the shapes the comments document.
+#![allow(clippy::needless_range_loop)]
 
 pub mod camera;
 pub mod cli;
@@ -12,6 +15,7 @@ pub mod gpu;
 pub mod model;
 pub mod raster;
 pub mod synth;
+pub mod train;
 
 pub use camera::Camera;
 pub use error::{Error, Result};

@@ -1,0 +1,751 @@
+//! Stage 2's attention head (DESIGN §1) with its exact backward pass, in plain Rust.
+//!
+//! This is the CPU twin that a GPU stage-2 kernel is checked against, and the trainer of
+//! the demo. Parameters live in one flat vector described by [`HeadLayout`], so that the
+//! optimiser, finite differences and the export all see the same thing. The code is
+//! generic over [`Real`] so the finite-difference test can run in f64.
+//!
+//! Shapes: `d` = d_ins (= d_c), `n_c` codes, MLP widths `[d, w1, …, d_lang]`.
+//! Weights are PyTorch-ordered `[out, in]`, row-major.
+
+use rayon::prelude::*;
+use std::ops::Range;
+
+/// LayerNorm epsilon of the canonical head.
+pub const LN_EPS: f64 = 1e-5;
+
+/// The arithmetic the head needs; implemented for f32 (training) and f64 (checks).
+pub trait Real:
+    Copy
+    + Send
+    + Sync
+    + PartialOrd
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + std::ops::Div<Output = Self>
+    + std::ops::AddAssign
+    + std::ops::Neg<Output = Self>
+{
+    /// Conversion from f64.
+    fn of(x: f64) -> Self;
+    /// Square root.
+    fn sqrt(self) -> Self;
+    /// e^x.
+    fn exp(self) -> Self;
+    /// Natural log.
+    fn ln(self) -> Self;
+}
+
+macro_rules! real {
+    ($t:ty) => {
+        impl Real for $t {
+            fn of(x: f64) -> Self {
+                x as $t
+            }
+            fn sqrt(self) -> Self {
+                <$t>::sqrt(self)
+            }
+            fn exp(self) -> Self {
+                <$t>::exp(self)
+            }
+            fn ln(self) -> Self {
+                <$t>::ln(self)
+            }
+        }
+    };
+}
+real!(f32);
+real!(f64);
+
+/// Where each tensor of the head sits in the flat parameter vector.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HeadLayout {
+    /// d_ins (= d_c).
+    pub d: usize,
+    /// Number of codes N_c.
+    pub n_c: usize,
+    /// MLP widths including input and output: `[d, …, d_lang]`.
+    pub widths: Vec<usize>,
+    /// `q_proj.weight [d, d]`.
+    pub w_q: Range<usize>,
+    /// `q_proj.bias [d]`.
+    pub b_q: Range<usize>,
+    /// `q_norm.weight|bias [d]` each.
+    pub q_norm: [Range<usize>; 2],
+    /// `k_norm.weight|bias [d]` each.
+    pub k_norm: [Range<usize>; 2],
+    /// `v_norm.weight|bias [d]` each.
+    pub v_norm: [Range<usize>; 2],
+    /// `codebook_ins [n_c, d]`.
+    pub codebook_ins: Range<usize>,
+    /// `codebook_lang [n_c, d]`.
+    pub codebook_lang: Range<usize>,
+    /// `lift.{i}.weight [w_{i+1}, w_i]` and `lift.{i}.bias [w_{i+1}]`.
+    pub lift: Vec<[Range<usize>; 2]>,
+    /// Total number of parameters.
+    pub len: usize,
+}
+
+impl HeadLayout {
+    /// The layout for `d`-dim instance features, `n_c` codes and MLP `widths`
+    /// (`widths[0]` must be `d`; at least one layer).
+    pub fn new(d: usize, n_c: usize, widths: &[usize]) -> crate::Result<Self> {
+        if widths.len() < 2 || widths[0] != d || d == 0 || n_c == 0 || widths.contains(&0) {
+            return Err(crate::Error::invalid(format!(
+                "head: MLP widths {widths:?} must start with d_ins = {d} and have at least one layer"
+            )));
+        }
+        let mut at = 0;
+        let mut take = |n: usize| {
+            let r = at..at + n;
+            at += n;
+            r
+        };
+        let w_q = take(d * d);
+        let b_q = take(d);
+        let q_norm = [take(d), take(d)];
+        let k_norm = [take(d), take(d)];
+        let v_norm = [take(d), take(d)];
+        let codebook_ins = take(n_c * d);
+        let codebook_lang = take(n_c * d);
+        let lift = widths
+            .windows(2)
+            .map(|w| [take(w[1] * w[0]), take(w[1])])
+            .collect();
+        Ok(HeadLayout {
+            d,
+            n_c,
+            widths: widths.to_vec(),
+            w_q,
+            b_q,
+            q_norm,
+            k_norm,
+            v_norm,
+            codebook_ins,
+            codebook_lang,
+            lift,
+            len: at,
+        })
+    }
+
+    /// Output dimension d_lang.
+    pub fn d_lang(&self) -> usize {
+        *self.widths.last().unwrap_or(&0)
+    }
+
+    /// Named tensors with their shapes, in PyTorch state-dict naming (issue 2's import).
+    pub fn tensors(&self) -> Vec<(String, Vec<usize>, Range<usize>)> {
+        let (d, n) = (self.d, self.n_c);
+        let mut t = vec![
+            ("q_proj.weight".to_string(), vec![d, d], self.w_q.clone()),
+            ("q_proj.bias".into(), vec![d], self.b_q.clone()),
+            ("q_norm.weight".into(), vec![d], self.q_norm[0].clone()),
+            ("q_norm.bias".into(), vec![d], self.q_norm[1].clone()),
+            ("k_norm.weight".into(), vec![d], self.k_norm[0].clone()),
+            ("k_norm.bias".into(), vec![d], self.k_norm[1].clone()),
+            ("v_norm.weight".into(), vec![d], self.v_norm[0].clone()),
+            ("v_norm.bias".into(), vec![d], self.v_norm[1].clone()),
+            ("codebook_ins".into(), vec![n, d], self.codebook_ins.clone()),
+            (
+                "codebook_lang".into(),
+                vec![n, d],
+                self.codebook_lang.clone(),
+            ),
+        ];
+        for (i, (w, r)) in self.widths.windows(2).zip(&self.lift).enumerate() {
+            t.push((format!("lift.{i}.weight"), vec![w[1], w[0]], r[0].clone()));
+            t.push((format!("lift.{i}.bias"), vec![w[1]], r[1].clone()));
+        }
+        t
+    }
+
+    /// Initial parameters: LayerNorm gains 1 / biases 0, linear layers uniform in
+    /// ±1/sqrt(fan_in) (PyTorch's default), codebooks N(0, 1) — deterministic per `seed`.
+    pub fn init(&self, seed: u64) -> Vec<f32> {
+        let mut rng = SplitMix(seed);
+        let mut p = vec![0f32; self.len];
+        let mut uniform = |p: &mut [f32], r: &Range<usize>, bound: f32| {
+            for x in &mut p[r.clone()] {
+                *x = (rng.next_f32() * 2.0 - 1.0) * bound;
+            }
+        };
+        let bq = 1.0 / (self.d as f32).sqrt();
+        uniform(&mut p, &self.w_q, bq);
+        uniform(&mut p, &self.b_q, bq);
+        for (w, r) in self.widths.windows(2).zip(&self.lift) {
+            let b = 1.0 / (w[0] as f32).sqrt();
+            uniform(&mut p, &r[0], b);
+            uniform(&mut p, &r[1], b);
+        }
+        for ln in [&self.q_norm, &self.k_norm, &self.v_norm] {
+            p[ln[0].clone()].fill(1.0);
+        }
+        let mut rng = SplitMix(seed ^ 0x9e37_79b9);
+        for r in [&self.codebook_ins, &self.codebook_lang] {
+            for x in &mut p[r.clone()] {
+                *x = rng.next_normal();
+            }
+        }
+        p
+    }
+}
+
+/// A tiny deterministic generator for initialisation (SplitMix64).
+struct SplitMix(u64);
+impl SplitMix {
+    fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+    fn next_f32(&mut self) -> f32 {
+        (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32
+    }
+    fn next_normal(&mut self) -> f32 {
+        let u = self.next_f32().max(1e-7);
+        let v = self.next_f32();
+        (-2.0 * u.ln()).sqrt() * (std::f32::consts::TAU * v).cos()
+    }
+}
+
+/// Loss weights of stage 2.
+#[derive(Clone, Copy, Debug)]
+pub struct HeadLoss {
+    /// Weight of the mean attention entropy (DESIGN: λ_ent = 10).
+    pub lambda_ent: f64,
+}
+
+/// LayerNorm of one row: returns (normalised x̂, 1/σ) and writes `g·x̂ + b` to `out`.
+fn layer_norm<T: Real>(x: &[T], g: &[T], b: &[T], xhat: &mut [T], out: &mut [T]) -> T {
+    let n = T::of(x.len() as f64);
+    let mut mu = T::of(0.0);
+    for &v in x {
+        mu += v;
+    }
+    mu = mu / n;
+    let mut var = T::of(0.0);
+    for &v in x {
+        var += (v - mu) * (v - mu);
+    }
+    let inv = T::of(1.0) / (var / n + T::of(LN_EPS)).sqrt();
+    for i in 0..x.len() {
+        xhat[i] = (x[i] - mu) * inv;
+        out[i] = g[i] * xhat[i] + b[i];
+    }
+    inv
+}
+
+/// Backward of [`layer_norm`]: accumulates dg, db and writes dx.
+fn layer_norm_backward<T: Real>(
+    dy: &[T],
+    xhat: &[T],
+    inv: T,
+    g: &[T],
+    dg: &mut [T],
+    db: &mut [T],
+    dx: &mut [T],
+) {
+    let n = T::of(dy.len() as f64);
+    let (mut m1, mut m2) = (T::of(0.0), T::of(0.0));
+    for i in 0..dy.len() {
+        let dxh = dy[i] * g[i];
+        m1 += dxh;
+        m2 += dxh * xhat[i];
+        dg[i] += dy[i] * xhat[i];
+        db[i] += dy[i];
+    }
+    m1 = m1 / n;
+    m2 = m2 / n;
+    for i in 0..dy.len() {
+        dx[i] = inv * (dy[i] * g[i] - m1 - xhat[i] * m2);
+    }
+}
+
+/// Normalised keys and values shared by every sample of a batch.
+struct Codes<T> {
+    k: Vec<T>,
+    v: Vec<T>,
+    k_hat: Vec<T>,
+    v_hat: Vec<T>,
+    k_inv: Vec<T>,
+    v_inv: Vec<T>,
+}
+
+fn codes<T: Real>(l: &HeadLayout, p: &[T]) -> Codes<T> {
+    let (d, n) = (l.d, l.n_c);
+    let z = T::of(0.0);
+    let mut c = Codes {
+        k: vec![z; n * d],
+        v: vec![z; n * d],
+        k_hat: vec![z; n * d],
+        v_hat: vec![z; n * d],
+        k_inv: vec![z; n],
+        v_inv: vec![z; n],
+    };
+    let (ci, cl) = (&p[l.codebook_ins.clone()], &p[l.codebook_lang.clone()]);
+    let (kg, kb) = (&p[l.k_norm[0].clone()], &p[l.k_norm[1].clone()]);
+    let (vg, vb) = (&p[l.v_norm[0].clone()], &p[l.v_norm[1].clone()]);
+    for j in 0..n {
+        let r = j * d..(j + 1) * d;
+        c.k_inv[j] = layer_norm(
+            &ci[r.clone()],
+            kg,
+            kb,
+            &mut c.k_hat[r.clone()],
+            &mut c.k[r.clone()],
+        );
+        c.v_inv[j] = layer_norm(
+            &cl[r.clone()],
+            vg,
+            vb,
+            &mut c.v_hat[r.clone()],
+            &mut c.v[r.clone()],
+        );
+    }
+    c
+}
+
+/// Per-sample activations kept for the backward pass.
+struct Acts<T> {
+    q_hat: Vec<T>,
+    q_inv: T,
+    q: Vec<T>,
+    probs: Vec<T>,
+    /// Inputs of each linear layer (post-ReLU), then the final output `h`.
+    layers: Vec<Vec<T>>,
+}
+
+fn forward_one<T: Real>(l: &HeadLayout, p: &[T], c: &Codes<T>, m: &[T]) -> Acts<T> {
+    let (d, n) = (l.d, l.n_c);
+    let z = T::of(0.0);
+    let (wq, bq) = (&p[l.w_q.clone()], &p[l.b_q.clone()]);
+    let mut zq = bq.to_vec();
+    for o in 0..d {
+        let row = &wq[o * d..(o + 1) * d];
+        for i in 0..d {
+            zq[o] += row[i] * m[i];
+        }
+    }
+    let (mut q_hat, mut q) = (vec![z; d], vec![z; d]);
+    let q_inv = layer_norm(
+        &zq,
+        &p[l.q_norm[0].clone()],
+        &p[l.q_norm[1].clone()],
+        &mut q_hat,
+        &mut q,
+    );
+    let scale = T::of(1.0 / (d as f64).sqrt());
+    let mut probs = vec![z; n];
+    let mut max = T::of(f64::NEG_INFINITY);
+    for j in 0..n {
+        let mut s = z;
+        for i in 0..d {
+            s += q[i] * c.k[j * d + i];
+        }
+        probs[j] = s * scale;
+        if probs[j] > max {
+            max = probs[j];
+        }
+    }
+    let mut sum = z;
+    for pj in &mut probs {
+        *pj = (*pj - max).exp();
+        sum += *pj;
+    }
+    let mut a = q.clone();
+    for j in 0..n {
+        probs[j] = probs[j] / sum;
+        for i in 0..d {
+            a[i] += probs[j] * c.v[j * d + i];
+        }
+    }
+    let mut layers = vec![a];
+    let last = l.lift.len() - 1;
+    for (li, (w, r)) in l.widths.windows(2).zip(&l.lift).enumerate() {
+        let (win, wout) = (w[0], w[1]);
+        let (wt, b) = (&p[r[0].clone()], &p[r[1].clone()]);
+        let x = layers.last().unwrap();
+        let mut y = b.to_vec();
+        for o in 0..wout {
+            let row = &wt[o * win..(o + 1) * win];
+            let mut s = z;
+            for i in 0..win {
+                s += row[i] * x[i];
+            }
+            y[o] += s;
+        }
+        if li != last {
+            for v in &mut y {
+                if *v < z {
+                    *v = z;
+                }
+            }
+        }
+        layers.push(y);
+    }
+    Acts {
+        q_hat,
+        q_inv,
+        q,
+        probs,
+        layers,
+    }
+}
+
+/// Evaluates the head on one feature vector `m [d]`, returning the unit language
+/// embedding `[d_lang]` and the attention probabilities `[n_c]`.
+pub fn head_forward<T: Real>(l: &HeadLayout, p: &[T], m: &[T]) -> (Vec<T>, Vec<T>) {
+    let c = codes(l, p);
+    let a = forward_one(l, p, &c, m);
+    let h = a.layers.last().unwrap();
+    let norm = norm(h);
+    (h.iter().map(|&x| x / norm).collect(), a.probs)
+}
+
+fn norm<T: Real>(h: &[T]) -> T {
+    let mut s = T::of(1e-24);
+    for &x in h {
+        s += x * x;
+    }
+    s.sqrt()
+}
+
+/// Gradient accumulators of one worker.
+struct Grads<T> {
+    g: Vec<T>,
+    dk: Vec<T>,
+    dv: Vec<T>,
+    loss: f64,
+}
+
+/// Mean stage-2 loss over a batch and its gradient with respect to every parameter.
+///
+/// `ms [B, d]` instance features, `targets [B, d_lang]` unit CLIP features. Loss =
+/// mean(1 − cos(l, t)) + λ_ent · mean(entropy(P)).
+pub fn head_loss_grad<T: Real>(
+    l: &HeadLayout,
+    p: &[T],
+    ms: &[T],
+    targets: &[T],
+    loss: HeadLoss,
+) -> (f64, Vec<T>)
+where
+    f64: From<T>,
+{
+    let (d, n, dl) = (l.d, l.n_c, l.d_lang());
+    let b = ms.len() / d;
+    assert_eq!(targets.len(), b * dl, "targets must be [B, d_lang]");
+    let c = codes(l, p);
+    let z = T::of(0.0);
+    let inv_b = T::of(1.0 / b.max(1) as f64);
+    let lam = T::of(loss.lambda_ent);
+    let new = || Grads {
+        g: vec![z; l.len],
+        dk: vec![z; n * d],
+        dv: vec![z; n * d],
+        loss: 0.0,
+    };
+    let acc = (0..b)
+        .into_par_iter()
+        .fold(new, |mut acc, s| {
+            backward_one(
+                l,
+                p,
+                &c,
+                &ms[s * d..(s + 1) * d],
+                &targets[s * dl..(s + 1) * dl],
+                inv_b,
+                lam,
+                &mut acc,
+            );
+            acc
+        })
+        .reduce(new, |mut a, b| {
+            for (x, y) in a.g.iter_mut().zip(&b.g) {
+                *x += *y;
+            }
+            for (x, y) in a.dk.iter_mut().zip(&b.dk) {
+                *x += *y;
+            }
+            for (x, y) in a.dv.iter_mut().zip(&b.dv) {
+                *x += *y;
+            }
+            a.loss += b.loss;
+            a
+        });
+    let Grads {
+        mut g,
+        dk,
+        dv,
+        loss: total,
+    } = acc;
+    // Keys and values are LayerNorms of the codebooks: one backward per code row.
+    let mut dx = vec![z; d];
+    for j in 0..n {
+        let r = j * d..(j + 1) * d;
+        for (norm, hat, inv, dy, cb) in [
+            (&l.k_norm, &c.k_hat, c.k_inv[j], &dk, &l.codebook_ins),
+            (&l.v_norm, &c.v_hat, c.v_inv[j], &dv, &l.codebook_lang),
+        ] {
+            let gain = p[norm[0].clone()].to_vec();
+            let (dg, db) = split_two(&mut g, &norm[0], &norm[1]);
+            layer_norm_backward(&dy[r.clone()], &hat[r.clone()], inv, &gain, dg, db, &mut dx);
+            for i in 0..d {
+                g[cb.start + j * d + i] += dx[i];
+            }
+        }
+    }
+    (total, g)
+}
+
+/// Two disjoint mutable sub-slices of `g` (`a` before `b`).
+fn split_two<'a, T>(
+    g: &'a mut [T],
+    a: &Range<usize>,
+    b: &Range<usize>,
+) -> (&'a mut [T], &'a mut [T]) {
+    debug_assert!(a.end <= b.start);
+    let (lo, hi) = g.split_at_mut(b.start);
+    (&mut lo[a.clone()], &mut hi[..b.len()])
+}
+
+#[allow(clippy::too_many_arguments)]
+fn backward_one<T: Real>(
+    l: &HeadLayout,
+    p: &[T],
+    c: &Codes<T>,
+    m: &[T],
+    t: &[T],
+    inv_b: T,
+    lam: T,
+    acc: &mut Grads<T>,
+) where
+    f64: From<T>,
+{
+    let (d, n) = (l.d, l.n_c);
+    let z = T::of(0.0);
+    let a = forward_one(l, p, c, m);
+    let h = a.layers.last().unwrap();
+    let hn = norm(h);
+    let mut cos = z;
+    for i in 0..h.len() {
+        cos += h[i] * t[i];
+    }
+    cos = cos / hn;
+    let mut ent = z;
+    for &pj in &a.probs {
+        if pj > z {
+            ent += -(pj * pj.ln());
+        }
+    }
+    acc.loss += f64::from((T::of(1.0) - cos + lam * ent) * inv_b);
+    // d(1 − cos)/dh = −(t − cos·l)/‖h‖, averaged over the batch.
+    let mut dy: Vec<T> = (0..h.len())
+        .map(|i| -(t[i] - cos * h[i] / hn) / hn * inv_b)
+        .collect();
+    for li in (0..l.lift.len()).rev() {
+        let (win, wout) = (l.widths[li], l.widths[li + 1]);
+        let x = &a.layers[li];
+        let w = &p[l.lift[li][0].clone()];
+        let (wr, br) = (l.lift[li][0].clone(), l.lift[li][1].clone());
+        let mut dx = vec![z; win];
+        for o in 0..wout {
+            let g = dy[o];
+            acc.g[br.start + o] += g;
+            let row = &w[o * win..(o + 1) * win];
+            let grow = &mut acc.g[wr.start + o * win..wr.start + (o + 1) * win];
+            for i in 0..win {
+                grow[i] += g * x[i];
+                dx[i] += g * row[i];
+            }
+        }
+        if li > 0 {
+            // x is a ReLU output: no gradient where it was clipped.
+            for i in 0..win {
+                if x[i] <= z {
+                    dx[i] = z;
+                }
+            }
+        }
+        dy = dx;
+    }
+    // dy is now dL/da, a = P·V + q.
+    let da = dy;
+    let mut dq = da.clone();
+    let mut dp = vec![z; n];
+    for j in 0..n {
+        let mut s = z;
+        for i in 0..d {
+            s += da[i] * c.v[j * d + i];
+            acc.dv[j * d + i] += a.probs[j] * da[i];
+        }
+        let pj = a.probs[j];
+        // Entropy −Σ p ln p has dH/dp = −(ln p + 1).
+        let dent = if pj > z { -(pj.ln() + T::of(1.0)) } else { z };
+        dp[j] = s + lam * inv_b * dent;
+    }
+    let mut pdp = z;
+    for j in 0..n {
+        pdp += a.probs[j] * dp[j];
+    }
+    let scale = T::of(1.0 / (d as f64).sqrt());
+    for j in 0..n {
+        let ds = a.probs[j] * (dp[j] - pdp) * scale;
+        for i in 0..d {
+            dq[i] += ds * c.k[j * d + i];
+            acc.dk[j * d + i] += ds * a.q[i];
+        }
+    }
+    let gain = p[l.q_norm[0].clone()].to_vec();
+    let mut dzq = vec![z; d];
+    {
+        let (dg, db) = split_two(&mut acc.g, &l.q_norm[0], &l.q_norm[1]);
+        layer_norm_backward(&dq, &a.q_hat, a.q_inv, &gain, dg, db, &mut dzq);
+    }
+    for o in 0..d {
+        acc.g[l.b_q.start + o] += dzq[o];
+        for i in 0..d {
+            acc.g[l.w_q.start + o * d + i] += dzq[o] * m[i];
+        }
+    }
+}
+
+/// Adam with bias correction (β = 0.9, 0.999; ε = 1e-15 as in 3DGS trainers).
+pub struct Adam {
+    m: Vec<f32>,
+    v: Vec<f32>,
+    t: i32,
+    /// Learning rate.
+    pub lr: f32,
+}
+
+impl Adam {
+    /// An optimiser for `n` parameters.
+    pub fn new(n: usize, lr: f32) -> Self {
+        Adam {
+            m: vec![0.0; n],
+            v: vec![0.0; n],
+            t: 0,
+            lr,
+        }
+    }
+    /// One step: `p -= lr · m̂ / (sqrt(v̂) + ε)`.
+    pub fn step(&mut self, p: &mut [f32], g: &[f32]) {
+        self.t += 1;
+        let (b1, b2) = (0.9f32, 0.999f32);
+        let c1 = 1.0 - b1.powi(self.t);
+        let c2 = 1.0 - b2.powi(self.t);
+        for i in 0..p.len() {
+            self.m[i] = b1 * self.m[i] + (1.0 - b1) * g[i];
+            self.v[i] = b2 * self.v[i] + (1.0 - b2) * g[i] * g[i];
+            p[i] -= self.lr * (self.m[i] / c1) / ((self.v[i] / c2).sqrt() + 1e-15);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small() -> (HeadLayout, Vec<f64>, Vec<f64>, Vec<f64>) {
+        let l = HeadLayout::new(4, 5, &[4, 7, 6]).unwrap();
+        let p: Vec<f64> = l.init(3).iter().map(|&x| x as f64).collect();
+        // Perturb the LayerNorm affines so their gradients are not trivially symmetric.
+        let mut p = p;
+        for (i, x) in p.iter_mut().enumerate() {
+            *x += 0.05 * ((i as f64 * 0.37).sin());
+        }
+        let mut rng = SplitMix(11);
+        let ms: Vec<f64> = (0..6 * 4).map(|_| rng.next_normal() as f64).collect();
+        let mut t: Vec<f64> = (0..6 * 6).map(|_| rng.next_normal() as f64).collect();
+        for row in t.chunks_mut(6) {
+            let n = norm(row);
+            row.iter_mut().for_each(|x| *x /= n);
+        }
+        (l, p, ms, t)
+    }
+
+    /// Every parameter's gradient matches central differences (f64, h = 1e-6):
+    /// |analytic − numeric| ≤ 1e-6 + 1e-5·|numeric|.
+    #[test]
+    fn gradient_matches_finite_differences() {
+        let (l, p, ms, t) = small();
+        let loss = HeadLoss { lambda_ent: 10.0 };
+        let (_, g) = head_loss_grad(&l, &p, &ms, &t, loss);
+        let h = 1e-6;
+        for i in 0..l.len {
+            let mut pp = p.clone();
+            pp[i] += h;
+            let lp = head_loss_grad(&l, &pp, &ms, &t, loss).0;
+            pp[i] -= 2.0 * h;
+            let lm = head_loss_grad(&l, &pp, &ms, &t, loss).0;
+            let num = (lp - lm) / (2.0 * h);
+            assert!(
+                (g[i] - num).abs() <= 1e-6 + 1e-5 * num.abs(),
+                "param {i}: analytic {} numeric {num}",
+                g[i]
+            );
+        }
+    }
+
+    /// The forward output is unit length and P sums to one; f32 agrees with f64.
+    #[test]
+    fn forward_is_normalised_and_precision_stable() {
+        let (l, p, ms, _) = small();
+        let (lang, probs) = head_forward(&l, &p, &ms[..4]);
+        assert!((norm(&lang) - 1.0).abs() < 1e-12);
+        assert!((probs.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+        let p32: Vec<f32> = p.iter().map(|&x| x as f32).collect();
+        let m32: Vec<f32> = ms[..4].iter().map(|&x| x as f32).collect();
+        let (lang32, _) = head_forward(&l, &p32, &m32);
+        for (a, b) in lang.iter().zip(&lang32) {
+            assert!((a - *b as f64).abs() < 1e-5);
+        }
+    }
+
+    /// The tensor table covers the parameter vector exactly once, with the right shapes.
+    #[test]
+    fn layout_tensors_tile_the_parameter_vector() {
+        let l = HeadLayout::new(16, 64, &[16, 128, 256, 512]).unwrap();
+        let mut seen = vec![0u8; l.len];
+        for (_, shape, r) in l.tensors() {
+            assert_eq!(shape.iter().product::<usize>(), r.len());
+            seen[r].iter_mut().for_each(|x| *x += 1);
+        }
+        assert!(seen.iter().all(|&x| x == 1));
+        // 16→128→256→512 head: 169,200 parameters, 0.65 MiB in f32 (the paper: ≈ 0.6 MB).
+        assert_eq!(l.len, 169_200);
+        assert!(HeadLayout::new(16, 64, &[8, 512]).is_err());
+    }
+
+    /// Training reduces the loss on a separable toy problem (two clusters → two targets).
+    #[test]
+    fn adam_fits_two_clusters() {
+        let l = HeadLayout::new(4, 8, &[4, 16, 8]).unwrap();
+        let mut p = l.init(1);
+        let mut rng = SplitMix(5);
+        let (mut ms, mut ts) = (vec![], vec![]);
+        for s in 0..64 {
+            let c = s % 2;
+            for i in 0..4 {
+                ms.push(if i == c { 2.0 } else { 0.0 } + 0.1 * rng.next_normal());
+            }
+            for i in 0..8 {
+                ts.push(if i == c * 3 { 1.0 } else { 0.0 });
+            }
+        }
+        let mut opt = Adam::new(l.len, 1e-2);
+        let loss = HeadLoss { lambda_ent: 0.0 };
+        let first = head_loss_grad(&l, &p, &ms, &ts, loss).0;
+        let mut last = first;
+        for _ in 0..200 {
+            let (v, g) = head_loss_grad(&l, &p, &ms, &ts, loss);
+            opt.step(&mut p, &g);
+            last = v;
+        }
+        assert!(first > 0.5 && last < 0.02, "loss {first} -> {last}");
+    }
+}

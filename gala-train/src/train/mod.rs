@@ -1,0 +1,3 @@
+//! Training: stage 2's attention head (CPU twin and demo trainer); stage 1 grows here.
+
+pub mod head;
