@@ -1,0 +1,284 @@
+//! Stage 2: fit the attention head so rendered instance features map to CLIP features.
+//!
+//! Input per view: the rendered instance map M̂ `[H, W, d]` and LangSplat's level-3 mask
+//! ids `[H, W]` (−1 = no mask) into one shared table of mask CLIP features `[N, d_lang]`.
+//! Each step samples `batch` masked pixels uniformly over all views and takes one Adam
+//! step on `1 − cos(L̂, L) + λ_ent · entropy(P)` (DESIGN §1).
+
+use super::head::{head_loss_grad, Adam, HeadLayout, HeadLoss};
+use crate::{Error, Result};
+
+/// One training view of stage 2.
+#[derive(Clone, Debug)]
+pub struct Stage2View {
+    /// Width in pixels.
+    pub width: u32,
+    /// Height in pixels.
+    pub height: u32,
+    /// Rendered instance features, row-major `[H, W, d]`.
+    pub features: Vec<f32>,
+    /// Mask id per pixel `[H, W]` into the shared feature table; negative = no mask.
+    pub mask_ids: Vec<i32>,
+}
+
+/// Stage 2's hyper-parameters (defaults are the paper's where it gives them).
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct Stage2Config {
+    /// Optimisation steps (paper: 15k).
+    pub steps: u32,
+    /// Pixels per step.
+    pub batch: u32,
+    /// Adam learning rate (paper: 1e-3).
+    pub lr: f32,
+    /// Entropy weight λ_ent (paper: 10).
+    pub lambda_ent: f64,
+    /// Number of codes N_c (paper: 64).
+    pub n_codes: u32,
+    /// Lifting MLP widths after d_ins, e.g. `[128, 256, 512]`.
+    pub hidden: Vec<u32>,
+    /// Seed of the initialisation and the pixel sampler.
+    pub seed: u64,
+}
+
+impl Default for Stage2Config {
+    fn default() -> Self {
+        Stage2Config {
+            steps: 15_000,
+            batch: 8192,
+            lr: 1e-3,
+            lambda_ent: 10.0,
+            n_codes: 64,
+            hidden: vec![128, 256, 512],
+            seed: 0,
+        }
+    }
+}
+
+/// What training produced.
+#[derive(Clone, Debug)]
+pub struct Stage2Result {
+    /// The head's tensor layout.
+    pub layout: HeadLayout,
+    /// Trained parameters (flat, see [`HeadLayout`]).
+    pub params: Vec<f32>,
+    /// Loss per step.
+    pub losses: Vec<f64>,
+}
+
+/// Trains the head. `table [N, d_lang]` holds unit (or any non-zero) CLIP features;
+/// `progress(step, loss)` is called after every step.
+pub fn train_stage2(
+    views: &[Stage2View],
+    table: &[f32],
+    d_lang: usize,
+    cfg: &Stage2Config,
+    mut progress: impl FnMut(u32, f64),
+) -> Result<Stage2Result> {
+    let d = views
+        .first()
+        .map(|v| v.features.len() / (v.width as usize * v.height as usize).max(1))
+        .unwrap_or(0);
+    if d == 0 || d_lang == 0 || table.len() % d_lang != 0 {
+        return Err(Error::invalid(
+            "stage 2: no views, or the feature table is not [N, d_lang]",
+        ));
+    }
+    let n_rows = (table.len() / d_lang) as i64;
+    // Every masked pixel, as (view, pixel); the sampler draws from this list.
+    let mut pool = Vec::new();
+    for (vi, v) in views.iter().enumerate() {
+        let px = v.width as usize * v.height as usize;
+        if v.features.len() != px * d || v.mask_ids.len() != px {
+            return Err(Error::invalid(format!(
+                "stage 2: view {vi} has inconsistent shapes"
+            )));
+        }
+        for (i, &id) in v.mask_ids.iter().enumerate() {
+            if id >= 0 {
+                if id as i64 >= n_rows {
+                    return Err(Error::invalid(format!(
+                        "stage 2: view {vi} mask id {id} ≥ table rows {n_rows}"
+                    )));
+                }
+                pool.push((vi as u32, i as u32));
+            }
+        }
+    }
+    if pool.is_empty() {
+        return Err(Error::invalid("stage 2: no pixel has a mask"));
+    }
+    let mut widths = vec![d];
+    widths.extend(cfg.hidden.iter().map(|&w| w as usize));
+    if *widths.last().unwrap() != d_lang {
+        return Err(Error::invalid(format!(
+            "stage 2: the MLP must end at d_lang = {d_lang}, got {widths:?}"
+        )));
+    }
+    let layout = HeadLayout::new(d, cfg.n_codes as usize, &widths)?;
+    let mut params = layout.init(cfg.seed);
+    let mut opt = Adam::new(layout.len, cfg.lr);
+    let loss = HeadLoss {
+        lambda_ent: cfg.lambda_ent,
+    };
+    let mut rng = cfg.seed ^ 0x5eed_5eed;
+    let batch = (cfg.batch as usize).max(1);
+    let (mut ms, mut ts) = (
+        Vec::with_capacity(batch * d),
+        Vec::with_capacity(batch * d_lang),
+    );
+    let mut losses = Vec::with_capacity(cfg.steps as usize);
+    for step in 0..cfg.steps {
+        ms.clear();
+        ts.clear();
+        for _ in 0..batch {
+            let (vi, pi) = pool[(splitmix(&mut rng) % pool.len() as u64) as usize];
+            let v = &views[vi as usize];
+            let pi = pi as usize;
+            ms.extend_from_slice(&v.features[pi * d..(pi + 1) * d]);
+            let row = v.mask_ids[pi] as usize;
+            let t = &table[row * d_lang..(row + 1) * d_lang];
+            let n = t.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+            ts.extend(t.iter().map(|x| x / n));
+        }
+        let (l, g) = head_loss_grad(&layout, &params, &ms, &ts, loss);
+        if !l.is_finite() {
+            return Err(Error::invalid(format!(
+                "stage 2: loss became {l} at step {step}"
+            )));
+        }
+        opt.step(&mut params, &g);
+        losses.push(l);
+        progress(step, l);
+    }
+    Ok(Stage2Result {
+        layout,
+        params,
+        losses,
+    })
+}
+
+fn splitmix(s: &mut u64) -> u64 {
+    *s = s.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    let mut z = *s;
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// Serialises trained head parameters as a safetensors file with PyTorch state-dict
+/// names (`q_proj.weight`, …, `lift.{i}.weight`), f32 — what `gala-train model import` reads.
+pub fn head_to_safetensors(layout: &HeadLayout, params: &[f32]) -> Result<Vec<u8>> {
+    use safetensors::tensor::{Dtype, TensorView};
+    let tensors = layout.tensors();
+    let bytes: Vec<Vec<u8>> = tensors
+        .iter()
+        .map(|(_, _, r)| bytemuck::cast_slice(&params[r.clone()]).to_vec())
+        .collect();
+    let views: Vec<(String, TensorView)> = tensors
+        .iter()
+        .zip(&bytes)
+        .map(|((name, shape, _), b)| {
+            TensorView::new(Dtype::F32, shape.clone(), b).map(|v| (name.clone(), v))
+        })
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|e| Error::invalid(format!("safetensors: {e}")))?;
+    safetensors::serialize(views, None).map_err(|e| Error::invalid(format!("safetensors: {e}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::head::head_forward;
+
+    /// Three instances with noisy features in two views, each mapped to its own target:
+    /// after training every pixel's output is closest to its own instance's target.
+    #[test]
+    fn learns_instance_to_language_map() {
+        let (w, h, dl) = (8u32, 6u32, 12usize);
+        let centers = [
+            [1.0f32, 0.0, 0.0, 0.5],
+            [0.0, 1.0, 0.0, -0.5],
+            [0.0, 0.0, 1.0, 0.0],
+        ];
+        let mut table = vec![0f32; 3 * dl];
+        for (k, row) in table.chunks_mut(dl).enumerate() {
+            row[k * 4] = 1.0;
+            row[k * 4 + 1] = 0.5;
+        }
+        let mut s = 7u64;
+        let mut views = vec![];
+        for _ in 0..2 {
+            let mut features = vec![];
+            let mut mask_ids = vec![];
+            for p in 0..(w * h) as usize {
+                let k = p % 4;
+                let c = centers[k.min(2)];
+                features.extend(
+                    c.iter()
+                        .map(|x| x + 0.05 * ((splitmix(&mut s) % 1000) as f32 / 500.0 - 1.0)),
+                );
+                mask_ids.push(if k == 3 { -1 } else { k as i32 });
+            }
+            views.push(Stage2View {
+                width: w,
+                height: h,
+                features,
+                mask_ids,
+            });
+        }
+        let cfg = Stage2Config {
+            steps: 150,
+            batch: 64,
+            lr: 1e-2,
+            lambda_ent: 0.1,
+            n_codes: 6,
+            hidden: vec![16, dl as u32],
+            seed: 1,
+        };
+        let r = train_stage2(&views, &table, dl, &cfg, |_, _| {}).unwrap();
+        assert!(
+            r.losses[0] > 0.3 && *r.losses.last().unwrap() < 0.1,
+            "{} -> {}",
+            r.losses[0],
+            r.losses.last().unwrap()
+        );
+        for (k, c) in centers.iter().enumerate() {
+            let (lang, _) = head_forward(&r.layout, &r.params, c);
+            let scores: Vec<f32> = table
+                .chunks(dl)
+                .map(|t| t.iter().zip(&lang).map(|(a, b)| a * b).sum())
+                .collect();
+            let best = (0..3)
+                .max_by(|&a, &b| scores[a].total_cmp(&scores[b]))
+                .unwrap();
+            assert_eq!(best, k, "scores {scores:?}");
+        }
+        let st = head_to_safetensors(&r.layout, &r.params).unwrap();
+        let parsed = safetensors::SafeTensors::deserialize(&st).unwrap();
+        assert_eq!(parsed.tensor("lift.1.weight").unwrap().shape(), &[dl, 16]);
+        assert_eq!(parsed.tensor("codebook_ins").unwrap().shape(), &[6, 4]);
+    }
+
+    #[test]
+    fn rejects_bad_input() {
+        let v = Stage2View {
+            width: 2,
+            height: 1,
+            features: vec![0.0; 8],
+            mask_ids: vec![0, 5],
+        };
+        let cfg = Stage2Config {
+            steps: 1,
+            batch: 2,
+            hidden: vec![3],
+            n_codes: 2,
+            ..Default::default()
+        };
+        assert!(train_stage2(&[v.clone()], &[1.0; 6], 3, &cfg, |_, _| {}).is_err());
+        let none = Stage2View {
+            mask_ids: vec![-1, -1],
+            ..v
+        };
+        assert!(train_stage2(&[none], &[1.0; 6], 3, &cfg, |_, _| {}).is_err());
+    }
+}
