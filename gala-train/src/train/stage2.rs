@@ -78,7 +78,7 @@ pub fn train_stage2(
         .first()
         .map(|v| v.features.len() / (v.width as usize * v.height as usize).max(1))
         .unwrap_or(0);
-    if d == 0 || d_lang == 0 || table.len() % d_lang != 0 {
+    if d == 0 || d_lang == 0 || !table.len().is_multiple_of(d_lang) {
         return Err(Error::invalid(
             "stage 2: no views, or the feature table is not [N, d_lang]",
         ));
@@ -274,7 +274,7 @@ mod tests {
             n_codes: 2,
             ..Default::default()
         };
-        assert!(train_stage2(&[v.clone()], &[1.0; 6], 3, &cfg, |_, _| {}).is_err());
+        assert!(train_stage2(std::slice::from_ref(&v), &[1.0; 6], 3, &cfg, |_, _| {}).is_err());
         let none = Stage2View {
             mask_ids: vec![-1, -1],
             ..v
