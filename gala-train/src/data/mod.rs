@@ -1,3 +1,8 @@
 //! Readers and writers for the data formats of DESIGN §3.
 
+pub mod cameras;
+pub mod colmap;
+pub mod images;
 pub mod npy;
+pub mod ply;
+pub mod transforms;
