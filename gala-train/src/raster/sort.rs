@@ -1,0 +1,348 @@
+//! GPU LSD radix sort of 64-bit keys (two `u32` words: `hi` = tile id, `lo` = depth bits)
+//! with `u32` values, a GPU exclusive scan, per-tile ranges, and their CPU twins.
+//!
+//! Design (lavapipe-first, portable): 4-bit digits; each thread owns a contiguous run of
+//! 64 elements and counts its digits privately (`sort_count`); one exclusive scan over the
+//! digit-major histogram `hist[digit · runs + run]` (`sort_scan`) gives each run's first
+//! slot per digit; the scatter walks the run in order (`sort_scatter`). Every step is
+//! deterministic and stable, so the result equals a stable CPU sort exactly. No shared
+//! memory (slow on lavapipe, DESIGN §7) and no subgroup size is assumed.
+
+use crate::gpu::{self, Buffer, Context, Recorder};
+use crate::Result;
+
+/// Elements per thread in the count/scatter kernels (`RUN` in the shaders).
+const RUN: u32 = 64;
+/// Elements per thread in the scan kernels (`BLOCK` in `sort_scan.wgsl`).
+const BLOCK: u32 = 256;
+/// Longest array the scan's single-thread top level handles.
+const TOP_MAX: u32 = 1024;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct SortParams {
+    n: u32,
+    runs: u32,
+    shift: u32,
+    use_hi: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct ScanParams {
+    m: u32,
+    pad: [u32; 3],
+}
+
+/// Exclusive prefix sum of `u32` on the GPU (wrapping on overflow), in levels.
+pub struct Scan {
+    levels: Vec<Buffer<u32>>,
+    capacity: u32,
+}
+
+fn level_lens(m: u32) -> Vec<u32> {
+    let mut lens = vec![];
+    let mut len = m;
+    while len > TOP_MAX {
+        len = len.div_ceil(BLOCK);
+        lens.push(len);
+    }
+    lens
+}
+
+impl Scan {
+    /// Scratch for arrays of up to `capacity` elements.
+    pub fn new(ctx: &Context, capacity: u32) -> Result<Scan> {
+        let levels = level_lens(capacity)
+            .into_iter()
+            .map(|l| ctx.buffer_uninit::<u32>(l as usize))
+            .collect::<Result<_>>()?;
+        Ok(Scan { levels, capacity })
+    }
+
+    /// Largest `m` this scratch handles.
+    pub fn capacity(&self) -> u32 {
+        self.capacity
+    }
+
+    /// Records an in-place exclusive scan of `data[0..m]`.
+    pub fn record<'a>(
+        &'a self,
+        rec: &mut Recorder<'a>,
+        data: &'a Buffer<u32>,
+        m: u32,
+    ) -> Result<()> {
+        if m > self.capacity || m as usize > data.len() {
+            return Err(crate::Error::Gpu(format!(
+                "scan of {m} elements exceeds its capacity {} or buffer {}",
+                self.capacity,
+                data.len()
+            )));
+        }
+        if m == 0 {
+            return Ok(());
+        }
+        let ctx = rec.ctx();
+        let reduce = ctx.kernel::<ScanParams>(gpu::shaders::SORT_SCAN, "reduce", 2)?;
+        let top = ctx.kernel::<ScanParams>(gpu::shaders::SORT_SCAN, "top", 2)?;
+        let down = ctx.kernel::<ScanParams>(gpu::shaders::SORT_SCAN, "down", 2)?;
+        let lens = level_lens(m);
+        let mut chain: Vec<(&Buffer<u32>, u32)> = vec![(data, m)];
+        for (i, &l) in lens.iter().enumerate() {
+            chain.push((&self.levels[i], l));
+        }
+        let p = |m: u32| ScanParams { m, pad: [0; 3] };
+        for w in chain.windows(2) {
+            let (a, am) = w[0];
+            let (b, _) = w[1];
+            rec.dispatch(
+                &reduce,
+                &[a.bind(), b.bind()],
+                &p(am),
+                gpu::groups_for(am.div_ceil(BLOCK), 64),
+            )?;
+        }
+        let (last, lm) = *chain.last().unwrap();
+        rec.dispatch(&top, &[last.bind(), last.bind()], &p(lm), [1, 1, 1])?;
+        for w in chain.windows(2).rev() {
+            let (a, am) = w[0];
+            let (b, _) = w[1];
+            rec.dispatch(
+                &down,
+                &[a.bind(), b.bind()],
+                &p(am),
+                gpu::groups_for(am.div_ceil(BLOCK), 64),
+            )?;
+        }
+        Ok(())
+    }
+}
+
+/// CPU twin of [`Scan`]: exclusive prefix sum, wrapping.
+pub fn exclusive_scan_cpu(data: &mut [u32]) {
+    let mut acc = 0u32;
+    for v in data {
+        let x = *v;
+        *v = acc;
+        acc = acc.wrapping_add(x);
+    }
+}
+
+/// Keys and values sorted together on the GPU: `hi`/`lo` key words and `vals`, each of at
+/// least `n` elements.
+pub struct SortBuffers<'a> {
+    /// High key words (tile ids).
+    pub hi: &'a Buffer<u32>,
+    /// Low key words (depth bits).
+    pub lo: &'a Buffer<u32>,
+    /// Values (Gaussian ids).
+    pub vals: &'a Buffer<u32>,
+}
+
+/// Scratch for sorting up to `capacity` pairs.
+pub struct RadixSort {
+    tmp_hi: Buffer<u32>,
+    tmp_lo: Buffer<u32>,
+    tmp_vals: Buffer<u32>,
+    hist: Buffer<u32>,
+    scan: Scan,
+    capacity: u32,
+}
+
+impl RadixSort {
+    /// Scratch for up to `capacity` pairs: 3 temporary words per pair plus 1/4 word of
+    /// histogram.
+    pub fn new(ctx: &Context, capacity: u32) -> Result<RadixSort> {
+        let cap = capacity.max(1);
+        let hist_len = 16 * cap.div_ceil(RUN);
+        Ok(RadixSort {
+            tmp_hi: ctx.buffer_uninit(cap as usize)?,
+            tmp_lo: ctx.buffer_uninit(cap as usize)?,
+            tmp_vals: ctx.buffer_uninit(cap as usize)?,
+            hist: ctx.buffer_uninit(hist_len as usize)?,
+            scan: Scan::new(ctx, hist_len)?,
+            capacity: cap,
+        })
+    }
+
+    /// Largest `n` this scratch sorts.
+    pub fn capacity(&self) -> u32 {
+        self.capacity
+    }
+
+    /// Device bytes of scratch.
+    pub fn device_bytes(&self) -> u64 {
+        self.tmp_hi.device_bytes() * 3 + self.hist.device_bytes()
+    }
+
+    /// Records a stable sort of the first `n` pairs by `(hi, lo)`, considering only the low
+    /// `hi_bits` of `hi` and the low `lo_bits` of `lo` (higher bits must be zero or the
+    /// order is by the considered bits only). The result is left in `bufs`.
+    pub fn record<'a>(
+        &'a self,
+        rec: &mut Recorder<'a>,
+        bufs: &SortBuffers<'a>,
+        n: u32,
+        hi_bits: u32,
+        lo_bits: u32,
+    ) -> Result<()> {
+        if n > self.capacity
+            || [bufs.hi.len(), bufs.lo.len(), bufs.vals.len()]
+                .iter()
+                .any(|&l| l < n as usize)
+        {
+            return Err(crate::Error::Gpu(format!(
+                "sort of {n} pairs exceeds its capacity {} or the buffers",
+                self.capacity
+            )));
+        }
+        if n <= 1 {
+            return Ok(());
+        }
+        let ctx = rec.ctx();
+        let count = ctx.kernel::<SortParams>(gpu::shaders::SORT_COUNT, "main", 3)?;
+        let scatter = ctx.kernel::<SortParams>(gpu::shaders::SORT_SCATTER, "main", 7)?;
+        let runs = n.div_ceil(RUN);
+        let groups = gpu::groups_for(runs, 64);
+        let mut passes = vec![];
+        for s in (0..lo_bits.min(32)).step_by(4) {
+            passes.push((s, 0u32));
+        }
+        for s in (0..hi_bits.min(32)).step_by(4) {
+            passes.push((s, 1u32));
+        }
+        let primary = [bufs.hi, bufs.lo, bufs.vals];
+        let temp = [&self.tmp_hi, &self.tmp_lo, &self.tmp_vals];
+        for (i, &(shift, use_hi)) in passes.iter().enumerate() {
+            let (src, dst) = if i % 2 == 0 {
+                (primary, temp)
+            } else {
+                (temp, primary)
+            };
+            let p = SortParams {
+                n,
+                runs,
+                shift,
+                use_hi,
+            };
+            rec.dispatch(
+                &count,
+                &[src[0].bind(), src[1].bind(), self.hist.bind()],
+                &p,
+                groups,
+            )?;
+            self.scan.record(rec, &self.hist, 16 * runs)?;
+            rec.dispatch(
+                &scatter,
+                &[
+                    src[0].bind(),
+                    src[1].bind(),
+                    src[2].bind(),
+                    dst[0].bind(),
+                    dst[1].bind(),
+                    dst[2].bind(),
+                    self.hist.bind(),
+                ],
+                &p,
+                groups,
+            )?;
+        }
+        if passes.len() % 2 == 1 {
+            for k in 0..3 {
+                rec.copy_range(temp[k], 0, primary[k], 0, n as usize)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// CPU twin of [`RadixSort`]: a stable sort of `(hi, lo, val)` triples by `(hi, lo)`.
+pub fn sort_pairs_cpu(hi: &[u32], lo: &[u32], vals: &[u32]) -> (Vec<u32>, Vec<u32>, Vec<u32>) {
+    let mut order: Vec<u32> = (0..hi.len() as u32).collect();
+    order.sort_by_key(|&i| ((hi[i as usize] as u64) << 32) | lo[i as usize] as u64);
+    (
+        order.iter().map(|&i| hi[i as usize]).collect(),
+        order.iter().map(|&i| lo[i as usize]).collect(),
+        order.iter().map(|&i| vals[i as usize]).collect(),
+    )
+}
+
+/// Sorts on the GPU in one submission (for tests and one-off use): returns the sorted
+/// `(hi, lo, vals)`.
+pub fn sort_pairs_gpu(
+    ctx: &Context,
+    hi: &[u32],
+    lo: &[u32],
+    vals: &[u32],
+    hi_bits: u32,
+) -> Result<(Vec<u32>, Vec<u32>, Vec<u32>)> {
+    let n = hi.len();
+    if lo.len() != n || vals.len() != n {
+        return Err(crate::Error::invalid(
+            "sort: key and value arrays differ in length",
+        ));
+    }
+    let (bh, bl, bv) = (ctx.upload(hi)?, ctx.upload(lo)?, ctx.upload(vals)?);
+    let sort = RadixSort::new(ctx, n as u32)?;
+    let mut rec = ctx.record()?;
+    let bufs = SortBuffers {
+        hi: &bh,
+        lo: &bl,
+        vals: &bv,
+    };
+    sort.record(&mut rec, &bufs, n as u32, hi_bits, 32)?;
+    rec.submit_wait()?;
+    Ok((bh.read(ctx)?, bl.read(ctx)?, bv.read(ctx)?))
+}
+
+/// Number of significant bits of `x` (0 for 0): the `hi_bits` for tile ids below `x + 1`.
+pub fn bits_for(x: u32) -> u32 {
+    32 - x.leading_zeros()
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct RangeParams {
+    n: u32,
+    n_tiles: u32,
+    pad: [u32; 2],
+}
+
+/// Records per-tile `[start, end)` ranges of the first `n` entries of `sorted_tiles` into
+/// `ranges` (`[n_tiles][2]` as `u32`, zeroed here first).
+pub fn record_tile_ranges<'a>(
+    rec: &mut Recorder<'a>,
+    sorted_tiles: &'a Buffer<u32>,
+    n: u32,
+    ranges: &'a Buffer<[u32; 2]>,
+) -> Result<()> {
+    let ctx = rec.ctx();
+    let k = ctx.kernel::<RangeParams>(gpu::shaders::SORT_RANGES, "main", 2)?;
+    rec.fill(ranges, 0);
+    let p = RangeParams {
+        n,
+        n_tiles: ranges.len() as u32,
+        pad: [0; 2],
+    };
+    rec.dispatch(
+        &k,
+        &[sorted_tiles.bind(), ranges.bind()],
+        &p,
+        gpu::groups_for(n, 64),
+    )
+}
+
+/// CPU twin of [`record_tile_ranges`].
+pub fn tile_ranges_cpu(sorted_tiles: &[u32], n_tiles: usize) -> Vec<[u32; 2]> {
+    let mut ranges = vec![[0u32; 2]; n_tiles];
+    for (i, &t) in sorted_tiles.iter().enumerate() {
+        let Some(r) = ranges.get_mut(t as usize) else {
+            continue;
+        };
+        if i == 0 || sorted_tiles[i - 1] != t {
+            r[0] = i as u32;
+        }
+        r[1] = i as u32 + 1;
+    }
+    ranges
+}

@@ -1,0 +1,149 @@
+//! GPU radix sort, scan and tile ranges against their CPU twins, exactly. Skips without a
+//! Vulkan device unless GALA_REQUIRE_VULKAN=1.
+
+use gala_train::gpu;
+use gala_train::raster::sort::{self, RadixSort, Scan, SortBuffers};
+
+/// xorshift64*: deterministic pseudo-random words.
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> u32 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        (self.0.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 32) as u32
+    }
+}
+
+/// Keys like the rasterizer's: tile ids below `tiles`, positive f32 depths (with ties).
+fn keys(n: usize, tiles: u32, seed: u64) -> (Vec<u32>, Vec<u32>, Vec<u32>) {
+    let mut r = Rng(seed);
+    let hi: Vec<u32> = (0..n).map(|_| r.next() % tiles).collect();
+    let lo: Vec<u32> = (0..n)
+        .map(|_| {
+            let v = r.next();
+            // 1 in 8 depths drawn from a tiny set, to exercise stability on ties.
+            let d = if v % 8 == 0 {
+                (v % 5) as f32
+            } else {
+                (v >> 8) as f32 * 1e-4 + 0.01
+            };
+            d.to_bits()
+        })
+        .collect();
+    let vals: Vec<u32> = (0..n as u32).collect();
+    (hi, lo, vals)
+}
+
+#[test]
+fn sort_matches_stable_cpu_sort_for_awkward_sizes() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    for (i, &n) in [0usize, 1, 2, 63, 64, 65, 1000, 4097, 70_001]
+        .iter()
+        .enumerate()
+    {
+        let (hi, lo, vals) = keys(n, 300, 7 + i as u64);
+        let got = sort::sort_pairs_gpu(&ctx, &hi, &lo, &vals, sort::bits_for(299)).unwrap();
+        let want = sort::sort_pairs_cpu(&hi, &lo, &vals);
+        assert!(got == want, "n={n}");
+    }
+    gpu::assert_clean(&ctx);
+}
+
+#[test]
+fn sort_two_million_keys_full_64_bits() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let n = 2_000_003usize;
+    let mut r = Rng(99);
+    let hi: Vec<u32> = (0..n).map(|_| r.next()).collect();
+    let lo: Vec<u32> = (0..n).map(|_| r.next()).collect();
+    let vals: Vec<u32> = (0..n).map(|_| r.next()).collect();
+    let got = sort::sort_pairs_gpu(&ctx, &hi, &lo, &vals, 32).unwrap();
+    let want = sort::sort_pairs_cpu(&hi, &lo, &vals);
+    assert!(got == want);
+    gpu::assert_clean(&ctx);
+}
+
+#[test]
+fn sort_reuses_scratch_for_smaller_inputs() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let s = RadixSort::new(&ctx, 50_000).unwrap();
+    for (seed, n) in [(1u64, 50_000usize), (2, 777), (3, 12_345)] {
+        let (hi, lo, vals) = keys(n, 4000, seed);
+        let (bh, bl, bv) = (
+            ctx.upload(&hi).unwrap(),
+            ctx.upload(&lo).unwrap(),
+            ctx.upload(&vals).unwrap(),
+        );
+        let mut rec = ctx.record().unwrap();
+        let bufs = SortBuffers {
+            hi: &bh,
+            lo: &bl,
+            vals: &bv,
+        };
+        s.record(&mut rec, &bufs, n as u32, sort::bits_for(3999), 32)
+            .unwrap();
+        rec.submit_wait().unwrap();
+        let want = sort::sort_pairs_cpu(&hi, &lo, &vals);
+        assert_eq!(bh.read(&ctx).unwrap(), want.0);
+        assert_eq!(bl.read(&ctx).unwrap(), want.1);
+        assert_eq!(bv.read(&ctx).unwrap(), want.2);
+    }
+    // Too many pairs for the scratch is an error.
+    let b = ctx.buffer::<u32>(60_000).unwrap();
+    let mut rec = ctx.record().unwrap();
+    let bufs = SortBuffers {
+        hi: &b,
+        lo: &b,
+        vals: &b,
+    };
+    assert!(s.record(&mut rec, &bufs, 60_000, 8, 32).is_err());
+    drop(rec);
+    gpu::assert_clean(&ctx);
+}
+
+#[test]
+fn scan_matches_cpu_across_levels() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let mut r = Rng(5);
+    // 1 level, 2 levels and 3 levels (TOP_MAX 1024, BLOCK 256).
+    for m in [1usize, 1000, 1025, 200_000, 300_001] {
+        let data: Vec<u32> = (0..m).map(|_| r.next() % 1000).collect();
+        let b = ctx.upload(&data).unwrap();
+        let scan = Scan::new(&ctx, m as u32).unwrap();
+        let mut rec = ctx.record().unwrap();
+        scan.record(&mut rec, &b, m as u32).unwrap();
+        rec.submit_wait().unwrap();
+        let mut want = data.clone();
+        sort::exclusive_scan_cpu(&mut want);
+        assert_eq!(b.read(&ctx).unwrap(), want, "m={m}");
+    }
+    gpu::assert_clean(&ctx);
+}
+
+#[test]
+fn tile_ranges_match_cpu() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let (hi, lo, vals) = keys(20_000, 500, 11);
+    let (sorted_tiles, _, _) = sort::sort_pairs_cpu(&hi, &lo, &vals);
+    // 600 tiles: the last hundred are empty and must stay [0, 0).
+    let b = ctx.upload(&sorted_tiles).unwrap();
+    let ranges = ctx.buffer::<[u32; 2]>(600).unwrap();
+    let mut rec = ctx.record().unwrap();
+    sort::record_tile_ranges(&mut rec, &b, sorted_tiles.len() as u32, &ranges).unwrap();
+    rec.submit_wait().unwrap();
+    let want = sort::tile_ranges_cpu(&sorted_tiles, 600);
+    assert_eq!(ranges.read(&ctx).unwrap(), want);
+    assert!(want[550] == [0, 0] && want[0][0] == 0 && want[499][1] == 20_000);
+    gpu::assert_clean(&ctx);
+}
