@@ -3,6 +3,7 @@
 pub mod cameras;
 pub mod colmap;
 pub mod images;
+pub mod lerf;
 pub mod npy;
 pub mod ply;
 pub mod transforms;

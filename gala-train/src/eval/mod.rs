@@ -1,1 +1,4 @@
 //! Evaluation protocols of DESIGN §4.
+
+pub mod cv;
+pub mod lerf_ovs;
