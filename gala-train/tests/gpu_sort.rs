@@ -147,3 +147,66 @@ fn tile_ranges_match_cpu() {
     assert!(want[550] == [0, 0] && want[0][0] == 0 && want[499][1] == 20_000);
     gpu::assert_clean(&ctx);
 }
+
+#[test]
+fn binning_matches_cpu_twin() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let (w, h) = (333u32, 250u32);
+    let tiles = (w.div_ceil(16), h.div_ceil(16));
+    let mut r = Rng(21);
+    let n = 5_001usize;
+    let mut means = vec![];
+    let mut radii = vec![];
+    let mut depths = vec![];
+    for i in 0..n {
+        // Centres on and off screen, exact tile borders, culled splats.
+        let x = (r.next() % 500) as f32 - 80.0 + if i % 7 == 0 { 0.0 } else { 0.37 };
+        let y = (r.next() % 400) as f32 - 70.0;
+        let rad = if i % 11 == 0 {
+            [0, 0]
+        } else {
+            [(r.next() % 40) as i32 + 1, (r.next() % 40) as i32 + 1]
+        };
+        means.push([x, y]);
+        radii.push(rad);
+        depths.push(0.1 + (r.next() % 1000) as f32 * 0.01);
+    }
+    let (m, rd, dp) = (
+        ctx.upload(&means).unwrap(),
+        ctx.upload(&radii).unwrap(),
+        ctx.upload(&depths).unwrap(),
+    );
+    let splats = sort::SplatRefs {
+        means2d: &m,
+        radii: &rd,
+        depths: &dp,
+    };
+    let offsets = ctx.buffer::<u32>(n + 1).unwrap();
+    let scan = Scan::new(&ctx, n as u32 + 1).unwrap();
+    let mut rec = ctx.record().unwrap();
+    sort::record_bin_count(&mut rec, splats, n as u32, tiles, &offsets, &scan).unwrap();
+    rec.submit_wait().unwrap();
+    let (want_off, want_hi, want_lo, want_ids) = sort::bin_cpu(&means, &radii, &depths, tiles);
+    assert_eq!(offsets.read(&ctx).unwrap(), want_off);
+    let total = want_off[n] as usize;
+    assert!(total > n, "{total}");
+    let (hi, lo, ids) = (
+        ctx.buffer::<u32>(total).unwrap(),
+        ctx.buffer::<u32>(total).unwrap(),
+        ctx.buffer::<u32>(total).unwrap(),
+    );
+    let out = SortBuffers {
+        hi: &hi,
+        lo: &lo,
+        vals: &ids,
+    };
+    let mut rec = ctx.record().unwrap();
+    sort::record_bin_emit(&mut rec, splats, n as u32, tiles, &offsets, &out).unwrap();
+    rec.submit_wait().unwrap();
+    assert_eq!(hi.read(&ctx).unwrap(), want_hi);
+    assert_eq!(lo.read(&ctx).unwrap(), want_lo);
+    assert_eq!(ids.read(&ctx).unwrap(), want_ids);
+    gpu::assert_clean(&ctx);
+}

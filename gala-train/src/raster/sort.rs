@@ -346,3 +346,130 @@ pub fn tile_ranges_cpu(sorted_tiles: &[u32], n_tiles: usize) -> Vec<[u32; 2]> {
     }
     ranges
 }
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct BinParams {
+    n: u32,
+    tiles_x: u32,
+    tiles_y: u32,
+    pad: u32,
+}
+
+/// Projected splats as the binning kernels read them (structure of arrays, gsplat's
+/// layout): screen centres `[N][2]` pixels, half extents `[N][2]` whole pixels (0 = culled),
+/// camera depths `[N]`.
+#[derive(Clone, Copy)]
+pub struct SplatRefs<'a> {
+    /// Screen-space centres, pixels.
+    pub means2d: &'a Buffer<[f32; 2]>,
+    /// Half extents, pixels; `[0, 0]` for a culled splat.
+    pub radii: &'a Buffer<[i32; 2]>,
+    /// Camera-space depths (positive).
+    pub depths: &'a Buffer<f32>,
+}
+
+/// Records the per-splat tile counts of the first `n` splats into `offsets[0..n]` and
+/// scans them, so `offsets[i]` is splat `i`'s first intersection and `offsets[n]` the total
+/// (`offsets` and `scan` must hold `n + 1`).
+pub fn record_bin_count<'a>(
+    rec: &mut Recorder<'a>,
+    splats: SplatRefs<'a>,
+    n: u32,
+    tiles: (u32, u32),
+    offsets: &'a Buffer<u32>,
+    scan: &'a Scan,
+) -> Result<()> {
+    if offsets.len() < n as usize + 1 {
+        return Err(crate::Error::Gpu("bin offsets need n + 1 entries".into()));
+    }
+    let ctx = rec.ctx();
+    let k = ctx.kernel::<BinParams>(gpu::shaders::SORT_BIN_COUNT, "main", 3)?;
+    let p = BinParams {
+        n,
+        tiles_x: tiles.0,
+        tiles_y: tiles.1,
+        pad: 0,
+    };
+    rec.dispatch(
+        &k,
+        &[splats.means2d.bind(), splats.radii.bind(), offsets.bind()],
+        &p,
+        gpu::groups_for(n + 1, 64),
+    )?;
+    scan.record(rec, offsets, n + 1)
+}
+
+/// Records the unsorted intersections of the first `n` splats: key words (`hi` = tile id
+/// row-major, `lo` = depth bits) and splat ids, at the offsets of [`record_bin_count`].
+#[allow(clippy::too_many_arguments)]
+pub fn record_bin_emit<'a>(
+    rec: &mut Recorder<'a>,
+    splats: SplatRefs<'a>,
+    n: u32,
+    tiles: (u32, u32),
+    offsets: &'a Buffer<u32>,
+    out: &SortBuffers<'a>,
+) -> Result<()> {
+    let ctx = rec.ctx();
+    let k = ctx.kernel::<BinParams>(gpu::shaders::SORT_BIN_EMIT, "main", 7)?;
+    let p = BinParams {
+        n,
+        tiles_x: tiles.0,
+        tiles_y: tiles.1,
+        pad: 0,
+    };
+    rec.dispatch(
+        &k,
+        &[
+            splats.means2d.bind(),
+            splats.radii.bind(),
+            splats.depths.bind(),
+            offsets.bind(),
+            out.hi.bind(),
+            out.lo.bind(),
+            out.vals.bind(),
+        ],
+        &p,
+        gpu::groups_for(n, 64),
+    )
+}
+
+/// The tile rectangle `[x0, x1, y0, y1)` of one splat, as the binning kernels compute it.
+pub fn tile_rect_cpu(mean2d: [f32; 2], radius: [i32; 2], tiles: (u32, u32)) -> [u32; 4] {
+    if radius[0] <= 0 || radius[1] <= 0 {
+        return [0; 4];
+    }
+    let c = |v: f32, hi: u32| v.clamp(0.0, hi as f32) as u32;
+    let (rx, ry) = (radius[0] as f32, radius[1] as f32);
+    [
+        c(((mean2d[0] - rx) * 0.0625).floor(), tiles.0),
+        c(((mean2d[0] + rx) * 0.0625).ceil(), tiles.0),
+        c(((mean2d[1] - ry) * 0.0625).floor(), tiles.1),
+        c(((mean2d[1] + ry) * 0.0625).ceil(), tiles.1),
+    ]
+}
+
+/// CPU twin of [`record_bin_count`] + [`record_bin_emit`]: `(offsets [n + 1], hi, lo, ids)`.
+pub fn bin_cpu(
+    means2d: &[[f32; 2]],
+    radii: &[[i32; 2]],
+    depths: &[f32],
+    tiles: (u32, u32),
+) -> (Vec<u32>, Vec<u32>, Vec<u32>, Vec<u32>) {
+    let mut offsets = Vec::with_capacity(means2d.len() + 1);
+    let (mut hi, mut lo, mut ids) = (vec![], vec![], vec![]);
+    for i in 0..means2d.len() {
+        offsets.push(hi.len() as u32);
+        let r = tile_rect_cpu(means2d[i], radii[i], tiles);
+        for ty in r[2]..r[3] {
+            for tx in r[0]..r[1] {
+                hi.push(ty * tiles.0 + tx);
+                lo.push(depths[i].to_bits());
+                ids.push(i as u32);
+            }
+        }
+    }
+    offsets.push(hi.len() as u32);
+    (offsets, hi, lo, ids)
+}

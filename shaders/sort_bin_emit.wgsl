@@ -1,0 +1,54 @@
+// Tile binning, step 2: each splat writes its (tile, depth) keys and its index at its
+// scanned offset, tiles row-major: exactly the CPU twin's emit order (raster/sort.rs).
+struct Params {
+    n: u32,
+    tiles_x: u32,
+    tiles_y: u32,
+    _pad: u32,
+}
+
+var<immediate> pc: Params;
+
+@group(0) @binding(0) var<storage, read> means2d: array<vec2<f32>>;
+@group(0) @binding(1) var<storage, read> radii: array<vec2<i32>>;
+@group(0) @binding(2) var<storage, read> depths: array<f32>;
+@group(0) @binding(3) var<storage, read> offsets: array<u32>;
+@group(0) @binding(4) var<storage, read_write> keys_hi: array<u32>;
+@group(0) @binding(5) var<storage, read_write> keys_lo: array<u32>;
+@group(0) @binding(6) var<storage, read_write> ids: array<u32>;
+
+fn tile_rect(m: vec2<f32>, r: vec2<i32>) -> vec4<u32> {
+    if r.x <= 0 || r.y <= 0 {
+        return vec4<u32>(0u);
+    }
+    let rf = vec2<f32>(r);
+    let lo = floor((m - rf) * 0.0625);
+    let hi = ceil((m + rf) * 0.0625);
+    let gx = f32(pc.tiles_x);
+    let gy = f32(pc.tiles_y);
+    return vec4<u32>(
+        u32(clamp(lo.x, 0.0, gx)),
+        u32(clamp(hi.x, 0.0, gx)),
+        u32(clamp(lo.y, 0.0, gy)),
+        u32(clamp(hi.y, 0.0, gy)),
+    );
+}
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = gid.x + gid.y * nwg.x * 64u;
+    if i >= pc.n {
+        return;
+    }
+    let t = tile_rect(means2d[i], radii[i]);
+    let depth = bitcast<u32>(depths[i]);
+    var at = offsets[i];
+    for (var ty = t.z; ty < t.w; ty++) {
+        for (var tx = t.x; tx < t.y; tx++) {
+            keys_hi[at] = ty * pc.tiles_x + tx;
+            keys_lo[at] = depth;
+            ids[at] = i;
+            at++;
+        }
+    }
+}
