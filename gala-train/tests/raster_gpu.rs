@@ -1,0 +1,451 @@
+//! GPU raster kernels against their CPU twins (`raster::reference`), kernel by kernel on
+//! identical inputs. Skips without a Vulkan device unless GALA_REQUIRE_VULKAN=1; the
+//! validation layer is on and any message fails the test.
+//!
+//! Tolerance: |gpu − cpu| ≤ 1e-5 + 1e-3·|cpu| per value (different `exp`/`sqrt` rounding
+//! and FMA contraction on the device); per-pixel contribution counts and splat radii must
+//! agree except where a value sits within rounding of a threshold (counted, ≤ 0.1 %).
+
+use gala_train::gpu::{self, Buffer, Context};
+use gala_train::raster::forward::{record_forward, ImageBuffers, RasterBuffers, RasterParams};
+use gala_train::raster::project::{
+    self, record_project, GaussianBuffers, ProjectParams, SplatBuffers,
+};
+use gala_train::raster::reference::{self as r, CameraModel, GaussianParams, RasterInputs, Splat};
+use gala_train::{Camera, Gaussians};
+use glam::{Mat4, Vec3};
+use half::f16;
+
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> f32 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        ((self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 40) as f32) / (1u64 << 24) as f32
+    }
+    fn range(&mut self, a: f32, b: f32) -> f32 {
+        a + (b - a) * self.next()
+    }
+}
+
+fn camera(w: u32, h: u32, eye: Vec3) -> Camera {
+    let gl = Mat4::look_at_rh(eye, Vec3::ZERO, Vec3::Y);
+    let flip = Mat4::from_diagonal(glam::Vec4::new(1.0, -1.0, -1.0, 1.0));
+    Camera {
+        name: "t".into(),
+        width: w,
+        height: h,
+        fx: 0.8 * w as f32,
+        fy: 0.8 * w as f32,
+        cx: 0.5 * w as f32 + 2.0,
+        cy: 0.5 * h as f32 - 1.0,
+        world_to_camera: flip * gl,
+    }
+}
+
+fn scene(rng: &mut Rng, n: usize, deg: u32, d: usize) -> Gaussians {
+    let k = ((deg + 1) * (deg + 1)) as usize;
+    let mut g = Gaussians {
+        sh_degree: deg,
+        feature_dim: d as u32,
+        ..Default::default()
+    };
+    for _ in 0..n {
+        g.means.push([
+            rng.range(-1.0, 1.0),
+            rng.range(-0.7, 0.7),
+            rng.range(-1.0, 1.0),
+        ]);
+        g.rotations.push([
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+        ]);
+        g.log_scales.push([
+            rng.range(-4.0, -2.0),
+            rng.range(-4.0, -2.0),
+            rng.range(-4.0, -2.0),
+        ]);
+        g.opacity_logits.push(rng.range(-2.0, 5.0));
+        for kk in 0..k * 3 {
+            g.sh.push(rng.range(-1.0, 1.0) * if kk < 3 { 1.5 } else { 0.3 });
+        }
+        for _ in 0..d {
+            g.features.push(rng.range(-1.0, 1.0));
+        }
+    }
+    g
+}
+
+fn close(gpu: f32, cpu: f32) -> bool {
+    (gpu - cpu).abs() <= 1e-5 + 1e-3 * cpu.abs()
+}
+
+fn assert_all_close(what: &str, gpu: &[f32], cpu: &[f32]) {
+    assert_eq!(gpu.len(), cpu.len(), "{what}: lengths");
+    let bad: Vec<usize> = (0..gpu.len()).filter(|&i| !close(gpu[i], cpu[i])).collect();
+    assert!(
+        bad.is_empty(),
+        "{what}: {} of {} differ, first at {}: gpu {} cpu {}",
+        bad.len(),
+        gpu.len(),
+        bad[0],
+        gpu[bad[0]],
+        cpu[bad[0]]
+    );
+}
+
+/// The GPU projection of `g` (3DGS parameterisation) as CPU splats and colours.
+fn gpu_project(
+    ctx: &Context,
+    g: &Gaussians,
+    cam: &Camera,
+    f16_features: bool,
+) -> (Vec<Splat<f32>>, Vec<f32>) {
+    let n = g.len();
+    let d = g.feature_dim as usize;
+    let means: Vec<f32> = g.means.iter().flatten().copied().collect();
+    let scales: Vec<f32> = g.log_scales.iter().flatten().copied().collect();
+    let feats = pack_features(&g.features, d, f16_features);
+    let b_means = ctx.upload(&means).unwrap();
+    let b_quats = ctx.upload(&g.rotations).unwrap();
+    let b_scales = ctx.upload(&scales).unwrap();
+    let b_op = ctx.upload(&g.opacity_logits).unwrap();
+    let b_sh = ctx.upload(&g.sh).unwrap();
+    let b_feat = ctx.upload(&feats).unwrap();
+    let m2 = ctx.buffer::<[f32; 2]>(n).unwrap();
+    let radii = ctx.buffer::<[i32; 2]>(n).unwrap();
+    let depths = ctx.buffer::<f32>(n).unwrap();
+    let co = ctx.buffer::<[f32; 4]>(n).unwrap();
+    let colors = ctx.buffer::<f32>(n * 3).unwrap();
+    let flags = if f16_features {
+        project::FEATURES_F16
+    } else {
+        0
+    };
+    let p = ProjectParams::new(cam, n as u32, g.sh_degree, flags, d as u32);
+    let gb = GaussianBuffers {
+        means: &b_means,
+        quats: &b_quats,
+        scales: &b_scales,
+        opacities: &b_op,
+        sh: &b_sh,
+        features: &b_feat,
+    };
+    let sb = SplatBuffers {
+        means2d: &m2,
+        radii: &radii,
+        depths: &depths,
+        conic_opacity: &co,
+        colors: &colors,
+    };
+    let mut rec = ctx.record().unwrap();
+    record_project(&mut rec, &p, &gb, &sb).unwrap();
+    rec.submit_wait().unwrap();
+    let (m2, radii, depths, co) = (
+        m2.read(ctx).unwrap(),
+        radii.read(ctx).unwrap(),
+        depths.read(ctx).unwrap(),
+        co.read(ctx).unwrap(),
+    );
+    let splats = (0..n)
+        .map(|i| Splat {
+            mean2d: m2[i],
+            conic: [co[i][0], co[i][1], co[i][2]],
+            depth: depths[i],
+            opacity: co[i][3],
+            radius: radii[i],
+        })
+        .collect();
+    (splats, colors.read(ctx).unwrap())
+}
+
+fn pack_features(f: &[f32], d: usize, as_f16: bool) -> Vec<u32> {
+    if !as_f16 {
+        return f
+            .iter()
+            .map(|v| v.to_bits())
+            .chain(std::iter::once(0))
+            .collect();
+    }
+    let words = d.div_ceil(2);
+    let n = f.len().checked_div(d).unwrap_or(0);
+    let mut out = vec![0u32; n * words + 1];
+    for i in 0..n {
+        for k in 0..d {
+            let h = f16::from_f32(f[i * d + k]).to_bits() as u32;
+            out[i * words + k / 2] |= h << (16 * (k % 2));
+        }
+    }
+    out
+}
+
+#[test]
+fn projection_matches_cpu_twin() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let mut rng = Rng(11);
+    for deg in 0..=3u32 {
+        let cam = camera(97, 71, Vec3::new(0.4, -0.3, 3.0));
+        let mut g = scene(&mut rng, 777, deg, 5);
+        // Degenerate rows: behind the camera, NaN, zero quaternion, huge scale.
+        g.means[0] = [0.0, 0.0, 5.0];
+        g.means[1][1] = f32::NAN;
+        g.rotations[2] = [0.0; 4];
+        g.log_scales[3] = [90.0; 3];
+        g.features[4 * 5] = f32::INFINITY;
+        let (gs, gc) = gpu_project(&ctx, &g, &cam, false);
+        let p = GaussianParams::<f32>::from_gaussians(&g);
+        let cpu = r::render(&p, &CameraModel::new(&cam), [0.0; 3]);
+        let mut radius_mismatch = 0;
+        for i in 0..g.len() {
+            let (a, b) = (&gs[i], &cpu.splats[i]);
+            assert_eq!(
+                a.visible(),
+                b.visible(),
+                "deg {deg} splat {i}: {a:?} vs {b:?}"
+            );
+            if !b.visible() {
+                continue;
+            }
+            if a.radius != b.radius {
+                radius_mismatch += 1;
+                assert!(
+                    (a.radius[0] - b.radius[0]).abs() <= 1
+                        && (a.radius[1] - b.radius[1]).abs() <= 1
+                );
+            }
+            let ga = [
+                a.mean2d[0],
+                a.mean2d[1],
+                a.conic[0],
+                a.conic[1],
+                a.conic[2],
+                a.depth,
+                a.opacity,
+            ];
+            let gb = [
+                b.mean2d[0],
+                b.mean2d[1],
+                b.conic[0],
+                b.conic[1],
+                b.conic[2],
+                b.depth,
+                b.opacity,
+            ];
+            assert_all_close(&format!("deg {deg} splat {i}"), &ga, &gb);
+            assert_all_close(
+                &format!("deg {deg} colour {i}"),
+                &gc[i * 3..i * 3 + 3],
+                &cpu.colors[i * 3..i * 3 + 3],
+            );
+        }
+        assert!(
+            radius_mismatch * 1000 <= g.len(),
+            "{radius_mismatch} radii differ"
+        );
+        for i in 0..5 {
+            assert!(
+                !gs[i].visible(),
+                "degenerate Gaussian {i} not culled on the GPU"
+            );
+        }
+    }
+    gpu::assert_clean(&ctx);
+}
+
+/// Runs the GPU compositor on the CPU's splats and bins.
+fn gpu_forward(
+    ctx: &Context,
+    inp: &RasterInputs<'_, f32>,
+    bins: &r::TileBins,
+    f16_features: bool,
+) -> r::RenderOutput<f32> {
+    let (w, h) = (inp.width, inp.height);
+    let np = (w * h) as usize;
+    let (c, d) = (inp.channels, inp.feature_dim);
+    let up = |v: Vec<f32>| ctx.upload(&v).unwrap();
+    let m2 = ctx
+        .upload(&inp.splats.iter().map(|s| s.mean2d).collect::<Vec<_>>())
+        .unwrap();
+    let radii = ctx
+        .upload(&inp.splats.iter().map(|s| s.radius).collect::<Vec<_>>())
+        .unwrap();
+    let depths = up(inp.splats.iter().map(|s| s.depth).collect());
+    let co = ctx
+        .upload(
+            &inp.splats
+                .iter()
+                .map(|s| [s.conic[0], s.conic[1], s.conic[2], s.opacity])
+                .collect::<Vec<_>>(),
+        )
+        .unwrap();
+    let colors = up(inp.colors.to_vec());
+    let feats = ctx
+        .upload(&pack_features(inp.features, d, f16_features))
+        .unwrap();
+    let mut ids = bins.gaussian_ids.clone();
+    ids.push(0);
+    let ids = ctx.upload(&ids).unwrap();
+    let ranges = ctx.upload(&bins.tile_ranges).unwrap();
+    let o_c: Buffer<f32> = ctx.buffer(np * c).unwrap();
+    let o_f: Buffer<f32> = ctx.buffer(np * d + 1).unwrap();
+    let o_d: Buffer<f32> = ctx.buffer(np).unwrap();
+    let o_a: Buffer<f32> = ctx.buffer(np).unwrap();
+    let o_t: Buffer<f32> = ctx.buffer(np).unwrap();
+    let o_n: Buffer<u32> = ctx.buffer(np).unwrap();
+    let mut bg = [0.0f32; 4];
+    bg[..c].copy_from_slice(inp.background);
+    let p = RasterParams {
+        width: w,
+        height: h,
+        tiles_x: bins.tiles_x,
+        channels: c as u32,
+        feature_dim: d as u32,
+        flags: if f16_features {
+            project::FEATURES_F16
+        } else {
+            0
+        },
+        pad: [0; 2],
+        background: bg,
+    };
+    let colors_dummy = ctx.buffer::<f32>(1).unwrap();
+    let sb = SplatBuffers {
+        means2d: &m2,
+        radii: &radii,
+        depths: &depths,
+        conic_opacity: &co,
+        colors: &colors_dummy,
+    };
+    let rb = RasterBuffers {
+        ranges: &ranges,
+        ids: &ids,
+        colors: &colors,
+        features: &feats,
+    };
+    let ib = ImageBuffers {
+        color: &o_c,
+        features: &o_f,
+        depth: &o_d,
+        alpha: &o_a,
+        final_t: &o_t,
+        n_contrib: &o_n,
+    };
+    let mut rec = ctx.record().unwrap();
+    record_forward(&mut rec, &p, &sb, &rb, &ib).unwrap();
+    rec.submit_wait().unwrap();
+    let mut feat = o_f.read(ctx).unwrap();
+    feat.truncate(np * d);
+    r::RenderOutput {
+        width: w,
+        height: h,
+        channels: c,
+        feature_dim: d,
+        color: o_c.read(ctx).unwrap(),
+        features: feat,
+        depth: o_d.read(ctx).unwrap(),
+        alpha: o_a.read(ctx).unwrap(),
+        final_t: o_t.read(ctx).unwrap(),
+        n_contrib: o_n.read(ctx).unwrap(),
+    }
+}
+
+fn compare_images(what: &str, g: &r::RenderOutput<f32>, c: &r::RenderOutput<f32>) {
+    let np = (c.width * c.height) as usize;
+    let mismatched = (0..np)
+        .filter(|&i| g.n_contrib[i] != c.n_contrib[i])
+        .count();
+    assert!(
+        mismatched * 1000 <= np,
+        "{what}: {mismatched} of {np} pixels stop elsewhere"
+    );
+    let ok = |i: usize| g.n_contrib[i] == c.n_contrib[i];
+    let pick = |v: &[f32], per: usize| -> Vec<f32> {
+        (0..np)
+            .filter(|&i| ok(i))
+            .flat_map(|i| v[i * per..(i + 1) * per].to_vec())
+            .collect()
+    };
+    assert_all_close(
+        &format!("{what} colour"),
+        &pick(&g.color, c.channels),
+        &pick(&c.color, c.channels),
+    );
+    assert_all_close(
+        &format!("{what} features"),
+        &pick(&g.features, c.feature_dim),
+        &pick(&c.features, c.feature_dim),
+    );
+    assert_all_close(
+        &format!("{what} depth"),
+        &pick(&g.depth, 1),
+        &pick(&c.depth, 1),
+    );
+    assert_all_close(
+        &format!("{what} alpha"),
+        &pick(&g.alpha, 1),
+        &pick(&c.alpha, 1),
+    );
+    assert_all_close(
+        &format!("{what} T"),
+        &pick(&g.final_t, 1),
+        &pick(&c.final_t, 1),
+    );
+}
+
+#[test]
+fn forward_matches_cpu_twin() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let mut rng = Rng(23);
+    // (width, height, N, D, colour channels): odd sizes, empty tiles, dense tiles, C = 4.
+    for &(w, h, n, d, c) in &[
+        (97u32, 71u32, 600usize, 16usize, 3usize),
+        (64, 48, 3000, 5, 3),
+        (33, 20, 40, 0, 4),
+        (160, 120, 2000, 32, 1),
+    ] {
+        let cam = camera(w, h, Vec3::new(0.2, 0.3, 2.5));
+        let g = scene(&mut rng, n, 1, d);
+        let p = GaussianParams::<f32>::from_gaussians(&g);
+        let fwd = r::render(&p, &CameraModel::new(&cam), [0.0; 3]);
+        let colors: Vec<f32> = (0..n * c)
+            .map(|i| fwd.colors[(i / c) * 3 + (i % c).min(2)])
+            .collect();
+        let bg = [0.25f32, 0.5, 0.75, 1.0];
+        let inp = RasterInputs {
+            splats: &fwd.splats,
+            colors: &colors,
+            channels: c,
+            features: &p.features,
+            feature_dim: d,
+            background: &bg[..c],
+            width: w,
+            height: h,
+        };
+        let cpu = r::rasterize(&inp, &fwd.bins);
+        let gpu = gpu_forward(&ctx, &inp, &fwd.bins, false);
+        compare_images(&format!("{w}x{h} N={n} D={d} C={c}"), &gpu, &cpu);
+        if d > 0 {
+            // f16 storage: the twin composites the same features rounded to f16.
+            let rounded: Vec<f32> = p
+                .features
+                .iter()
+                .map(|&v| f16::from_f32(v).to_f32())
+                .collect();
+            let inp16 = RasterInputs {
+                features: &rounded,
+                ..inp
+            };
+            let cpu16 = r::rasterize(&inp16, &fwd.bins);
+            let gpu16 = gpu_forward(&ctx, &inp, &fwd.bins, true);
+            compare_images(&format!("{w}x{h} D={d} f16"), &gpu16, &cpu16);
+        }
+    }
+    gpu::assert_clean(&ctx);
+}
