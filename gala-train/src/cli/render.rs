@@ -1,10 +1,111 @@
 //! `gala-train render`.
 
+use std::path::PathBuf;
+
+use crate::raster::pipeline::{self, ImageFormat, Renderer};
+use crate::raster::points;
+use crate::{Error, Result};
+
 /// Flags of `gala-train render`.
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+pub struct Args {
+    /// A standard 3DGS PLY to render.
+    #[arg(long, conflicts_with = "points")]
+    pub ply: Option<PathBuf>,
+    /// Instead of a PLY: a point cloud rendered as isotropic Gaussians — a gsplat-style
+    /// `.npz` (`means3d`, `colors`, optional `viewmats`/`Ks`/`width`/`height`) or a COLMAP
+    /// model / scene directory (its `points3D`).
+    #[arg(long)]
+    pub points: Option<PathBuf>,
+    /// Cameras: a transforms.json, a COLMAP sparse dir, or a scene dir holding sparse/0.
+    /// Defaults to the cameras stored with `--points`.
+    #[arg(long)]
+    pub cameras: Option<PathBuf>,
+    /// Output directory: `<image stem>.png` or `.npy` per camera.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Output format.
+    #[arg(long, value_enum, default_value_t = ImageFormat::Png)]
+    pub format: ImageFormat,
+    /// Background colour, linear RGB in [0, 1], e.g. `1,1,1`.
+    #[arg(long, default_value = "0,0,0", value_parser = parse_rgb)]
+    pub background: [f32; 3],
+    /// Render with the CPU twin instead of the GPU.
+    #[arg(long)]
+    pub cpu: bool,
+    /// Render at 1/N resolution (COLMAP's images_N convention).
+    #[arg(long, default_value_t = 1)]
+    pub downscale: u32,
+    /// Render only the first N cameras.
+    #[arg(long)]
+    pub max_views: Option<usize>,
+    /// With `--points`: Gaussian radius as a multiple of the mean distance to 3 neighbours.
+    #[arg(long, default_value_t = 0.5)]
+    pub point_scale: f32,
+    /// With `--points`: opacity of every point.
+    #[arg(long, default_value_t = 0.9)]
+    pub point_opacity: f32,
+}
+
+fn parse_rgb(s: &str) -> std::result::Result<[f32; 3], String> {
+    let v: Vec<f32> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f32>().map_err(|e| format!("{x:?}: {e}")))
+        .collect::<std::result::Result<_, _>>()?;
+    match v[..] {
+        [r, g, b] if v.iter().all(|x| x.is_finite()) => Ok([r, g, b]),
+        _ => Err("expected three finite numbers R,G,B".into()),
+    }
+}
 
 /// Runs `gala-train render`.
-pub fn run(_args: Args) -> crate::Result<()> {
-    Err(crate::Error::invalid("`render` is not built yet"))
+pub fn run(args: Args) -> Result<()> {
+    let (g, stored_cams) = match (&args.ply, &args.points) {
+        (Some(p), None) => (crate::data::ply::read_ply(p)?, vec![]),
+        (None, Some(p)) => {
+            let scene = if p.extension().is_some_and(|e| e == "npz") {
+                points::read_npz_scene(p)?
+            } else {
+                points::read_colmap_points(p)?
+            };
+            let g = points::gaussians_from_points(&scene, args.point_scale, args.point_opacity)?;
+            (g, scene.cameras)
+        }
+        _ => return Err(Error::invalid("give --ply FILE or --points FILE")),
+    };
+    let mut cams = match &args.cameras {
+        Some(c) => crate::data::cameras::load_cameras(c)?,
+        None if !stored_cams.is_empty() => stored_cams,
+        None => return Err(Error::invalid("no cameras: give --cameras")),
+    };
+    if let Some(n) = args.max_views {
+        cams.truncate(n);
+    }
+    if args.downscale == 0 {
+        return Err(Error::invalid("--downscale must be at least 1"));
+    }
+    if args.downscale > 1 {
+        cams = cams.iter().map(|c| c.downscaled(args.downscale)).collect();
+    }
+    let mut renderer = if args.cpu {
+        Renderer::Cpu
+    } else {
+        Renderer::gpu()?
+    };
+    eprintln!(
+        "rendering {} Gaussians for {} cameras on {}",
+        g.len(),
+        cams.len(),
+        renderer.name()
+    );
+    let files = pipeline::render_cameras(
+        &mut renderer,
+        &g,
+        &cams,
+        &args.out,
+        args.format,
+        args.background,
+    )?;
+    eprintln!("wrote {} images to {}", files.len(), args.out.display());
+    Ok(())
 }

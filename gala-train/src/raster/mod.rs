@@ -9,6 +9,8 @@ pub mod forward;
 pub mod project;
 pub mod reference;
 pub mod sort;
+pub mod pipeline;
+pub mod points;
 
 /// Tile edge in pixels; tiles are `TILE_SIZE × TILE_SIZE`.
 pub const TILE_SIZE: u32 = 16;

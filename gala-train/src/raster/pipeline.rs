@@ -1,0 +1,585 @@
+//! Orchestration of the rasterizer: Gaussians + camera → images, on the GPU (project →
+//! bin → sort → tile ranges → forward) or through the CPU twin, and writing the results
+//! (`gala-train render`).
+
+use std::path::{Path, PathBuf};
+
+use crate::gpu::{Buffer, Context, Timings};
+use crate::raster::forward::{self, ImageBuffers, RasterBuffers, RasterParams};
+use crate::raster::project::{self, GaussianBuffers, ProjectParams, SplatBuffers};
+use crate::raster::reference::{self, RenderOutput};
+use crate::raster::sort::{self, RadixSort, Scan, SortBuffers};
+use crate::raster::TILE_SIZE;
+use crate::{Camera, Error, Gaussians, Result};
+
+/// Where images are computed.
+pub enum Renderer {
+    /// The Vulkan rasterizer.
+    Gpu(Box<GpuRasterizer>),
+    /// The multithreaded CPU twin (`raster::reference`).
+    Cpu,
+}
+
+impl Renderer {
+    /// The GPU renderer on the preferred Vulkan device.
+    pub fn gpu() -> Result<Renderer> {
+        Ok(Renderer::Gpu(Box::new(GpuRasterizer::new(Context::new()?))))
+    }
+
+    /// A short name for progress lines and benchmarks.
+    pub fn name(&self) -> String {
+        match self {
+            Renderer::Gpu(r) => format!("gpu ({})", r.ctx().info().name),
+            Renderer::Cpu => format!("cpu ({} threads)", rayon::current_num_threads()),
+        }
+    }
+
+    /// Renders colour (3 channels from SH), features, depth and alpha for `cam` over
+    /// `background` (uploads `g` each call on the GPU; see [`render_cameras`] for many).
+    pub fn render(
+        &mut self,
+        g: &Gaussians,
+        cam: &Camera,
+        background: [f32; 3],
+    ) -> Result<RenderOutput<f32>> {
+        check_camera(cam)?;
+        match self {
+            Renderer::Gpu(r) => {
+                let scene = r.upload(g)?;
+                r.render(&scene, cam, background)
+            }
+            Renderer::Cpu => reference::render_gaussians(g, cam, background),
+        }
+    }
+}
+
+fn check_camera(cam: &Camera) -> Result<()> {
+    let ok = cam.width > 0
+        && cam.height > 0
+        && cam.width <= 16384
+        && cam.height <= 16384
+        && [cam.fx, cam.fy, cam.cx, cam.cy]
+            .iter()
+            .all(|v| v.is_finite())
+        && cam.fx > 0.0
+        && cam.fy > 0.0
+        && cam.world_to_camera.is_finite();
+    if ok {
+        Ok(())
+    } else {
+        Err(Error::invalid(format!(
+            "camera {:?}: bad size, intrinsics or pose",
+            cam.name
+        )))
+    }
+}
+
+/// Output file format of [`write_image`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ImageFormat {
+    /// 8-bit RGB PNG, colours clamped to [0, 1] (no gamma: 3DGS colours are already in
+    /// the images' space).
+    Png,
+    /// `[H, W, 3]` float32, linear, unclamped.
+    Npy,
+}
+
+impl ImageFormat {
+    /// File extension.
+    pub fn extension(self) -> &'static str {
+        match self {
+            ImageFormat::Png => "png",
+            ImageFormat::Npy => "npy",
+        }
+    }
+}
+
+/// Encodes `rgb` (`[H][W][3]` floats) as an 8-bit PNG.
+pub fn encode_png(width: u32, height: u32, rgb: &[f32]) -> Result<Vec<u8>> {
+    if rgb.len() != width as usize * height as usize * 3 {
+        return Err(Error::invalid("image size does not match its data"));
+    }
+    let bytes: Vec<u8> = rgb
+        .iter()
+        .map(|&v| (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8)
+        .collect();
+    let mut out = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut out, width, height);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut w = enc
+            .write_header()
+            .map_err(|e| Error::invalid(format!("png: {e}")))?;
+        w.write_image_data(&bytes)
+            .map_err(|e| Error::invalid(format!("png: {e}")))?;
+    }
+    Ok(out)
+}
+
+/// Writes the colour of `out` to `path` in `format` (atomically).
+pub fn write_image(out: &RenderOutput<f32>, path: &Path, format: ImageFormat) -> Result<()> {
+    match format {
+        ImageFormat::Png => {
+            let png = encode_png(out.width, out.height, &out.color)?;
+            crate::error::write_atomic(path, &png)
+        }
+        ImageFormat::Npy => crate::data::npy::write_npy(
+            path,
+            &[out.height as usize, out.width as usize, out.channels],
+            &out.color,
+        ),
+    }
+}
+
+/// Renders `g` for every camera to `dir/<camera name>.<ext>` with a progress bar; returns
+/// the files written.
+pub fn render_cameras(
+    renderer: &mut Renderer,
+    g: &Gaussians,
+    cams: &[Camera],
+    dir: &Path,
+    format: ImageFormat,
+    background: [f32; 3],
+) -> Result<Vec<PathBuf>> {
+    g.check()?;
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let bar = indicatif::ProgressBar::new(cams.len() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed} < {eta}]")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let mut written = Vec::with_capacity(cams.len());
+    let scene = match renderer {
+        Renderer::Gpu(r) => Some(r.upload(g)?),
+        Renderer::Cpu => None,
+    };
+    for cam in cams {
+        bar.set_message(cam.name.clone());
+        check_camera(cam)?;
+        let out = match (&mut *renderer, &scene) {
+            (Renderer::Gpu(r), Some(s)) => r.render(s, cam, background)?,
+            _ => renderer.render(g, cam, background)?,
+        };
+        let stem = Path::new(&cam.name)
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| cam.name.clone());
+        let path = dir.join(format!("{stem}.{}", format.extension()));
+        write_image(&out, &path, format)?;
+        written.push(path);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    Ok(written)
+}
+
+/// Gaussians on the device, in the 3DGS parameterisation (what `project.wgsl` reads).
+pub struct GpuScene {
+    /// Number of Gaussians.
+    pub n: u32,
+    /// SH degree.
+    pub sh_degree: u32,
+    /// Feature channels D.
+    pub feature_dim: u32,
+    /// Features stored as f16 pairs.
+    pub features_f16: bool,
+    means: Buffer<f32>,
+    quats: Buffer<[f32; 4]>,
+    log_scales: Buffer<f32>,
+    opacity_logits: Buffer<f32>,
+    sh: Buffer<f32>,
+    features: Buffer<u32>,
+}
+
+impl GpuScene {
+    /// The buffers as the projection reads them.
+    pub fn buffers(&self) -> GaussianBuffers<'_> {
+        GaussianBuffers {
+            means: &self.means,
+            quats: &self.quats,
+            scales: &self.log_scales,
+            opacities: &self.opacity_logits,
+            sh: &self.sh,
+            features: &self.features,
+        }
+    }
+
+    /// Device bytes held.
+    pub fn device_bytes(&self) -> u64 {
+        self.means.device_bytes()
+            + self.quats.device_bytes()
+            + self.log_scales.device_bytes()
+            + self.opacity_logits.device_bytes()
+            + self.sh.device_bytes()
+            + self.features.device_bytes()
+    }
+}
+
+/// A buffer that only grows (by 1.5× headroom), so per-frame sizes cause few reallocations.
+struct Grow<T: bytemuck::Pod> {
+    buf: Option<Buffer<T>>,
+}
+
+impl<T: bytemuck::Pod> Grow<T> {
+    fn new() -> Self {
+        Grow { buf: None }
+    }
+    fn get(&mut self, ctx: &Context, len: usize) -> Result<&Buffer<T>> {
+        let len = len.max(1);
+        if self.buf.as_ref().is_none_or(|b| b.len() < len) {
+            self.buf = None;
+            self.buf = Some(ctx.buffer_uninit(len + len / 2)?);
+        }
+        Ok(self.buf.as_ref().unwrap())
+    }
+    fn bytes(&self) -> u64 {
+        self.buf.as_ref().map_or(0, |b| b.device_bytes())
+    }
+}
+
+/// Per-frame device buffers, grown on demand and reused across frames.
+struct Workspace {
+    means2d: Grow<[f32; 2]>,
+    radii: Grow<[i32; 2]>,
+    depths: Grow<f32>,
+    conic_opacity: Grow<[f32; 4]>,
+    colors: Grow<f32>,
+    offsets: Grow<u32>,
+    scan: Option<Scan>,
+    isect_hi: Grow<u32>,
+    isect_lo: Grow<u32>,
+    isect_ids: Grow<u32>,
+    sort: Option<RadixSort>,
+    ranges: Grow<[u32; 2]>,
+    img_color: Grow<f32>,
+    img_features: Grow<f32>,
+    img_depth: Grow<f32>,
+    img_alpha: Grow<f32>,
+    img_t: Grow<f32>,
+    img_n: Grow<u32>,
+}
+
+/// What one GPU forward pass did.
+#[derive(Clone, Debug, Default)]
+pub struct FrameStats {
+    /// Tile–Gaussian intersections sorted.
+    pub intersections: u32,
+    /// Timestamps: `start`, `projected` (+ counted), `binned`, `sorted`, `ranges`, `rasterized`.
+    pub timings: Timings,
+    /// Milliseconds of the first submission (projection + counts) by its timestamps.
+    pub project_ms: f64,
+}
+
+/// The GPU rasterizer: a context and reusable per-frame buffers.
+pub struct GpuRasterizer {
+    ctx: Context,
+    ws: Workspace,
+}
+
+impl GpuRasterizer {
+    /// A rasterizer on `ctx`.
+    pub fn new(ctx: Context) -> GpuRasterizer {
+        GpuRasterizer {
+            ctx,
+            ws: Workspace {
+                means2d: Grow::new(),
+                radii: Grow::new(),
+                depths: Grow::new(),
+                conic_opacity: Grow::new(),
+                colors: Grow::new(),
+                offsets: Grow::new(),
+                scan: None,
+                isect_hi: Grow::new(),
+                isect_lo: Grow::new(),
+                isect_ids: Grow::new(),
+                sort: None,
+                ranges: Grow::new(),
+                img_color: Grow::new(),
+                img_features: Grow::new(),
+                img_depth: Grow::new(),
+                img_alpha: Grow::new(),
+                img_t: Grow::new(),
+                img_n: Grow::new(),
+            },
+        }
+    }
+
+    /// The device context.
+    pub fn ctx(&self) -> &Context {
+        &self.ctx
+    }
+
+    /// Device bytes of the per-frame workspace (excluding the scene).
+    pub fn workspace_bytes(&self) -> u64 {
+        let w = &self.ws;
+        w.means2d.bytes()
+            + w.radii.bytes()
+            + w.depths.bytes()
+            + w.conic_opacity.bytes()
+            + w.colors.bytes()
+            + w.offsets.bytes()
+            + w.isect_hi.bytes()
+            + w.isect_lo.bytes()
+            + w.isect_ids.bytes()
+            + w.sort.as_ref().map_or(0, |s| s.device_bytes())
+            + w.ranges.bytes()
+            + w.img_color.bytes()
+            + w.img_features.bytes()
+            + w.img_depth.bytes()
+            + w.img_alpha.bytes()
+            + w.img_t.bytes()
+            + w.img_n.bytes()
+    }
+
+    /// Uploads Gaussians (features as f32).
+    pub fn upload(&self, g: &Gaussians) -> Result<GpuScene> {
+        self.upload_with(g, false)
+    }
+
+    /// Uploads Gaussians; `features_f16` stores features as f16 pairs (half the memory).
+    pub fn upload_with(&self, g: &Gaussians, features_f16: bool) -> Result<GpuScene> {
+        g.check()?;
+        if g.feature_dim as usize > crate::raster::MAX_FEATURE_DIM {
+            return Err(Error::invalid(format!(
+                "at most {} feature channels, got {}",
+                crate::raster::MAX_FEATURE_DIM,
+                g.feature_dim
+            )));
+        }
+        let n = u32::try_from(g.len()).map_err(|_| Error::invalid("too many Gaussians"))?;
+        let ctx = &self.ctx;
+        let d = g.feature_dim as usize;
+        let features: Vec<u32> = if features_f16 {
+            let words = d.div_ceil(2);
+            let mut out = vec![0u32; g.len() * words];
+            for i in 0..g.len() {
+                for k in 0..words {
+                    let lo = half::f16::from_f32(g.features[i * d + 2 * k]).to_bits() as u32;
+                    let hi = if 2 * k + 1 < d {
+                        half::f16::from_f32(g.features[i * d + 2 * k + 1]).to_bits() as u32
+                    } else {
+                        0
+                    };
+                    out[i * words + k] = lo | (hi << 16);
+                }
+            }
+            out
+        } else {
+            g.features.iter().map(|v| v.to_bits()).collect()
+        };
+        Ok(GpuScene {
+            n,
+            sh_degree: g.sh_degree,
+            feature_dim: g.feature_dim,
+            features_f16,
+            means: ctx.upload(bytemuck::cast_slice::<[f32; 3], f32>(&g.means))?,
+            quats: ctx.upload(&g.rotations)?,
+            log_scales: ctx.upload(bytemuck::cast_slice::<[f32; 3], f32>(&g.log_scales))?,
+            opacity_logits: ctx.upload(&g.opacity_logits)?,
+            sh: ctx.upload(&g.sh)?,
+            features: ctx.upload(&features)?,
+        })
+    }
+
+    /// Runs the forward pass for `cam`; the images stay on the device (read them with
+    /// [`GpuRasterizer::read_output`]). Two submissions: projection + per-splat tile
+    /// counts, then (after reading the intersection total) binning, sort, tile ranges and
+    /// compositing.
+    pub fn forward(
+        &mut self,
+        scene: &GpuScene,
+        cam: &Camera,
+        background: [f32; 3],
+    ) -> Result<FrameStats> {
+        check_camera(cam)?;
+        let ctx = &self.ctx;
+        let ws = &mut self.ws;
+        let n = scene.n as usize;
+        let (w, h) = (cam.width, cam.height);
+        let tiles = (w.div_ceil(TILE_SIZE), h.div_ceil(TILE_SIZE));
+        let n_tiles = tiles.0 * tiles.1;
+        let pixels = (w * h) as usize;
+        let d = scene.feature_dim as usize;
+        let flags = if scene.features_f16 {
+            project::FEATURES_F16
+        } else {
+            0
+        };
+        let pp = ProjectParams::new(cam, scene.n, scene.sh_degree, flags, scene.feature_dim);
+
+        // Grow everything first: the recorder borrows the buffers immutably.
+        ws.means2d.get(ctx, n)?;
+        ws.radii.get(ctx, n)?;
+        ws.depths.get(ctx, n)?;
+        ws.conic_opacity.get(ctx, n)?;
+        ws.colors.get(ctx, n * 3)?;
+        ws.offsets.get(ctx, n + 1)?;
+        if ws
+            .scan
+            .as_ref()
+            .is_none_or(|s| (s.capacity() as usize) < n + 1)
+        {
+            ws.scan = None;
+            ws.scan = Some(Scan::new(ctx, (n + 1 + n / 2) as u32)?);
+        }
+        let project_ms;
+        {
+            let splats = SplatBuffers {
+                means2d: ws.means2d.buf.as_ref().unwrap(),
+                radii: ws.radii.buf.as_ref().unwrap(),
+                depths: ws.depths.buf.as_ref().unwrap(),
+                conic_opacity: ws.conic_opacity.buf.as_ref().unwrap(),
+                colors: ws.colors.buf.as_ref().unwrap(),
+            };
+            let offsets = ws.offsets.buf.as_ref().unwrap();
+            let mut rec = ctx.record()?;
+            rec.timestamp("start");
+            if n > 0 {
+                project::record_project(&mut rec, &pp, &scene.buffers(), &splats)?;
+            }
+            rec.timestamp("projected");
+            sort::record_bin_count(
+                &mut rec,
+                splats.refs(),
+                scene.n,
+                tiles,
+                offsets,
+                ws.scan.as_ref().unwrap(),
+            )?;
+            rec.timestamp("counted");
+            project_ms = rec.submit_wait()?.total();
+        }
+        let total = ws.offsets.buf.as_ref().unwrap().read_range(ctx, n, 1)?[0];
+        let m = total as usize;
+        ws.isect_hi.get(ctx, m)?;
+        ws.isect_lo.get(ctx, m)?;
+        ws.isect_ids.get(ctx, m)?;
+        let cap = ws.isect_hi.buf.as_ref().unwrap().len() as u32;
+        if ws.sort.as_ref().is_none_or(|s| s.capacity() < total) {
+            ws.sort = None;
+            ws.sort = Some(RadixSort::new(ctx, cap)?);
+        }
+        ws.ranges.get(ctx, n_tiles as usize)?;
+        ws.img_color.get(ctx, pixels * 3)?;
+        ws.img_features.get(ctx, pixels * d)?;
+        ws.img_depth.get(ctx, pixels)?;
+        ws.img_alpha.get(ctx, pixels)?;
+        ws.img_t.get(ctx, pixels)?;
+        ws.img_n.get(ctx, pixels)?;
+
+        let splats = SplatBuffers {
+            means2d: ws.means2d.buf.as_ref().unwrap(),
+            radii: ws.radii.buf.as_ref().unwrap(),
+            depths: ws.depths.buf.as_ref().unwrap(),
+            conic_opacity: ws.conic_opacity.buf.as_ref().unwrap(),
+            colors: ws.colors.buf.as_ref().unwrap(),
+        };
+        let isect = SortBuffers {
+            hi: ws.isect_hi.buf.as_ref().unwrap(),
+            lo: ws.isect_lo.buf.as_ref().unwrap(),
+            vals: ws.isect_ids.buf.as_ref().unwrap(),
+        };
+        let ranges = ws.ranges.buf.as_ref().unwrap();
+        let mut rec = ctx.record()?;
+        rec.timestamp("start");
+        sort::record_bin_emit(
+            &mut rec,
+            splats.refs(),
+            scene.n,
+            tiles,
+            ws.offsets.buf.as_ref().unwrap(),
+            &isect,
+        )?;
+        rec.timestamp("binned");
+        ws.sort.as_ref().unwrap().record(
+            &mut rec,
+            &isect,
+            total,
+            sort::bits_for(n_tiles.saturating_sub(1)),
+            32,
+        )?;
+        rec.timestamp("sorted");
+        sort::record_tile_ranges(&mut rec, isect.hi, total, ranges)?;
+        rec.timestamp("ranges");
+        let rp = RasterParams {
+            width: w,
+            height: h,
+            tiles_x: tiles.0,
+            channels: 3,
+            feature_dim: scene.feature_dim,
+            flags,
+            pad: [0; 2],
+            background: [background[0], background[1], background[2], 0.0],
+        };
+        let inp = RasterBuffers {
+            ranges,
+            ids: isect.vals,
+            colors: splats.colors,
+            features: &scene.features,
+        };
+        let out = ImageBuffers {
+            color: ws.img_color.buf.as_ref().unwrap(),
+            features: ws.img_features.buf.as_ref().unwrap(),
+            depth: ws.img_depth.buf.as_ref().unwrap(),
+            alpha: ws.img_alpha.buf.as_ref().unwrap(),
+            final_t: ws.img_t.buf.as_ref().unwrap(),
+            n_contrib: ws.img_n.buf.as_ref().unwrap(),
+        };
+        forward::record_forward(&mut rec, &rp, &splats, &inp, &out)?;
+        rec.timestamp("rasterized");
+        let timings = rec.submit_wait()?;
+        Ok(FrameStats {
+            intersections: total,
+            timings,
+            project_ms,
+        })
+    }
+
+    /// Reads the images of the last [`GpuRasterizer::forward`] for a `width × height`
+    /// camera with `feature_dim` channels.
+    pub fn read_output(
+        &self,
+        width: u32,
+        height: u32,
+        feature_dim: u32,
+    ) -> Result<RenderOutput<f32>> {
+        let ctx = &self.ctx;
+        let ws = &self.ws;
+        let pixels = (width * height) as usize;
+        let d = feature_dim as usize;
+        let get = |g: &Grow<f32>, len: usize| -> Result<Vec<f32>> {
+            match &g.buf {
+                Some(b) if b.len() >= len => b.read_range(ctx, 0, len),
+                _ => Err(Error::invalid("read_output before forward")),
+            }
+        };
+        let n_contrib = match &ws.img_n.buf {
+            Some(b) if b.len() >= pixels => b.read_range(ctx, 0, pixels)?,
+            _ => return Err(Error::invalid("read_output before forward")),
+        };
+        Ok(RenderOutput {
+            width,
+            height,
+            channels: 3,
+            feature_dim: d,
+            color: get(&ws.img_color, pixels * 3)?,
+            features: get(&ws.img_features, pixels * d)?,
+            depth: get(&ws.img_depth, pixels)?,
+            alpha: get(&ws.img_alpha, pixels)?,
+            final_t: get(&ws.img_t, pixels)?,
+            n_contrib,
+        })
+    }
+
+    /// Forward pass and readback.
+    pub fn render(
+        &mut self,
+        scene: &GpuScene,
+        cam: &Camera,
+        background: [f32; 3],
+    ) -> Result<RenderOutput<f32>> {
+        self.forward(scene, cam, background)?;
+        self.read_output(cam.width, cam.height, scene.feature_dim)
+    }
+}

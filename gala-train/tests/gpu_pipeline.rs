@@ -1,0 +1,151 @@
+//! The whole GPU forward pipeline (project → bin → sort → ranges → composite) against the
+//! CPU twin `raster::reference::render_gaussians`. Skips without a Vulkan device unless
+//! GALA_REQUIRE_VULKAN=1.
+
+use gala_train::gpu;
+use gala_train::raster::pipeline::GpuRasterizer;
+use gala_train::raster::reference;
+use gala_train::{Camera, Gaussians};
+
+struct Rng(u64);
+impl Rng {
+    fn f(&mut self) -> f32 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        ((self.0.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 40) as f32) / (1u64 << 24) as f32
+    }
+    fn r(&mut self, lo: f32, hi: f32) -> f32 {
+        lo + (hi - lo) * self.f()
+    }
+}
+
+fn scene(n: usize, sh_degree: u32, d: u32, seed: u64) -> Gaussians {
+    let mut r = Rng(seed);
+    let k = ((sh_degree + 1) * (sh_degree + 1)) as usize;
+    let mut g = Gaussians {
+        sh_degree,
+        feature_dim: d,
+        ..Default::default()
+    };
+    for _ in 0..n {
+        g.means
+            .push([r.r(-2.0, 2.0), r.r(-1.5, 1.5), r.r(2.0, 8.0)]);
+        g.rotations.push([
+            r.r(-1.0, 1.0),
+            r.r(-1.0, 1.0),
+            r.r(-1.0, 1.0),
+            r.r(-1.0, 1.0),
+        ]);
+        g.log_scales
+            .push([r.r(-4.0, -1.5), r.r(-4.0, -1.5), r.r(-4.0, -1.5)]);
+        g.opacity_logits.push(r.r(-3.0, 3.0));
+        for _ in 0..k * 3 {
+            g.sh.push(r.r(-1.0, 1.0));
+        }
+        for _ in 0..d {
+            g.features.push(r.r(-1.0, 1.0));
+        }
+    }
+    g
+}
+
+fn camera(w: u32, h: u32) -> Camera {
+    Camera {
+        name: "test".into(),
+        width: w,
+        height: h,
+        fx: w as f32 * 0.9,
+        fy: w as f32 * 0.9,
+        cx: w as f32 * 0.5 + 3.0,
+        cy: h as f32 * 0.5 - 2.0,
+        world_to_camera: glam::Mat4::from_rotation_y(0.1)
+            * glam::Mat4::from_translation(glam::Vec3::new(0.1, 0.0, 0.5)),
+    }
+}
+
+/// Compares two images channel by channel: returns (max abs error, fraction of values
+/// with |a−b| > 1e-5 + 1e-3·|b|).
+fn compare(a: &[f32], b: &[f32]) -> (f32, f64) {
+    assert_eq!(a.len(), b.len());
+    let mut max = 0f32;
+    let mut bad = 0usize;
+    for (x, y) in a.iter().zip(b) {
+        assert!(x.is_finite(), "non-finite GPU output");
+        let e = (x - y).abs();
+        max = max.max(e);
+        if e > 1e-5 + 1e-3 * y.abs() {
+            bad += 1;
+        }
+    }
+    (max, bad as f64 / a.len().max(1) as f64)
+}
+
+#[test]
+fn gpu_pipeline_matches_cpu_twin() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let mut gr = GpuRasterizer::new(ctx);
+    // Odd image sizes (partial tiles), SH 0..3, features with and without.
+    for (i, &(n, deg, d, w, h)) in [
+        (1500usize, 0u32, 0u32, 97u32, 61u32),
+        (3000, 3, 8, 160, 120),
+        (800, 1, 3, 33, 200),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let g = scene(n, deg, d, 100 + i as u64);
+        let cam = camera(w, h);
+        let bg = [0.2, 0.5, 0.9];
+        let want = reference::render_gaussians(&g, &cam, bg).unwrap();
+        let s = gr.upload(&g).unwrap();
+        let got = gr.render(&s, &cam, bg).unwrap();
+        for (name, a, b) in [
+            ("color", &got.color, &want.color),
+            ("features", &got.features, &want.features),
+            ("alpha", &got.alpha, &want.alpha),
+            ("depth", &got.depth, &want.depth),
+        ] {
+            let (max, frac) = compare(a, b);
+            eprintln!(
+                "case {i} {name}: max abs {max:.3e}, outside tol {:.4}%",
+                frac * 100.0
+            );
+            // Vulkan's exp() is not correctly rounded, so a contribution right at the
+            // 1/255 or T = 1e-4 threshold can flip: allow 0.01% of values beyond the
+            // tolerance, each by at most one such contribution.
+            assert!(frac <= 1e-4, "{name}: {frac}");
+            assert!(max <= 0.02, "{name}: {max}");
+        }
+    }
+    gpu::assert_clean(gr.ctx());
+}
+
+#[test]
+fn gpu_pipeline_handles_empty_and_culled_scenes() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let mut gr = GpuRasterizer::new(ctx);
+    let cam = camera(40, 30);
+    let bg = [0.1, 0.2, 0.3];
+    // No Gaussians at all, then only ones behind the camera / NaN / zero quaternion.
+    let empty = Gaussians::default();
+    let s = gr.upload(&empty).unwrap();
+    let out = gr.render(&s, &cam, bg).unwrap();
+    assert!(out.color.chunks(3).all(|c| c == bg));
+    let mut g = scene(4, 0, 0, 5);
+    g.means[0] = [0.0, 0.0, -3.0];
+    g.means[1] = [f32::NAN, 0.0, 3.0];
+    g.rotations[2] = [0.0; 4];
+    g.log_scales[3] = [f32::INFINITY, 0.0, 0.0];
+    let s = gr.upload(&g).unwrap();
+    let out = gr.render(&s, &cam, bg).unwrap();
+    let want = reference::render_gaussians(&g, &cam, bg).unwrap();
+    assert!(out.color.iter().all(|v| v.is_finite()));
+    let (max, _) = compare(&out.color, &want.color);
+    assert!(max <= 1e-5, "{max}");
+    gpu::assert_clean(gr.ctx());
+}
