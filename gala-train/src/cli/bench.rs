@@ -1,13 +1,107 @@
 //! `gala-train bench ...`.
 
+use std::path::PathBuf;
+
+use crate::raster::bench::{self, BenchConfig};
+use crate::raster::pipeline::GpuRasterizer;
+use crate::{Error, Result};
+
 /// Subcommands of `gala-train bench`.
 #[derive(clap::Subcommand, Debug)]
 pub enum Command {
-    /// Placeholder until this group is built.
-    Todo,
+    /// The GPU rasterizer vs the multithreaded CPU twin: forward and forward+backward time,
+    /// pixel–Gaussian pairs per second, device memory.
+    Raster(RasterArgs),
+}
+
+/// Flags of `gala-train bench raster`.
+#[derive(clap::Args, Debug)]
+pub struct RasterArgs {
+    /// Gaussian counts (comma-separated; `k`/`M` suffixes allowed).
+    #[arg(long, default_value = "10k,100k", value_delimiter = ',', value_parser = parse_count)]
+    pub sizes: Vec<usize>,
+    /// Also run N = 1M (slow on lavapipe).
+    #[arg(long)]
+    pub large: bool,
+    /// Image sizes WxH (comma-separated).
+    #[arg(long, default_value = "320x240,640x480", value_delimiter = ',', value_parser = parse_res)]
+    pub resolutions: Vec<(u32, u32)>,
+    /// Feature channels composited beside RGB.
+    #[arg(long, default_value_t = 16)]
+    pub features: u32,
+    /// Timed repetitions per case (median reported).
+    #[arg(long, default_value_t = 3)]
+    pub iters: usize,
+    /// Forward only.
+    #[arg(long)]
+    pub no_backward: bool,
+    /// Skip the CPU twin.
+    #[arg(long)]
+    pub skip_cpu: bool,
+    /// CPU FMA peak, GFLOP/s, for the FLOP-bound column (DESIGN §7 measured ~94 here).
+    #[arg(long, default_value_t = 94.0)]
+    pub peak_gflops: f64,
+    /// Also write the rows as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+fn parse_count(s: &str) -> std::result::Result<usize, String> {
+    let s = s.trim();
+    let (num, mul) = match s.chars().last() {
+        Some('k' | 'K') => (&s[..s.len() - 1], 1_000),
+        Some('m' | 'M') => (&s[..s.len() - 1], 1_000_000),
+        _ => (s, 1),
+    };
+    num.parse::<usize>()
+        .map(|v| v * mul)
+        .map_err(|e| format!("{s:?}: {e}"))
+}
+
+fn parse_res(s: &str) -> std::result::Result<(u32, u32), String> {
+    let (w, h) = s.trim().split_once(['x', 'X']).ok_or("expected WxH")?;
+    let w: u32 = w.parse().map_err(|e| format!("{s:?}: {e}"))?;
+    let h: u32 = h.parse().map_err(|e| format!("{s:?}: {e}"))?;
+    if w == 0 || h == 0 || w > 16384 || h > 16384 {
+        return Err(format!("{s:?}: out of range"));
+    }
+    Ok((w, h))
 }
 
 /// Runs `gala-train bench ...`.
-pub fn run(_cmd: Command) -> crate::Result<()> {
-    Err(crate::Error::invalid("`bench` is not built yet"))
+pub fn run(cmd: Command) -> Result<()> {
+    match cmd {
+        Command::Raster(a) => {
+            let mut sizes = a.sizes.clone();
+            if a.large && !sizes.contains(&1_000_000) {
+                sizes.push(1_000_000);
+            }
+            let cfg = BenchConfig {
+                sizes,
+                resolutions: a.resolutions.clone(),
+                feature_dim: a.features,
+                iters: a.iters,
+                backward: !a.no_backward,
+                skip_cpu: a.skip_cpu,
+                peak_gflops: a.peak_gflops,
+            };
+            if cfg.feature_dim as usize > crate::raster::MAX_FEATURE_DIM {
+                return Err(Error::invalid("--features: at most 32"));
+            }
+            let mut gpu = GpuRasterizer::new(crate::gpu::Context::new()?);
+            println!(
+                "device: {} ({}); cpu twin: {} threads",
+                gpu.ctx().info().name,
+                gpu.ctx().info().driver_info,
+                rayon::current_num_threads()
+            );
+            let rows = bench::run_bench(Some(&mut gpu), &cfg)?;
+            if let Some(p) = a.json {
+                let s = serde_json::to_string_pretty(&rows)
+                    .map_err(|e| Error::invalid(format!("json: {e}")))?;
+                crate::error::write_atomic(&p, s.as_bytes())?;
+            }
+            Ok(())
+        }
+    }
 }

@@ -5,6 +5,7 @@
 //! `alpha = min(0.99, o·exp(−½·dᵀΣ⁻¹d))`, contributions below 1/255 skipped, a pixel stops
 //! before the Gaussian that would take its transmittance below 1e-4.
 
+pub mod bench;
 pub mod forward;
 pub mod project;
 pub mod reference;

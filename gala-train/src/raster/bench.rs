@@ -1,0 +1,256 @@
+//! `gala-train bench raster`: the GPU rasterizer against the multithreaded CPU twin on the
+//! same synthetic scenes, in the same run (DESIGN §6: ratios, never absolute gates).
+
+use std::time::Instant;
+
+use super::pipeline::GpuRasterizer;
+use super::reference::{self, CameraModel, GaussianParams, OutputGrads};
+use crate::{Camera, Gaussians, Result};
+
+/// What to measure.
+#[derive(Clone, Debug)]
+pub struct BenchConfig {
+    /// Gaussian counts.
+    pub sizes: Vec<usize>,
+    /// Image sizes `(width, height)`.
+    pub resolutions: Vec<(u32, u32)>,
+    /// Feature channels D composited beside RGB.
+    pub feature_dim: u32,
+    /// Timed repetitions per case (after one warm-up); the median is reported.
+    pub iters: usize,
+    /// Also run forward+backward.
+    pub backward: bool,
+    /// Skip the CPU twin (no ratios).
+    pub skip_cpu: bool,
+    /// The CPU's FMA peak in GFLOP/s for the roofline column (DESIGN §7: ~94 here).
+    pub peak_gflops: f64,
+}
+
+/// One measured case.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct BenchRow {
+    /// Gaussians.
+    pub n: usize,
+    /// Width, pixels.
+    pub width: u32,
+    /// Height, pixels.
+    pub height: u32,
+    /// Tile–Gaussian intersections.
+    pub intersections: u32,
+    /// Pixel–Gaussian pairs evaluated: Σ over pixels of the splats walked until the
+    /// pixel stopped (`n_contrib`).
+    pub pairs: u64,
+    /// GPU forward, ms (median wall time of project + bin + sort + composite; no readback).
+    pub gpu_forward_ms: f64,
+    /// GPU forward + backward, ms (when measured).
+    pub gpu_fwd_bwd_ms: Option<f64>,
+    /// GPU stage times of the median forward from timestamps: project+count, bin, sort,
+    /// ranges, composite (ms).
+    pub gpu_stages_ms: [f64; 5],
+    /// CPU twin forward, ms.
+    pub cpu_forward_ms: Option<f64>,
+    /// CPU twin forward + backward, ms.
+    pub cpu_fwd_bwd_ms: Option<f64>,
+    /// Compositing-only bound from the CPU's FLOP peak: pairs · (6 + 2·(C+D+1)) / peak, ms.
+    pub flop_bound_ms: f64,
+    /// Device memory at the peak of a forward, bytes (scene + workspace).
+    pub gpu_peak_bytes: u64,
+    /// Scene bytes per Gaussian on the device.
+    pub gpu_scene_bytes_per_gaussian: f64,
+}
+
+/// A reproducible synthetic scene: `n` Gaussians in front of the camera, sizes shrinking
+/// as `n^(-1/3)` so coverage stays like a trained scene's (tens to hundreds per tile),
+/// SH degree 3, `feature_dim` features.
+pub fn synthetic_scene(n: usize, feature_dim: u32, seed: u64) -> Gaussians {
+    let mut s = seed.max(1);
+    let mut f = move || {
+        s ^= s >> 12;
+        s ^= s << 25;
+        s ^= s >> 27;
+        ((s.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 40) as f32) / (1u64 << 24) as f32
+    };
+    let deg = 3u32;
+    let k = 16usize;
+    let base = (1.2 / (n.max(1) as f32).cbrt()).ln();
+    let mut g = Gaussians {
+        sh_degree: deg,
+        feature_dim,
+        ..Default::default()
+    };
+    g.means.reserve(n);
+    for _ in 0..n {
+        let z = 2.0 + 6.0 * f();
+        g.means
+            .push([(f() - 0.5) * 0.9 * z, (f() - 0.5) * 0.7 * z, z]);
+        g.rotations
+            .push([f() - 0.5, f() - 0.5, f() - 0.5, f() - 0.5]);
+        g.log_scales
+            .push([base + f() - 0.5, base + f() - 0.5, base + f() - 0.5]);
+        g.opacity_logits.push(4.0 * f() - 2.0);
+        for c in 0..k * 3 {
+            g.sh.push(if c < 3 {
+                2.0 * f() - 1.0
+            } else {
+                0.2 * (f() - 0.5)
+            });
+        }
+        for _ in 0..feature_dim {
+            g.features.push(2.0 * f() - 1.0);
+        }
+    }
+    g
+}
+
+/// The benchmark camera at `width × height` (about 60° horizontal field of view).
+pub fn bench_camera(width: u32, height: u32) -> Camera {
+    Camera {
+        name: format!("bench_{width}x{height}"),
+        width,
+        height,
+        fx: width as f32 * 0.87,
+        fy: width as f32 * 0.87,
+        cx: width as f32 * 0.5,
+        cy: height as f32 * 0.5,
+        world_to_camera: glam::Mat4::IDENTITY,
+    }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+/// Runs every case, printing a line per case, and returns the rows.
+pub fn run_bench(gpu: Option<&mut GpuRasterizer>, cfg: &BenchConfig) -> Result<Vec<BenchRow>> {
+    let mut gpu = gpu;
+    let mut rows = vec![];
+    let iters = cfg.iters.max(1);
+    let bar = indicatif::ProgressBar::new((cfg.sizes.len() * cfg.resolutions.len()) as u64);
+    for &n in &cfg.sizes {
+        let g = synthetic_scene(n, cfg.feature_dim, 12345 + n as u64);
+        let params = GaussianParams::<f32>::from_gaussians(&g);
+        for &(w, h) in &cfg.resolutions {
+            bar.set_message(format!("N={n} {w}x{h}"));
+            let cam = bench_camera(w, h);
+            let cm = CameraModel::<f32>::new(&cam);
+            let bg = [0.0f32; 3];
+            // CPU twin (also gives the pair count).
+            let t = Instant::now();
+            let fwd = reference::render(&params, &cm, bg);
+            let first_cpu = t.elapsed().as_secs_f64() * 1e3;
+            let pairs: u64 = fwd.output.n_contrib.iter().map(|&v| v as u64).sum();
+            let (mut cpu_f, mut cpu_fb) = (None, None);
+            if !cfg.skip_cpu {
+                let mut ts = vec![first_cpu];
+                for _ in 1..iters.min(3) {
+                    let t = Instant::now();
+                    std::hint::black_box(reference::render(&params, &cm, bg));
+                    ts.push(t.elapsed().as_secs_f64() * 1e3);
+                }
+                cpu_f = Some(median(ts));
+                if cfg.backward {
+                    let dc = vec![1.0f32 / (w * h) as f32; (w * h * 3) as usize];
+                    let df = vec![1.0f32 / (w * h) as f32; (w * h * cfg.feature_dim) as usize];
+                    let og = OutputGrads {
+                        color: &dc,
+                        features: &df,
+                        depth: &[],
+                        alpha: &[],
+                    };
+                    let mut ts = vec![];
+                    for _ in 0..iters.min(3) {
+                        let t = Instant::now();
+                        let f = reference::render(&params, &cm, bg);
+                        std::hint::black_box(reference::render_backward(
+                            &params, &cm, bg, &f, &og, false,
+                        ));
+                        ts.push(t.elapsed().as_secs_f64() * 1e3);
+                    }
+                    cpu_fb = Some(median(ts));
+                }
+            }
+            let mut row = BenchRow {
+                n,
+                width: w,
+                height: h,
+                intersections: fwd.bins.gaussian_ids.len() as u32,
+                pairs,
+                gpu_forward_ms: f64::NAN,
+                gpu_fwd_bwd_ms: None,
+                gpu_stages_ms: [0.0; 5],
+                cpu_forward_ms: cpu_f,
+                cpu_fwd_bwd_ms: cpu_fb,
+                flop_bound_ms: pairs as f64 * (6.0 + 2.0 * (4.0 + cfg.feature_dim as f64))
+                    / (cfg.peak_gflops * 1e9)
+                    * 1e3,
+                gpu_peak_bytes: 0,
+                gpu_scene_bytes_per_gaussian: 0.0,
+            };
+            drop(fwd);
+            if let Some(r) = gpu.as_deref_mut() {
+                let scene = r.upload(&g)?;
+                row.gpu_scene_bytes_per_gaussian = scene.device_bytes() as f64 / n.max(1) as f64;
+                r.ctx().reset_memory_peak();
+                r.forward(&scene, &cam, bg)?; // warm-up: pipelines, workspace growth
+                let mut samples = vec![];
+                for _ in 0..iters {
+                    let t = Instant::now();
+                    let st = r.forward(&scene, &cam, bg)?;
+                    samples.push((t.elapsed().as_secs_f64() * 1e3, st));
+                }
+                row.gpu_peak_bytes = r.ctx().memory_used().1;
+                samples.sort_by(|a, b| a.0.total_cmp(&b.0));
+                let (ms, st) = &samples[samples.len() / 2];
+                row.gpu_forward_ms = *ms;
+                row.intersections = st.intersections;
+                let tm = &st.timings;
+                let d = |a: &str, b: &str| tm.between(a, b).unwrap_or(0.0);
+                row.gpu_stages_ms = [
+                    st.project_ms,
+                    d("start", "binned"),
+                    d("binned", "sorted"),
+                    d("sorted", "ranges"),
+                    d("ranges", "rasterized"),
+                ];
+            }
+            print_row(&row);
+            rows.push(row);
+            bar.inc(1);
+        }
+    }
+    bar.finish_and_clear();
+    Ok(rows)
+}
+
+fn print_row(r: &BenchRow) {
+    let ratio = |g: f64, c: Option<f64>| c.map_or(String::from("-"), |c| format!("{:.2}", g / c));
+    let opt = |v: Option<f64>| v.map_or(String::from("-"), |v| format!("{v:.1}"));
+    println!(
+        "N={:>8} {:>4}x{:<4} isect={:>9} pairs={:>6.1}M | gpu fwd {:>8.1} ms ({:>6.1} Mpairs/s; \
+         proj {:.1} bin {:.1} sort {:.1} ranges {:.1} raster {:.1}) fwd+bwd {} ms | \
+         cpu fwd {} ms fwd+bwd {} ms | gpu/cpu fwd {} fwd+bwd {} | flop bound {:.1} ms | \
+         gpu peak {:.1} MiB, {:.0} B/Gaussian",
+        r.n,
+        r.width,
+        r.height,
+        r.intersections,
+        r.pairs as f64 / 1e6,
+        r.gpu_forward_ms,
+        r.pairs as f64 / r.gpu_forward_ms / 1e3,
+        r.gpu_stages_ms[0],
+        r.gpu_stages_ms[1],
+        r.gpu_stages_ms[2],
+        r.gpu_stages_ms[3],
+        r.gpu_stages_ms[4],
+        opt(r.gpu_fwd_bwd_ms),
+        opt(r.cpu_forward_ms),
+        opt(r.cpu_fwd_bwd_ms),
+        ratio(r.gpu_forward_ms, r.cpu_forward_ms),
+        r.gpu_fwd_bwd_ms
+            .map_or(String::from("-"), |g| ratio(g, r.cpu_fwd_bwd_ms)),
+        r.flop_bound_ms,
+        r.gpu_peak_bytes as f64 / (1 << 20) as f64,
+        r.gpu_scene_bytes_per_gaussian,
+    );
+}
