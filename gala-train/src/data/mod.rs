@@ -3,7 +3,9 @@
 pub mod cameras;
 pub mod colmap;
 pub mod images;
+pub mod langsplat;
 pub mod lerf;
 pub mod npy;
 pub mod ply;
+pub mod scannet;
 pub mod transforms;
