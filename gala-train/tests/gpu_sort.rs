@@ -23,7 +23,7 @@ fn keys(n: usize, tiles: u32, seed: u64) -> (Vec<u32>, Vec<u32>, Vec<u32>) {
         .map(|_| {
             let v = r.next();
             // 1 in 8 depths drawn from a tiny set, to exercise stability on ties.
-            let d = if v % 8 == 0 {
+            let d = if v & 7 == 0 {
                 (v % 5) as f32
             } else {
                 (v >> 8) as f32 * 1e-4 + 0.01

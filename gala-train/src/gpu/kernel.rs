@@ -82,7 +82,7 @@ impl Context {
         bindings: u32,
         push_size: u32,
     ) -> Result<Kernel> {
-        if push_size % 4 != 0 || push_size > 128 {
+        if push_size & 3 != 0 || push_size > 128 {
             return Err(Error::Gpu(format!(
                 "{entry}: push constants must be a multiple of 4 bytes and at most 128 (got {push_size})"
             )));
