@@ -247,9 +247,9 @@ fn projection_matches_cpu_twin() {
             radius_mismatch * 1000 <= g.len(),
             "{radius_mismatch} radii differ"
         );
-        for i in 0..5 {
+        for (i, s) in gs.iter().enumerate().take(5) {
             assert!(
-                !gs[i].visible(),
+                !s.visible(),
                 "degenerate Gaussian {i} not culled on the GPU"
             );
         }

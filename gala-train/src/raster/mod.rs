@@ -5,13 +5,14 @@
 //! `alpha = min(0.99, o·exp(−½·dᵀΣ⁻¹d))`, contributions below 1/255 skipped, a pixel stops
 //! before the Gaussian that would take its transmittance below 1e-4.
 
-pub mod bench;
+pub mod backward;
 pub mod forward;
 pub mod project;
 pub mod reference;
 pub mod sort;
 pub mod pipeline;
 pub mod points;
+pub mod bench;
 
 /// Tile edge in pixels; tiles are `TILE_SIZE × TILE_SIZE`.
 pub const TILE_SIZE: u32 = 16;

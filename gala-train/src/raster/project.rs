@@ -39,8 +39,11 @@ pub struct ProjectParams {
     pub flags: u32,
     /// Feature channels D.
     pub feature_dim: u32,
+    /// Floats per Gaussian in the compositor's gradient record (backward only; see
+    /// [`super::backward::grad_stride`]).
+    pub grad_stride: u32,
     /// Padding to 16 bytes.
-    pub pad: [u32; 2],
+    pub pad: u32,
 }
 
 impl ProjectParams {
@@ -68,7 +71,8 @@ impl ProjectParams {
             sh_degree,
             flags,
             feature_dim,
-            pad: [0; 2],
+            grad_stride: 0,
+            pad: 0,
         }
     }
 }
@@ -140,6 +144,63 @@ pub fn record_project<'a>(
             out.depths.bind(),
             out.conic_opacity.bind(),
             out.colors.bind(),
+        ],
+        p,
+        gpu::groups_for(p.n, 64),
+    )
+}
+
+/// Gradients of the Gaussians' parameters written by [`record_project_backward`] (in the
+/// parameterisation the flags name; zeros for culled Gaussians).
+#[derive(Clone, Copy)]
+pub struct GaussianGradBuffers<'a> {
+    /// ∂L/∂means `[N][3]`.
+    pub means: &'a Buffer<f32>,
+    /// ∂L/∂quaternions `[N]`.
+    pub quats: &'a Buffer<[f32; 4]>,
+    /// ∂L/∂(log-)scales `[N][3]`.
+    pub scales: &'a Buffer<f32>,
+    /// ∂L/∂opacities (logits unless [`LINEAR_OPACITY`]) `[N]`.
+    pub opacities: &'a Buffer<f32>,
+    /// ∂L/∂SH `[N][(deg+1)²][3]` (untouched with [`COLORS_GIVEN`]: the colour gradients
+    /// are then in the raster gradient record).
+    pub sh: &'a Buffer<f32>,
+}
+
+/// Records the VJP of the projection (and of SH colour): from the compositor's per-Gaussian
+/// gradient record `raster_grads` (`[N][p.grad_stride]`, see [`super::backward`]) to the
+/// parameters' gradients. `p` is the forward's [`ProjectParams`] with `grad_stride` set.
+pub fn record_project_backward<'a>(
+    rec: &mut Recorder<'a>,
+    p: &ProjectParams,
+    g: &GaussianBuffers<'a>,
+    radii: &'a Buffer<[i32; 2]>,
+    raster_grads: &'a Buffer<f32>,
+    out: &GaussianGradBuffers<'a>,
+) -> Result<()> {
+    if p.grad_stride < 9 + 3 {
+        return Err(crate::Error::invalid(
+            "project backward: grad_stride not set",
+        ));
+    }
+    let k = rec
+        .ctx()
+        .kernel::<ProjectParams>(gpu::shaders::PROJECT_BACKWARD, "main", 12)?;
+    rec.dispatch(
+        &k,
+        &[
+            g.means.bind(),
+            g.quats.bind(),
+            g.scales.bind(),
+            g.opacities.bind(),
+            g.sh.bind(),
+            radii.bind(),
+            raster_grads.bind(),
+            out.means.bind(),
+            out.quats.bind(),
+            out.scales.bind(),
+            out.opacities.bind(),
+            out.sh.bind(),
         ],
         p,
         gpu::groups_for(p.n, 64),
