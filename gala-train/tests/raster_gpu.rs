@@ -449,3 +449,73 @@ fn forward_matches_cpu_twin() {
     }
     gpu::assert_clean(&ctx);
 }
+
+#[test]
+fn degenerate_gaussians_are_culled_on_the_gpu() {
+    // NaN/Inf anywhere, zero quaternions, zero/huge scales, behind or at the camera: the
+    // GPU culls exactly what the twin culls and every surviving splat is finite.
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let mut rng = Rng(4711);
+    let cam = camera(64, 48, Vec3::new(0.0, 0.0, 2.5));
+    let bad = [
+        f32::NAN,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        0.0,
+        1e30,
+        -1e30,
+        1e-30,
+        88.0,
+        -88.0,
+        1e10,
+    ];
+    for round in 0..20 {
+        let mut g = scene(&mut rng, 400, (round % 4) as u32, 4);
+        for _ in 0..200 {
+            let i = (rng.next() * 400.0) as usize % 400;
+            let v = bad[(rng.next() * bad.len() as f32) as usize % bad.len()];
+            let k = g.sh_coeffs();
+            match (rng.next() * 8.0) as usize {
+                0 => g.means[i][(rng.next() * 3.0) as usize % 3] = v,
+                1 => g.rotations[i] = [0.0; 4],
+                2 => g.rotations[i][(rng.next() * 4.0) as usize % 4] = v,
+                3 => g.log_scales[i] = [v; 3],
+                4 => g.opacity_logits[i] = v,
+                5 => g.means[i] = cam.center().to_array(),
+                6 => g.features[i * 4 + (rng.next() * 4.0) as usize % 4] = v,
+                _ => g.sh[i * k * 3 + (rng.next() * (k * 3) as f32) as usize % (k * 3)] = v,
+            }
+        }
+        let (gs, gc) = gpu_project(&ctx, &g, &cam, round % 2 == 1);
+        if round % 2 == 1 {
+            // f16 storage: values beyond 65504 are infinite there, so the twin sees them so.
+            for v in g.features.iter_mut() {
+                *v = f16::from_f32(*v).to_f32();
+            }
+        }
+        let p = GaussianParams::<f32>::from_gaussians(&g);
+        let cpu = r::render(&p, &CameraModel::new(&cam), [0.0; 3]);
+        for i in 0..g.len() {
+            assert_eq!(
+                gs[i].visible(),
+                cpu.splats[i].visible(),
+                "round {round} Gaussian {i}: gpu {:?} cpu {:?}",
+                gs[i],
+                cpu.splats[i]
+            );
+            if gs[i].visible() {
+                let s = &gs[i];
+                assert!(s
+                    .mean2d
+                    .iter()
+                    .chain(&s.conic)
+                    .chain([&s.depth, &s.opacity])
+                    .chain(&gc[i * 3..i * 3 + 3])
+                    .all(|v| v.is_finite()));
+            }
+        }
+    }
+    gpu::assert_clean(&ctx);
+}
