@@ -62,11 +62,23 @@ impl Choices<'_> {
     }
 }
 
-/// Target `roundtrip`: builds a small valid model from the bytes (dims, precisions,
-/// values, optional tables), checks `decode(encode(m)) == m`, then corrupts one byte of
-/// the payload and checks decoding the corrupt payload never panics.
-pub fn roundtrip_target(data: &[u8]) {
-    let mut c = Choices(data);
+/// Owned parts of a model built from fuzzer choices.
+struct Built {
+    d: u32,
+    n: u32,
+    d_lang: u32,
+    q_w: OwnedTensor,
+    vecs: Vec<OwnedTensor>,
+    cb_ins: OwnedTensor,
+    cb_lang: OwnedTensor,
+    layers: Vec<(OwnedTensor, OwnedTensor)>,
+    code_lang: Option<OwnedTensor>,
+    neg: Option<(Vec<u8>, OwnedTensor)>,
+    voc: Option<(Vec<u8>, OwnedTensor)>,
+    scene: std::string::String,
+}
+
+fn build(c: &mut Choices<'_>) -> Built {
     let d = c.range(1, 8);
     let n = c.range(1, 8);
     let n_layers = c.range(1, 3) as usize;
@@ -76,15 +88,14 @@ pub fn roundtrip_target(data: &[u8]) {
     }
     let d_lang = c.range(1, 12);
     widths.push(d_lang);
-
     let q_w = c.tensor(d, d);
     let vecs: Vec<OwnedTensor> = (0..7).map(|_| c.tensor(1, d)).collect();
     let cb_ins = c.tensor(n, d);
     let cb_lang = c.tensor(n, d);
-    let mut layer_t = Vec::new();
+    let mut layers = Vec::new();
     let mut w_in = d;
     for &w in &widths {
-        layer_t.push((c.tensor(w, w_in), c.tensor(1, w)));
+        layers.push((c.tensor(w, w_in), c.tensor(1, w)));
         w_in = w;
     }
     let flags = c.byte();
@@ -103,48 +114,87 @@ pub fn roundtrip_target(data: &[u8]) {
             c.tensor(voc_n, d_lang),
         )
     });
-    let scene: std::string::String = c.names(1).remove(0);
+    let scene = c.names(1).remove(0);
+    Built {
+        d,
+        n,
+        d_lang,
+        q_w,
+        vecs,
+        cb_ins,
+        cb_lang,
+        layers,
+        code_lang,
+        neg,
+        voc,
+        scene,
+    }
+}
 
-    let layers: Vec<Linear<'_>> = layer_t
-        .iter()
-        .map(|(w, b)| Linear {
-            weight: w.view(),
-            bias: b.view(),
-        })
-        .collect();
-    let norm = |i: usize| Norm {
-        gamma: vecs[i].view(),
-        beta: vecs[i + 1].view(),
-    };
-    fn vocab(v: &(Vec<u8>, OwnedTensor)) -> Vocab<'_> {
-        Vocab {
-            names: Bytes(&v.0),
-            vectors: v.1.view(),
+fn vocab(v: &(Vec<u8>, OwnedTensor)) -> Vocab<'_> {
+    Vocab {
+        names: Bytes(&v.0),
+        vectors: v.1.view(),
+    }
+}
+
+impl Built {
+    fn model<'a>(&'a self, layers: &'a [Linear<'a>]) -> Model<'a> {
+        let norm = |i: usize| Norm {
+            gamma: self.vecs[i].view(),
+            beta: self.vecs[i + 1].view(),
+        };
+        Model {
+            d_ins: self.d,
+            d_c: self.d,
+            n_codes: self.n,
+            d_lang: self.d_lang,
+            q_proj: Linear {
+                weight: self.q_w.view(),
+                bias: self.vecs[6].view(),
+            },
+            q_norm: norm(0),
+            k_norm: norm(2),
+            v_norm: norm(4),
+            codebook_ins: self.cb_ins.view(),
+            codebook_lang: self.cb_lang.view(),
+            layers: Layers::from_slice(layers).unwrap(),
+            code_lang: self.code_lang.as_ref().map(OwnedTensor::view),
+            negatives: self.neg.as_ref().map(vocab),
+            vocab: self.voc.as_ref().map(vocab),
+            meta: Meta {
+                scene: &self.scene,
+                source: "fuzz",
+            },
         }
     }
-    let model = Model {
-        d_ins: d,
-        d_c: d,
-        n_codes: n,
-        d_lang,
-        q_proj: Linear {
-            weight: q_w.view(),
-            bias: vecs[6].view(),
-        },
-        q_norm: norm(0),
-        k_norm: norm(2),
-        v_norm: norm(4),
-        codebook_ins: cb_ins.view(),
-        codebook_lang: cb_lang.view(),
-        layers: Layers::from_slice(&layers).unwrap(),
-        code_lang: code_lang.as_ref().map(OwnedTensor::view),
-        negatives: neg.as_ref().map(vocab),
-        vocab: voc.as_ref().map(vocab),
-        meta: Meta {
-            scene: &scene,
-            source: "fuzz",
-        },
-    };
+    fn linears(&self) -> Vec<Linear<'_>> {
+        self.layers
+            .iter()
+            .map(|(w, b)| Linear {
+                weight: w.view(),
+                bias: b.view(),
+            })
+            .collect()
+    }
+}
+
+/// A valid model file built from `data` the way [`roundtrip_target`] builds it (used
+/// to make seeds for the `decode` target).
+pub fn model_file_from(data: &[u8]) -> Vec<u8> {
+    let b = build(&mut Choices(data));
+    let l = b.linears();
+    b.model(&l).encode().expect("a valid model encodes")
+}
+
+/// Target `roundtrip`: builds a small valid model from the bytes (dims, precisions,
+/// values, optional tables), checks `decode(encode(m)) == m`, then corrupts one byte of
+/// the payload and truncates it, and checks decoding never panics.
+pub fn roundtrip_target(data: &[u8]) {
+    let mut c = Choices(data);
+    let built = build(&mut c);
+    let layers = built.linears();
+    let model = built.model(&layers);
     let bytes = model.encode().expect("a valid model encodes");
     let back = Model::decode(&bytes).expect("an encoded model decodes");
     assert_eq!(back, model);

@@ -51,6 +51,28 @@ impl Simd {
         }
     }
 
+    /// Peak-throughput probe for benchmarks: `iters` rounds of 10 independent vector
+    /// multiply-add chains with this level's instructions. Returns the floating-point
+    /// operations performed and a checksum (keep it, so the work is not optimised away).
+    pub fn peak_probe(&self, iters: u32) -> (u64, f32) {
+        match self.0 {
+            Level::Portable => {
+                let mut a = [[1.0f32; 4]; 10];
+                for _ in 0..iters {
+                    for acc in a.iter_mut() {
+                        for v in acc.iter_mut() {
+                            *v = *v * 0.999_999 + 1e-7;
+                        }
+                    }
+                }
+                (iters as u64 * 10 * 4 * 2, a.iter().flatten().sum())
+            }
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the level proves AVX2+FMA.
+            Level::Avx2Fma => unsafe { x86::fma_probe(iters) },
+        }
+    }
+
     /// Runs `f` with the kernels of this level; `f` is inlined into a function compiled
     /// with the level's target features so its element-wise loops use them too.
     #[inline(always)]
@@ -130,6 +152,25 @@ mod x86 {
     #[target_feature(enable = "avx2,fma,f16c")]
     pub(super) unsafe fn with_features<R>(f: impl FnOnce(&dyn Matmul) -> R) -> R {
         f(&Avx2)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn fma_probe(iters: u32) -> (u64, f32) {
+        let mut a = [_mm256_set1_ps(1.0); 10];
+        let m = _mm256_set1_ps(0.999_999);
+        let c = _mm256_set1_ps(1e-7);
+        for _ in 0..iters {
+            for v in a.iter_mut() {
+                *v = _mm256_fmadd_ps(*v, m, c);
+            }
+        }
+        let mut s = _mm256_setzero_ps();
+        for v in a {
+            s = _mm256_add_ps(s, v);
+        }
+        let mut out = [0f32; 8];
+        _mm256_storeu_ps(out.as_mut_ptr(), s);
+        (iters as u64 * 10 * 8 * 2, out.iter().sum())
     }
 
     struct Avx2;

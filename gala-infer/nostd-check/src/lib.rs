@@ -16,7 +16,11 @@ fn panic(_: &core::panic::PanicInfo<'_>) -> ! {
 /// # Safety
 /// `bytes` must point to `len` readable bytes.
 #[no_mangle]
-pub unsafe extern "C" fn gala_nostd_check(bytes: *const u8, len: usize, feature: *const f32) -> i32 {
+pub unsafe extern "C" fn gala_nostd_check(
+    bytes: *const u8,
+    len: usize,
+    feature: *const f32,
+) -> i32 {
     let bytes = unsafe { core::slice::from_raw_parts(bytes, len) };
     let Ok(model) = Model::decode(bytes) else {
         return -1;
@@ -33,7 +37,11 @@ pub unsafe extern "C" fn gala_nostd_check(bytes: *const u8, len: usize, feature:
     let d = head.d_ins();
     let x = unsafe { core::slice::from_raw_parts(feature, d) };
     let mut code = [0u16; 1];
-    let out = Outputs { lang: None, probs: None, codes: Some(&mut code) };
+    let out = Outputs {
+        lang: None,
+        probs: None,
+        codes: Some(&mut code),
+    };
     match head.eval(Mode::Codebook, Features::F32(x), &mut scratch, out) {
         Ok(()) => code[0] as i32,
         Err(_) => -3,

@@ -2,6 +2,7 @@
 
 pub mod cameras;
 pub mod colmap;
+pub mod embeddings;
 pub mod images;
 pub mod langsplat;
 pub mod lerf;
