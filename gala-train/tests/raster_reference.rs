@@ -166,8 +166,8 @@ fn check_fd(
     detach: bool,
 ) -> usize {
     const H: f64 = 1e-6;
-    const ABS: f64 = 1e-6;
-    const REL: f64 = 1e-5;
+    const ABS: f64 = 3e-7;
+    const REL: f64 = 3e-6;
     let fwd = r::render(p, cam, bg);
     let og = OutputGrads {
         color: &w.color,
@@ -178,6 +178,7 @@ fn check_fd(
     let g = r::render_backward(p, cam, bg, &fwd, &og, detach);
     let mut skipped = 0;
     let mut checked = 0;
+    let mut worst = 0f64;
     for group in GROUPS {
         let n = group_len(p, group);
         let mut fds = Vec::with_capacity(n);
@@ -210,9 +211,11 @@ fn check_fd(
                 err <= ABS * scale + REL * f2.abs(),
                 "{group}[{i}] detach={detach}: analytic {a:e} vs finite difference {f2:e} (scale {scale:e})"
             );
+            worst = worst.max(err / (ABS * scale + REL * f2.abs()));
             checked += 1;
         }
     }
+    eprintln!("{checked} coordinates checked, {skipped} skipped as discontinuous, worst error {worst:.3} of the tolerance");
     assert!(
         skipped * 50 <= checked,
         "too many discontinuous coordinates: {skipped} of {}",
