@@ -1,4 +1,5 @@
 //! Training: stage 2's attention head (CPU twin and demo trainer); stage 1 grows here.
 
 pub mod head;
+pub mod instance;
 pub mod stage2;

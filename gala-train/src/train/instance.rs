@@ -1,0 +1,226 @@
+//! GALA's instance loss `L_ins` (DESIGN §1): SAM-mask prototype contrast on the rendered
+//! instance map.
+//!
+//! For the sampled pixels of one view, features are L2-normalised (`f̂ = f/‖f‖`); every
+//! mask with at least [`MIN_MASK_PIXELS`] samples gets a prototype `ū_k` (the mean of its
+//! f̂) and a temperature `φ_k = clip(10·Σ‖f̂−ū_k‖ / (n·ln(n+10)), 0.5, 1)`, both detached.
+//! Each sampled pixel in such a mask contributes `−ln softmax_j(f̂·ū_j/φ_j)[its mask]`; the
+//! sum is divided by the number of masks. Prototypes and temperatures are treated as
+//! constants in the gradient (they are detached statistics of the same batch).
+
+/// Masks with fewer sampled pixels are skipped.
+pub const MIN_MASK_PIXELS: usize = 20;
+
+/// Prototypes of one batch: `protos [K, d]`, `phi [K]`, and each sample's prototype index.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Prototypes {
+    /// Mean unit feature per kept mask, `[K, d]`.
+    pub protos: Vec<f32>,
+    /// Temperature per kept mask, `[K]`.
+    pub phi: Vec<f32>,
+    /// Per sample: index into the kept masks, or `None` (no mask / mask too small).
+    pub assign: Vec<Option<u32>>,
+}
+
+fn normalised(f: &[f32]) -> (Vec<f32>, f32) {
+    let n = f.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+    (f.iter().map(|x| x / n).collect(), n)
+}
+
+/// Computes the detached prototypes of `features [P, d]` with mask ids `ids [P]` (< 0 = none).
+pub fn prototypes(features: &[f32], ids: &[i32], d: usize) -> Prototypes {
+    let mut order: Vec<i32> = ids.iter().copied().filter(|&i| i >= 0).collect();
+    order.sort_unstable();
+    order.dedup();
+    let mut count = vec![0usize; order.len()];
+    let mut sum = vec![0f32; order.len() * d];
+    let unit: Vec<Vec<f32>> = features.chunks(d).map(|f| normalised(f).0).collect();
+    let slot = |id: i32| order.binary_search(&id).ok();
+    for (p, &id) in ids.iter().enumerate() {
+        if let Some(k) = (id >= 0).then(|| slot(id)).flatten() {
+            count[k] += 1;
+            for i in 0..d {
+                sum[k * d + i] += unit[p][i];
+            }
+        }
+    }
+    // Keep masks with enough samples, renumbered densely.
+    let mut keep = vec![None; order.len()];
+    let mut protos = Vec::new();
+    let mut kept_counts = Vec::new();
+    for k in 0..order.len() {
+        if count[k] >= MIN_MASK_PIXELS {
+            keep[k] = Some(kept_counts.len() as u32);
+            protos.extend(sum[k * d..(k + 1) * d].iter().map(|s| s / count[k] as f32));
+            kept_counts.push(count[k]);
+        }
+    }
+    let assign: Vec<Option<u32>> = ids
+        .iter()
+        .map(|&id| {
+            if id >= 0 {
+                slot(id).and_then(|k| keep[k])
+            } else {
+                None
+            }
+        })
+        .collect();
+    let mut spread = vec![0f32; kept_counts.len()];
+    for (p, a) in assign.iter().enumerate() {
+        if let Some(k) = *a {
+            let k = k as usize;
+            let dist: f32 = (0..d)
+                .map(|i| (unit[p][i] - protos[k * d + i]).powi(2))
+                .sum::<f32>()
+                .sqrt();
+            spread[k] += dist;
+        }
+    }
+    let phi = kept_counts
+        .iter()
+        .zip(&spread)
+        .map(|(&n, &s)| (10.0 * s / (n as f32 * (n as f32 + 10.0).ln())).clamp(0.5, 1.0))
+        .collect();
+    Prototypes {
+        protos,
+        phi,
+        assign,
+    }
+}
+
+/// Loss and ∂loss/∂features (`[P, d]`) for fixed prototypes.
+pub fn instance_loss_grad(features: &[f32], d: usize, pr: &Prototypes) -> (f32, Vec<f32>) {
+    let k = pr.phi.len();
+    let mut grad = vec![0f32; features.len()];
+    if k == 0 {
+        return (0.0, grad);
+    }
+    let inv_k = 1.0 / k as f32;
+    let mut loss = 0f64;
+    let mut logits = vec![0f32; k];
+    for (p, f) in features.chunks(d).enumerate() {
+        let Some(target) = pr.assign[p] else { continue };
+        let (u, norm) = normalised(f);
+        let mut max = f32::NEG_INFINITY;
+        for j in 0..k {
+            let dot: f32 = (0..d).map(|i| u[i] * pr.protos[j * d + i]).sum();
+            logits[j] = dot / pr.phi[j];
+            max = max.max(logits[j]);
+        }
+        let z: f32 = logits.iter().map(|l| (l - max).exp()).sum();
+        loss += ((z.ln() + max - logits[target as usize]) * inv_k) as f64;
+        // ∂/∂f̂ = Σ_j (softmax_j − [j = target]) ū_j/φ_j, then through the normalisation.
+        let mut du = vec![0f32; d];
+        for j in 0..k {
+            let w = ((logits[j] - max).exp() / z - (j == target as usize) as u8 as f32) / pr.phi[j]
+                * inv_k;
+            for i in 0..d {
+                du[i] += w * pr.protos[j * d + i];
+            }
+        }
+        let along: f32 = (0..d).map(|i| du[i] * u[i]).sum();
+        for i in 0..d {
+            grad[p * d + i] = (du[i] - along * u[i]) / norm;
+        }
+    }
+    (loss as f32, grad)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn batch() -> (Vec<f32>, Vec<i32>) {
+        let d = 3;
+        let mut f = Vec::new();
+        let mut ids = Vec::new();
+        let mut s = 1u32;
+        let mut r = || {
+            s = s.wrapping_mul(1_103_515_245).wrapping_add(12345);
+            (s >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+        };
+        for p in 0..75 {
+            let id = [3, 7, 9, -1][p % 4];
+            let base = match id {
+                3 => [1.0, 0.2, 0.0],
+                7 => [0.0, 1.0, 0.3],
+                _ => [0.2, 0.0, 1.0],
+            };
+            for b in base.iter().take(d) {
+                f.push(b + 0.6 * r());
+            }
+            ids.push(id);
+        }
+        (f, ids)
+    }
+
+    /// Prototype bookkeeping: masks with 19 samples are dropped, 38 kept; φ in [0.5, 1].
+    #[test]
+    fn prototypes_follow_the_rules() {
+        let (f, ids) = batch();
+        let pr = prototypes(&f, &ids, 3);
+        let counts: Vec<usize> = [3, 7, 9]
+            .iter()
+            .map(|&i| ids.iter().filter(|&&x| x == i).count())
+            .collect();
+        let kept = counts.iter().filter(|&&c| c >= MIN_MASK_PIXELS).count();
+        assert_eq!((pr.phi.len(), kept), (0, 0));
+        assert!(pr.phi.iter().all(|&p| (0.5..=1.0).contains(&p)));
+        // With more samples every mask is kept.
+        let (mut f2, mut ids2) = batch();
+        f2.extend_from_slice(&f);
+        ids2.extend_from_slice(&ids);
+        let pr2 = prototypes(&f2, &ids2, 3);
+        assert_eq!(pr2.phi.len(), 3);
+        assert_eq!(
+            pr2.assign.iter().filter(|a| a.is_none()).count(),
+            ids2.iter().filter(|&&i| i < 0).count()
+        );
+    }
+
+    /// Gradient vs central differences for fixed prototypes: |a − n| ≤ 2e-3·max(1, |n|)
+    /// (f32 loss, h = 1e-3).
+    #[test]
+    fn gradient_matches_finite_differences() {
+        let (mut f, mut ids) = batch();
+        let (f2, ids2) = batch();
+        f.extend(f2.iter().map(|x| x * 0.9 + 0.05));
+        ids.extend(ids2);
+        let pr = prototypes(&f, &ids, 3);
+        assert_eq!(pr.phi.len(), 3);
+        let (_, g) = instance_loss_grad(&f, 3, &pr);
+        let h = 1e-3;
+        for i in (0..f.len()).step_by(7) {
+            let mut fp = f.clone();
+            fp[i] += h;
+            let lp = instance_loss_grad(&fp, 3, &pr).0 as f64;
+            fp[i] -= 2.0 * h;
+            let lm = instance_loss_grad(&fp, 3, &pr).0 as f64;
+            let num = ((lp - lm) / (2.0 * h as f64)) as f32;
+            assert!(
+                (g[i] - num).abs() <= 2e-3 * num.abs().max(1.0),
+                "{i}: {} vs {num}",
+                g[i]
+            );
+        }
+    }
+
+    /// Gradient descent on the features separates the masks (loss falls by half).
+    #[test]
+    fn descent_separates_masks() {
+        let (mut f, mut ids) = batch();
+        let (f2, ids2) = batch();
+        f.extend(f2.iter().map(|x| -x));
+        ids.extend(ids2);
+        let first = instance_loss_grad(&f, 3, &prototypes(&f, &ids, 3)).0;
+        for _ in 0..200 {
+            let pr = prototypes(&f, &ids, 3);
+            let (_, g) = instance_loss_grad(&f, 3, &pr);
+            for (x, gx) in f.iter_mut().zip(&g) {
+                *x -= 2.0 * gx;
+            }
+        }
+        let last = instance_loss_grad(&f, 3, &prototypes(&f, &ids, 3)).0;
+        assert!(last < 0.5 * first, "{first} -> {last}");
+    }
+}
