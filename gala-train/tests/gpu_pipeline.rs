@@ -149,3 +149,105 @@ fn gpu_pipeline_handles_empty_and_culled_scenes() {
     assert!(max <= 1e-5, "{max}");
     gpu::assert_clean(gr.ctx());
 }
+
+/// Max |a−b| / max|b| over an array (0 when both are all zero).
+fn rel_err(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-30);
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| {
+            assert!(x.is_finite(), "non-finite GPU gradient");
+            (x - y).abs()
+        })
+        .fold(0f32, f32::max)
+        / scale
+}
+
+#[test]
+fn gpu_backward_chain_matches_cpu_twin() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    backward_chain(ctx);
+}
+
+#[test]
+fn gpu_backward_chain_without_float_atomics_matches_cpu_twin() {
+    let opts = gpu::ContextOptions {
+        no_float_atomics: true,
+        ..Default::default()
+    };
+    let Some(ctx) = gpu::test_context_with(opts) else {
+        return;
+    };
+    assert!(!ctx.info().float_atomic_add);
+    backward_chain(ctx);
+}
+
+fn backward_chain(ctx: gpu::Context) {
+    let mut gr = GpuRasterizer::new(ctx);
+    for (i, &(n, deg, d, w, h, detach)) in [
+        (600usize, 3u32, 8u32, 64u32, 48u32, false),
+        (400, 1, 4, 50, 37, true),
+        (300, 0, 0, 40, 40, false),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let g = scene(n, deg, d, 300 + i as u64);
+        let cam = camera(w, h);
+        let bg = [0.3, 0.1, 0.7];
+        let px = (w * h) as usize;
+        let mut r = Rng(77 + i as u64);
+        let dc: Vec<f32> = (0..px * 3).map(|_| r.r(-1.0, 1.0)).collect();
+        let df: Vec<f32> = (0..px * d as usize).map(|_| r.r(-1.0, 1.0)).collect();
+        let dz: Vec<f32> = (0..px).map(|_| r.r(-0.1, 0.1)).collect();
+        let da: Vec<f32> = (0..px).map(|_| r.r(-1.0, 1.0)).collect();
+        let og = reference::OutputGrads {
+            color: &dc,
+            features: &df,
+            depth: &dz,
+            alpha: &da,
+        };
+        let p = reference::GaussianParams::<f32>::from_gaussians(&g);
+        let cm = reference::CameraModel::<f32>::new(&cam);
+        let fwd = reference::render(&p, &cm, bg);
+        let want = reference::render_backward(&p, &cm, bg, &fwd, &og, detach);
+        let s = gr.upload(&g).unwrap();
+        gr.forward(&s, &cam, bg).unwrap();
+        let got = gr.backward(&s, &og, detach).unwrap();
+        let flat3 = |v: &[[f32; 3]]| v.iter().flatten().copied().collect::<Vec<f32>>();
+        let flat4 = |v: &[[f32; 4]]| v.iter().flatten().copied().collect::<Vec<f32>>();
+        let flat2 = |v: &[[f32; 2]]| v.iter().flatten().copied().collect::<Vec<f32>>();
+        for (name, a, b) in [
+            ("means", flat3(&got.means), flat3(&want.means)),
+            ("rotations", flat4(&got.rotations), flat4(&want.rotations)),
+            (
+                "log_scales",
+                flat3(&got.log_scales),
+                flat3(&want.log_scales),
+            ),
+            (
+                "opacity_logits",
+                got.opacity_logits.clone(),
+                want.opacity_logits.clone(),
+            ),
+            ("sh", got.sh.clone(), want.sh.clone()),
+            ("features", got.features.clone(), want.features.clone()),
+            ("mean2d", flat2(&got.mean2d), flat2(&want.mean2d)),
+            (
+                "mean2d_abs",
+                flat2(&got.mean2d_abs),
+                flat2(&want.mean2d_abs),
+            ),
+        ] {
+            let e = rel_err(&a, &b);
+            eprintln!("case {i} {name}: max err / max |grad| = {e:.2e}");
+            // Atomic accumulation order and exp() rounding differ from the twin (measured
+            // ≤ 1e-5 on lavapipe); 1e-4 of the largest gradient is far below any wrong term.
+            assert!(e <= 1e-4, "case {i} {name}: {e}");
+        }
+    }
+    gpu::assert_clean(gr.ctx());
+}

@@ -24,6 +24,8 @@ pub struct ContextOptions {
     pub device: Option<String>,
     /// Do not print the chosen device (tests print it once anyway).
     pub quiet: bool,
+    /// Pretend the device lacks float atomics (tests of the compare-and-swap kernels).
+    pub no_float_atomics: bool,
 }
 
 /// Kind of physical device, in order of preference.
@@ -330,8 +332,11 @@ impl Context {
             messages,
         };
 
-        let (physical, queue_family, info, features) =
+        let (physical, queue_family, mut info, features) =
             choose_device(&instance, opts.device.clone())?;
+        if opts.no_float_atomics {
+            info.float_atomic_add = false;
+        }
 
         // Device extensions and features.
         // SAFETY: plain query.
@@ -356,9 +361,9 @@ impl Context {
         let mut f11 = vk::PhysicalDeviceVulkan11Features::default()
             .storage_buffer16_bit_access(true)
             .uniform_and_storage_buffer16_bit_access(true);
-        let mut f12 = vk::PhysicalDeviceVulkan12Features::default()
-            .shader_float16(true)
-            .vulkan_memory_model(features.memory_model);
+        // vulkanMemoryModel stays off: naga emits GLSL450-model SPIR-V, and enabling it
+        // without vulkanMemoryModelDeviceScope makes device-scope atomics invalid.
+        let mut f12 = vk::PhysicalDeviceVulkan12Features::default().shader_float16(true);
         let mut f13 = vk::PhysicalDeviceVulkan13Features::default()
             .subgroup_size_control(features.subgroup_size_control)
             .compute_full_subgroups(features.compute_full_subgroups);
@@ -523,7 +528,6 @@ fn cache_dir() -> Option<std::path::PathBuf> {
 }
 
 struct Optional {
-    memory_model: bool,
     subgroup_size_control: bool,
     compute_full_subgroups: bool,
 }
@@ -714,7 +718,6 @@ fn check_device(
             unified_memory,
         };
         let optional = Optional {
-            memory_model: f12.vulkan_memory_model != 0,
             subgroup_size_control: f13.subgroup_size_control != 0,
             compute_full_subgroups: f13.compute_full_subgroups != 0,
         };

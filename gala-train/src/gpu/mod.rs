@@ -90,6 +90,14 @@ pub fn groups_for(n: u32, workgroup: u32) -> [u32; 3] {
 /// Sets `XDG_CACHE_HOME` to a temporary directory first so Mesa's shader cache and the
 /// pipeline cache never touch the user's home.
 pub fn test_context() -> Option<Context> {
+    test_context_with(ContextOptions {
+        validation: true,
+        ..Default::default()
+    })
+}
+
+/// [`test_context`] with explicit options (validation is forced on).
+pub fn test_context_with(opts: ContextOptions) -> Option<Context> {
     static CACHE: std::sync::Once = std::sync::Once::new();
     CACHE.call_once(|| {
         let dir = std::env::temp_dir().join(format!("gala-vk-cache-{}", std::process::id()));
@@ -98,7 +106,10 @@ pub fn test_context() -> Option<Context> {
         std::env::set_var("XDG_CACHE_HOME", &dir);
     });
     let require = std::env::var("GALA_REQUIRE_VULKAN").is_ok_and(|v| v == "1");
-    match Context::new_for_tests() {
+    match Context::with_options(&ContextOptions {
+        validation: true,
+        ..opts
+    }) {
         Ok(ctx) => Some(ctx),
         Err(e) if require => panic!("GALA_REQUIRE_VULKAN=1 but: {e}"),
         Err(e) => {

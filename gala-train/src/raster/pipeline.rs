@@ -5,9 +5,12 @@
 use std::path::{Path, PathBuf};
 
 use crate::gpu::{Buffer, Context, Timings};
+use crate::raster::backward::{self, ImageGradBuffers};
 use crate::raster::forward::{self, ImageBuffers, RasterBuffers, RasterParams};
-use crate::raster::project::{self, GaussianBuffers, ProjectParams, SplatBuffers};
-use crate::raster::reference::{self, RenderOutput};
+use crate::raster::project::{
+    self, GaussianBuffers, GaussianGradBuffers, ProjectParams, SplatBuffers,
+};
+use crate::raster::reference::{self, OutputGrads, ParamGrads, RenderOutput};
 use crate::raster::sort::{self, RadixSort, Scan, SortBuffers};
 use crate::raster::TILE_SIZE;
 use crate::{Camera, Error, Gaussians, Result};
@@ -238,6 +241,11 @@ impl<T: bytemuck::Pod> Grow<T> {
     }
 }
 
+/// The buffer of a [`Grow`] that was sized already (panics otherwise: a logic error).
+fn b<T: bytemuck::Pod>(g: &Grow<T>) -> &Buffer<T> {
+    g.buf.as_ref().expect("workspace buffer sized before use")
+}
+
 /// Per-frame device buffers, grown on demand and reused across frames.
 struct Workspace {
     means2d: Grow<[f32; 2]>,
@@ -258,6 +266,27 @@ struct Workspace {
     img_alpha: Grow<f32>,
     img_t: Grow<f32>,
     img_n: Grow<u32>,
+    d_color: Grow<f32>,
+    d_features: Grow<f32>,
+    d_depth: Grow<f32>,
+    d_alpha: Grow<f32>,
+    raster_grads: Grow<f32>,
+    g_means: Grow<f32>,
+    g_quats: Grow<[f32; 4]>,
+    g_scales: Grow<f32>,
+    g_opacities: Grow<f32>,
+    g_sh: Grow<f32>,
+}
+
+/// What the last forward ran, so the backward can check it matches.
+#[derive(Clone, Copy)]
+struct LastFrame {
+    n: u32,
+    width: u32,
+    height: u32,
+    intersections: u32,
+    pp: ProjectParams,
+    rp: RasterParams,
 }
 
 /// What one GPU forward pass did.
@@ -275,6 +304,7 @@ pub struct FrameStats {
 pub struct GpuRasterizer {
     ctx: Context,
     ws: Workspace,
+    last: Option<LastFrame>,
 }
 
 impl GpuRasterizer {
@@ -301,7 +331,18 @@ impl GpuRasterizer {
                 img_alpha: Grow::new(),
                 img_t: Grow::new(),
                 img_n: Grow::new(),
+                d_color: Grow::new(),
+                d_features: Grow::new(),
+                d_depth: Grow::new(),
+                d_alpha: Grow::new(),
+                raster_grads: Grow::new(),
+                g_means: Grow::new(),
+                g_quats: Grow::new(),
+                g_scales: Grow::new(),
+                g_opacities: Grow::new(),
+                g_sh: Grow::new(),
             },
+            last: None,
         }
     }
 
@@ -330,6 +371,16 @@ impl GpuRasterizer {
             + w.img_alpha.bytes()
             + w.img_t.bytes()
             + w.img_n.bytes()
+            + w.d_color.bytes()
+            + w.d_features.bytes()
+            + w.d_depth.bytes()
+            + w.d_alpha.bytes()
+            + w.raster_grads.bytes()
+            + w.g_means.bytes()
+            + w.g_quats.bytes()
+            + w.g_scales.bytes()
+            + w.g_opacities.bytes()
+            + w.g_sh.bytes()
     }
 
     /// Uploads Gaussians (features as f32).
@@ -393,6 +444,7 @@ impl GpuRasterizer {
         background: [f32; 3],
     ) -> Result<FrameStats> {
         check_camera(cam)?;
+        self.last = None;
         let ctx = &self.ctx;
         let ws = &mut self.ws;
         let n = scene.n as usize;
@@ -529,6 +581,14 @@ impl GpuRasterizer {
         forward::record_forward(&mut rec, &rp, &splats, &inp, &out)?;
         rec.timestamp("rasterized");
         let timings = rec.submit_wait()?;
+        self.last = Some(LastFrame {
+            n: scene.n,
+            width: w,
+            height: h,
+            intersections: total,
+            pp,
+            rp,
+        });
         Ok(FrameStats {
             intersections: total,
             timings,
@@ -581,5 +641,156 @@ impl GpuRasterizer {
     ) -> Result<RenderOutput<f32>> {
         self.forward(scene, cam, background)?;
         self.read_output(cam.width, cam.height, scene.feature_dim)
+    }
+
+    /// Backward of the last [`GpuRasterizer::forward`] (same `scene` and camera): from
+    /// ∂L/∂images (an empty slice = no loss on that output) to the gradients of the
+    /// scene's parameters, plus the densification statistics. `detach_feature_geometry`:
+    /// the feature loss moves features only (GALA's instance features).
+    pub fn backward(
+        &mut self,
+        scene: &GpuScene,
+        grads: &OutputGrads<'_, f32>,
+        detach_feature_geometry: bool,
+    ) -> Result<ParamGrads<f32>> {
+        let last = self
+            .last
+            .filter(|l| l.n == scene.n)
+            .ok_or_else(|| Error::invalid("backward without a matching forward"))?;
+        let ctx = &self.ctx;
+        let ws = &mut self.ws;
+        let n = scene.n as usize;
+        let pixels = (last.width * last.height) as usize;
+        let d = scene.feature_dim as usize;
+        let k = ((scene.sh_degree + 1) * (scene.sh_degree + 1)) as usize;
+        let stride = backward::grad_stride(3, scene.feature_dim) as usize;
+        let mut flags = last.rp.flags;
+        if detach_feature_geometry {
+            flags |= forward::DETACH_FEATURE_GEOMETRY;
+        }
+        for (data, len, bit, buf) in [
+            (
+                grads.color,
+                pixels * 3,
+                backward::HAS_COLOR_GRAD,
+                &mut ws.d_color,
+            ),
+            (
+                grads.features,
+                pixels * d,
+                backward::HAS_FEATURE_GRAD,
+                &mut ws.d_features,
+            ),
+            (
+                grads.depth,
+                pixels,
+                backward::HAS_DEPTH_GRAD,
+                &mut ws.d_depth,
+            ),
+            (
+                grads.alpha,
+                pixels,
+                backward::HAS_ALPHA_GRAD,
+                &mut ws.d_alpha,
+            ),
+        ] {
+            let b = buf.get(ctx, len)?;
+            if data.is_empty() || len == 0 {
+                continue;
+            }
+            if data.len() != len {
+                return Err(Error::invalid(format!(
+                    "image gradient has {} values, the image {len}",
+                    data.len()
+                )));
+            }
+            b.write(ctx, data)?;
+            flags |= bit;
+        }
+        ws.raster_grads.get(ctx, n * stride)?;
+        ws.g_means.get(ctx, n * 3)?;
+        ws.g_quats.get(ctx, n)?;
+        ws.g_scales.get(ctx, n * 3)?;
+        ws.g_opacities.get(ctx, n)?;
+        ws.g_sh.get(ctx, n * k * 3)?;
+        let splats = SplatBuffers {
+            means2d: ws.means2d.buf.as_ref().unwrap(),
+            radii: ws.radii.buf.as_ref().unwrap(),
+            depths: b(&ws.depths),
+            conic_opacity: ws.conic_opacity.buf.as_ref().unwrap(),
+            colors: b(&ws.colors),
+        };
+        let inp = RasterBuffers {
+            ranges: ws.ranges.buf.as_ref().unwrap(),
+            ids: ws.isect_ids.buf.as_ref().unwrap(),
+            colors: b(&ws.colors),
+            features: &scene.features,
+        };
+        let fwd = ImageBuffers {
+            color: b(&ws.img_color),
+            features: b(&ws.img_features),
+            depth: b(&ws.img_depth),
+            alpha: b(&ws.img_alpha),
+            final_t: b(&ws.img_t),
+            n_contrib: ws.img_n.buf.as_ref().unwrap(),
+        };
+        let gin = ImageGradBuffers {
+            color: b(&ws.d_color),
+            features: b(&ws.d_features),
+            depth: b(&ws.d_depth),
+            alpha: b(&ws.d_alpha),
+        };
+        let rg = b(&ws.raster_grads);
+        let out = GaussianGradBuffers {
+            means: b(&ws.g_means),
+            quats: ws.g_quats.buf.as_ref().unwrap(),
+            scales: b(&ws.g_scales),
+            opacities: b(&ws.g_opacities),
+            sh: b(&ws.g_sh),
+        };
+        let rp = RasterParams { flags, ..last.rp };
+        let pp = ProjectParams {
+            grad_stride: stride as u32,
+            ..last.pp
+        };
+        let mut rec = ctx.record()?;
+        rec.fill(rg, 0);
+        if last.intersections > 0 {
+            backward::record_backward(&mut rec, &rp, &splats, &inp, &fwd, &gin, rg)?;
+        }
+        if n > 0 {
+            project::record_project_backward(
+                &mut rec,
+                &pp,
+                &scene.buffers(),
+                splats.radii,
+                rg,
+                &out,
+            )?;
+        }
+        rec.submit_wait()?;
+        let rec_host = rg.read_range(ctx, 0, n * stride)?;
+        let slot = |i: usize, s: usize| rec_host[i * stride + s];
+        use backward::slot;
+        let three = |v: Vec<f32>| -> Vec<[f32; 3]> {
+            v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
+        };
+        Ok(ParamGrads {
+            means: three(out.means.read_range(ctx, 0, n * 3)?),
+            rotations: out.quats.read_range(ctx, 0, n)?,
+            log_scales: three(out.scales.read_range(ctx, 0, n * 3)?),
+            opacity_logits: out.opacities.read_range(ctx, 0, n)?,
+            sh: out.sh.read_range(ctx, 0, n * k * 3)?,
+            features: (0..n)
+                .flat_map(|i| (0..d).map(move |c| (i, c)))
+                .map(|(i, c)| slot(i, slot::COLOR + 3 + c))
+                .collect(),
+            mean2d: (0..n)
+                .map(|i| [slot(i, slot::MEAN2D), slot(i, slot::MEAN2D + 1)])
+                .collect(),
+            mean2d_abs: (0..n)
+                .map(|i| [slot(i, slot::MEAN2D_ABS), slot(i, slot::MEAN2D_ABS + 1)])
+                .collect(),
+        })
     }
 }
