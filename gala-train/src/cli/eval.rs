@@ -1,13 +1,201 @@
-//! `gala-train eval ...`.
+//! `gala-train eval lerf-ovs | lerf-ovs-3d | scannet`.
+
+use std::path::{Path, PathBuf};
+
+use crate::data::{lerf, npy, ply, scannet as scannet_data};
+use crate::eval::{lerf_ovs, lerf_ovs_3d, scannet};
+use crate::{Error, Result};
 
 /// Subcommands of `gala-train eval`.
 #[derive(clap::Subcommand, Debug)]
 pub enum Command {
-    /// Placeholder until this group is built.
-    Todo,
+    /// LERF-OVS 2D (LangSplat's evaluate_iou_loc.py): mIoU and localisation mAcc.
+    LerfOvs {
+        /// Folder of `<frame_stem>/<category>.npy` relevancy maps, `[H,W]` or `[L,H,W]`.
+        #[arg(long)]
+        relevancy: PathBuf,
+        /// Folder of `frame_*.json` label files.
+        #[arg(long)]
+        labels: PathBuf,
+        /// Metrics JSON to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Mask threshold.
+        #[arg(long, default_value_t = lerf_ovs::MASK_THRESH)]
+        mask_thresh: f32,
+    },
+    /// LERF-OVS 3D (GALA): per-Gaussian relevancy → kNN smoothing → selection → render.
+    #[command(name = "lerf-ovs-3d")]
+    LerfOvs3d {
+        /// Gaussians (3DGS PLY).
+        #[arg(long)]
+        gaussians: PathBuf,
+        /// Folder of `<category>.npy` per-Gaussian relevancy `[N]`.
+        #[arg(long)]
+        scores: PathBuf,
+        /// Folder of `frame_*.json` label files.
+        #[arg(long)]
+        labels: PathBuf,
+        /// Cameras: scene dir, COLMAP dir or transforms.json (names = label stems).
+        #[arg(long)]
+        cameras: PathBuf,
+        /// Metrics JSON to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// ScanNet-v2 3D (Dr. Splat style, volume-aware) on one or more scenes.
+    Scannet {
+        /// Gaussians (3DGS PLY), one per scene.
+        #[arg(long, required = true)]
+        gaussians: Vec<PathBuf>,
+        /// Per-Gaussian class scores `[N, C]` (.npy, columns in class-list order), one per scene.
+        #[arg(long, required = true)]
+        scores: Vec<PathBuf>,
+        /// GT labelled point cloud (`*_vh_clean_2.labels.ply`), one per scene.
+        #[arg(long, required = true)]
+        gt: Vec<PathBuf>,
+        /// Class list: 19, 15 or 10 (NYU40 ids of DESIGN §4).
+        #[arg(long, default_value_t = 19)]
+        classes: usize,
+        /// Custom classes instead: JSON `[{"id": label, "text": "..."}]` or a synth
+        /// `gt/scene.json` (its `classes`).
+        #[arg(long)]
+        class_file: Option<PathBuf>,
+        /// Metrics JSON to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+fn write_json(path: &Path, v: &impl serde::Serialize) -> Result<()> {
+    let s = serde_json::to_string_pretty(v).map_err(|e| Error::invalid(e.to_string()))?;
+    crate::error::write_atomic(path, s.as_bytes())
+}
+
+fn read_class_file(p: &Path) -> Result<scannet::ClassList> {
+    let b = std::fs::read(p).map_err(|e| Error::io(p, e))?;
+    let v: serde_json::Value =
+        serde_json::from_slice(&b).map_err(|e| Error::format(p, format!("bad JSON: {e}")))?;
+    let arr = v
+        .get("classes")
+        .unwrap_or(&v)
+        .as_array()
+        .ok_or_else(|| Error::format(p, "expected a list of {id, text}"))?;
+    arr.iter()
+        .map(|c| {
+            let id = c
+                .get("id")
+                .and_then(|x| x.as_u64())
+                .filter(|&i| i > 0 && i <= u16::MAX as u64);
+            let text = c.get("text").and_then(|x| x.as_str());
+            match (id, text) {
+                (Some(i), Some(t)) => Ok((i as u32, t.to_string())),
+                _ => Err(Error::format(
+                    p,
+                    "each class needs an `id` ≥ 1 and a `text`",
+                )),
+            }
+        })
+        .collect()
 }
 
 /// Runs `gala-train eval ...`.
-pub fn run(_cmd: Command) -> crate::Result<()> {
-    Err(crate::Error::invalid("`eval` is not built yet"))
+pub fn run(cmd: Command) -> Result<()> {
+    match cmd {
+        Command::LerfOvs {
+            relevancy,
+            labels,
+            out,
+            mask_thresh,
+        } => {
+            let lab = lerf::read_label_dir(&labels)?;
+            let m = lerf_ovs::evaluate(&lab, mask_thresh, |f, c| {
+                lerf_ovs::load_relevancy(&relevancy, f, c)
+            })?;
+            write_json(&out, &m)?;
+            println!(
+                "lerf-ovs: mIoU {:.4}  mAcc {:.4}  ({} queries) → {}",
+                m.miou,
+                m.macc,
+                m.num_queries,
+                out.display()
+            );
+        }
+        Command::LerfOvs3d {
+            gaussians,
+            scores,
+            labels,
+            cameras,
+            out,
+        } => {
+            let g = ply::read_ply(&gaussians)?;
+            let cams = crate::data::cameras::load_cameras(&cameras)?;
+            let lab = lerf::read_label_dir(&labels)?;
+            let m = lerf_ovs_3d::evaluate(
+                &g,
+                &cams,
+                &lab,
+                |c| Ok(npy::read_npy(scores.join(format!("{c}.npy")))?.to_f32()),
+                &lerf_ovs_3d::reference_alpha,
+            )?;
+            write_json(&out, &m)?;
+            println!(
+                "lerf-ovs-3d: mIoU {:.4}  Acc@0.25 {:.4}  ({} queries) → {}",
+                m.miou,
+                m.acc_025,
+                m.num_queries,
+                out.display()
+            );
+        }
+        Command::Scannet {
+            gaussians,
+            scores,
+            gt,
+            classes,
+            class_file,
+            out,
+        } => {
+            if gaussians.len() != scores.len() || gaussians.len() != gt.len() {
+                return Err(Error::invalid(
+                    "give one --gaussians, --scores and --gt per scene, in the same order",
+                ));
+            }
+            let cl = match &class_file {
+                Some(p) => read_class_file(p)?,
+                None => scannet::class_list(classes)?,
+            };
+            let mut scenes = Vec::new();
+            for ((gp, sp), tp) in gaussians.iter().zip(&scores).zip(&gt) {
+                let g = ply::read_ply(gp)?;
+                let s = npy::read_npy(sp)?;
+                if s.shape.len() != 2 || s.shape[1] != cl.len() {
+                    return Err(Error::format(
+                        sp,
+                        format!("scores must be [N, {}], found {:?}", cl.len(), s.shape),
+                    ));
+                }
+                let pts = scannet_data::read_labelled_ply(tp)?;
+                let name = tp
+                    .file_name()
+                    .map(|n| {
+                        n.to_string_lossy()
+                            .trim_end_matches("_vh_clean_2.labels.ply")
+                            .to_string()
+                    })
+                    .unwrap_or_default();
+                scenes.push(scannet::evaluate_scene(&name, &g, &s.to_f32(), &pts, &cl)?);
+            }
+            let m = scannet::combine(scenes, cl.len());
+            write_json(&out, &m)?;
+            println!(
+                "scannet ({} classes): mIoU {:.4}  mAcc {:.4}  ({} scenes) → {}",
+                cl.len(),
+                m.miou,
+                m.macc,
+                m.scenes.len(),
+                out.display()
+            );
+        }
+    }
+    Ok(())
 }

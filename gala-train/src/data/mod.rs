@@ -9,4 +9,5 @@ pub mod lerf;
 pub mod npy;
 pub mod ply;
 pub mod scannet;
+pub mod scene;
 pub mod transforms;

@@ -398,7 +398,7 @@ pub fn smooth_majority(m: &Mask) -> Mask {
                 continue;
             }
             let at = |yy: usize, xx: usize| s[yy * (w + 1) + xx];
-            let ones = at(r1, c1) - at(r0, c1) - at(r1, c0) + at(r0, c0);
+            let ones = at(r1, c1) + at(r0, c0) - at(r0, c1) - at(r1, c0);
             let total = ((r1 - r0) * (c1 - c0)) as u32;
             out.data[i * w + j] = (ones * 2 > total) as u8;
         }

@@ -1,0 +1,196 @@
+//! A small static kd-tree over 3D points for k-nearest-neighbour and bounded-radius
+//! queries (the 3D protocols' smoothing and pseudo-GT voting).
+
+use std::cmp::Ordering;
+use std::collections::BinaryHeap;
+
+const LEAF: usize = 8;
+
+enum Node {
+    Leaf {
+        start: u32,
+        end: u32,
+    },
+    Split {
+        axis: u8,
+        value: f32,
+        left: u32,
+        right: u32,
+    },
+}
+
+/// A kd-tree; queries return indices into the points it was built from.
+pub struct KdTree {
+    pts: Vec<[f32; 3]>,
+    idx: Vec<u32>,
+    nodes: Vec<Node>,
+}
+
+#[derive(PartialEq)]
+struct Cand(f32, u32);
+impl Eq for Cand {}
+impl PartialOrd for Cand {
+    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for Cand {
+    fn cmp(&self, o: &Self) -> Ordering {
+        self.0.total_cmp(&o.0).then(self.1.cmp(&o.1))
+    }
+}
+
+fn d2(a: &[f32; 3], b: &[f32; 3]) -> f32 {
+    let (x, y, z) = (a[0] - b[0], a[1] - b[1], a[2] - b[2]);
+    x * x + y * y + z * z
+}
+
+impl KdTree {
+    /// Builds the tree (O(n log² n)). Non-finite points are never returned.
+    pub fn new(points: &[[f32; 3]]) -> Self {
+        let pts = points.to_vec();
+        let mut idx: Vec<u32> = (0..pts.len() as u32)
+            .filter(|&i| pts[i as usize].iter().all(|v| v.is_finite()))
+            .collect();
+        let mut nodes = Vec::new();
+        let n = idx.len();
+        if n > 0 {
+            build(&pts, &mut idx, 0, n, &mut nodes);
+        }
+        KdTree { pts, idx, nodes }
+    }
+
+    /// The `k` nearest points to `q` with squared distance ≤ `max_d2`, nearest first
+    /// (ties by index), as `(squared distance, index)`.
+    pub fn nearest(&self, q: [f32; 3], k: usize, max_d2: f32) -> Vec<(f32, u32)> {
+        let mut heap: BinaryHeap<Cand> = BinaryHeap::with_capacity(k + 1);
+        if k > 0 && !self.nodes.is_empty() {
+            self.search(0, &q, k, max_d2, &mut heap);
+        }
+        let mut v: Vec<(f32, u32)> = heap.into_iter().map(|c| (c.0, c.1)).collect();
+        v.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        v
+    }
+
+    fn search(
+        &self,
+        node: usize,
+        q: &[f32; 3],
+        k: usize,
+        max_d2: f32,
+        heap: &mut BinaryHeap<Cand>,
+    ) {
+        match self.nodes[node] {
+            Node::Leaf { start, end } => {
+                for &i in &self.idx[start as usize..end as usize] {
+                    let d = d2(&self.pts[i as usize], q);
+                    if d > max_d2 {
+                        continue;
+                    }
+                    let c = Cand(d, i);
+                    if heap.len() < k {
+                        heap.push(c);
+                    } else if heap.peek().is_some_and(|t| c < *t) {
+                        heap.pop();
+                        heap.push(c);
+                    }
+                }
+            }
+            Node::Split {
+                axis,
+                value,
+                left,
+                right,
+            } => {
+                let diff = q[axis as usize] - value;
+                let (near, far) = if diff <= 0.0 {
+                    (left, right)
+                } else {
+                    (right, left)
+                };
+                self.search(near as usize, q, k, max_d2, heap);
+                let bound = heap
+                    .peek()
+                    .filter(|_| heap.len() == k)
+                    .map_or(max_d2, |t| t.0.min(max_d2));
+                if diff * diff <= bound {
+                    self.search(far as usize, q, k, max_d2, heap);
+                }
+            }
+        }
+    }
+}
+
+fn build(
+    pts: &[[f32; 3]],
+    idx: &mut [u32],
+    start: usize,
+    end: usize,
+    nodes: &mut Vec<Node>,
+) -> u32 {
+    let me = nodes.len() as u32;
+    if end - start <= LEAF {
+        nodes.push(Node::Leaf {
+            start: start as u32,
+            end: end as u32,
+        });
+        return me;
+    }
+    let s = &mut idx[start..end];
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
+    for &i in s.iter() {
+        for a in 0..3 {
+            lo[a] = lo[a].min(pts[i as usize][a]);
+            hi[a] = hi[a].max(pts[i as usize][a]);
+        }
+    }
+    let axis = (0..3)
+        .max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b])))
+        .unwrap_or(0);
+    let mid = s.len() / 2;
+    s.select_nth_unstable_by(mid, |&a, &b| {
+        pts[a as usize][axis].total_cmp(&pts[b as usize][axis])
+    });
+    let value = pts[s[mid] as usize][axis];
+    nodes.push(Node::Leaf { start: 0, end: 0 });
+    // Left holds [start, start+mid) whose coordinates are ≤ value; right the rest (≥ value).
+    let left = build(pts, idx, start, start + mid, nodes);
+    let right = build(pts, idx, start + mid, end, nodes);
+    nodes[me as usize] = Node::Split {
+        axis: axis as u8,
+        value,
+        left,
+        right,
+    };
+    me
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synth::rng::Rng;
+
+    #[test]
+    fn matches_brute_force() {
+        let mut r = Rng::new(9);
+        let pts: Vec<[f32; 3]> = (0..3000)
+            .map(|_| [r.f32(), r.f32() * 2.0, r.f32() * 0.1])
+            .collect();
+        let t = KdTree::new(&pts);
+        for _ in 0..100 {
+            let q = [r.f32(), r.f32() * 2.0, r.f32() * 0.1];
+            for (k, maxd) in [(1, f32::INFINITY), (10, f32::INFINITY), (50, 0.01)] {
+                let mut bf: Vec<(f32, u32)> = pts
+                    .iter()
+                    .enumerate()
+                    .map(|(i, p)| (d2(p, &q), i as u32))
+                    .filter(|c| c.0 <= maxd)
+                    .collect();
+                bf.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                bf.truncate(k);
+                assert_eq!(t.nearest(q, k, maxd), bf);
+            }
+        }
+    }
+}
