@@ -42,7 +42,8 @@ pub struct BenchRow {
     pub pairs: u64,
     /// GPU forward, ms (median wall time of project + bin + sort + composite; no readback).
     pub gpu_forward_ms: f64,
-    /// GPU forward + backward, ms (when measured).
+    /// GPU forward + backward, ms (when measured; includes uploading ∂L/∂image and
+    /// reading the parameter gradients back).
     pub gpu_fwd_bwd_ms: Option<f64>,
     /// GPU stage times of the median forward from timestamps: project+count, bin, sort,
     /// ranges, composite (ms).
@@ -198,6 +199,27 @@ pub fn run_bench(gpu: Option<&mut GpuRasterizer>, cfg: &BenchConfig) -> Result<V
                     let t = Instant::now();
                     let st = r.forward(&scene, &cam, bg)?;
                     samples.push((t.elapsed().as_secs_f64() * 1e3, st));
+                }
+                if cfg.backward {
+                    let px = (w * h) as usize;
+                    let dc = vec![1.0f32 / px as f32; px * 3];
+                    let df = vec![1.0f32 / px as f32; px * cfg.feature_dim as usize];
+                    let og = OutputGrads {
+                        color: &dc,
+                        features: &df,
+                        depth: &[],
+                        alpha: &[],
+                    };
+                    r.forward(&scene, &cam, bg)?;
+                    r.backward(&scene, &og, false)?; // warm-up
+                    let mut ts = vec![];
+                    for _ in 0..iters {
+                        let t = Instant::now();
+                        r.forward(&scene, &cam, bg)?;
+                        std::hint::black_box(r.backward(&scene, &og, false)?);
+                        ts.push(t.elapsed().as_secs_f64() * 1e3);
+                    }
+                    row.gpu_fwd_bwd_ms = Some(median(ts));
                 }
                 row.gpu_peak_bytes = r.ctx().memory_used().1;
                 samples.sort_by(|a, b| a.0.total_cmp(&b.0));
