@@ -263,3 +263,47 @@ pub(crate) fn argmax_lanes(s: &[f32], n: usize, out: &mut [u16; BLOCK]) {
     }
     *out = idx;
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_neg_relative_error_below_3e7() {
+        let mut worst = 0f64;
+        let mut x = -87.0f32;
+        while x <= 0.0 {
+            let want = libm::exp(x as f64);
+            let got = exp_neg(x) as f64;
+            worst = worst.max(((got - want) / want).abs());
+            x += 0.000_73;
+        }
+        assert!(worst < 3e-7, "{worst}");
+        assert_eq!(exp_neg(0.0), 1.0);
+        assert!(exp_neg(-1e9) > 0.0 && exp_neg(-1e9) < 2e-38);
+    }
+
+    #[test]
+    fn softmax_and_argmax_per_lane() {
+        let n = 3;
+        let mut s = [0f32; 3 * BLOCK];
+        for p in 0..BLOCK {
+            s[p] = p as f32;
+            s[BLOCK + p] = 5.0;
+            s[2 * BLOCK + p] = -(p as f32);
+        }
+        let mut idx = [0u16; BLOCK];
+        argmax_lanes(&s, n, &mut idx);
+        for p in 0..BLOCK {
+            // Lane 5 ties codes 0 and 1: the first wins.
+            assert_eq!(idx[p], if p >= 5 { 0 } else { 1 }, "lane {p}");
+        }
+        softmax_lanes(&mut s, n);
+        for p in 0..BLOCK {
+            let z = libm::exp(p as f64) + libm::exp(5.0) + libm::exp(-(p as f64));
+            assert!((s[BLOCK + p] as f64 - libm::exp(5.0) / z).abs() < 1e-6);
+            let sum: f32 = (0..n).map(|k| s[k * BLOCK + p]).sum();
+            assert!((sum - 1.0).abs() < 1e-6);
+        }
+    }
+}

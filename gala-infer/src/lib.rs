@@ -293,25 +293,26 @@ impl<'a> Head<'a> {
         fill(&mut ws[lay.gq..][..d], &model.q_norm.gamma);
         fill(&mut ws[lay.betaq..][..d], &model.q_norm.beta);
 
-        let mut g = [0f32; gala_formats::MAX_DIM as usize];
-        let mut b = [0f32; gala_formats::MAX_DIM as usize];
-        fill(&mut g[..d], &model.k_norm.gamma);
-        fill(&mut b[..d], &model.k_norm.beta);
+        // Temporaries live in the scratch (≥ 32·d floats), not on the stack.
+        let (g, rest) = scratch.split_at_mut(d);
+        let (b, rest) = rest.split_at_mut(d);
+        let row = &mut rest[..d];
+        fill(g, &model.k_norm.gamma);
+        fill(b, &model.k_norm.beta);
         let inv_sqrt_d = 1.0 / libm::sqrtf(d as f32);
         for k in 0..n {
-            let row = &mut ws[lay.keys + k * d..][..d];
-            model.codebook_ins.row_into(k, row);
-            kernels::layer_norm_vec(row, &g[..d], &b[..d]);
-            for v in row.iter_mut() {
+            let key = &mut ws[lay.keys + k * d..][..d];
+            model.codebook_ins.row_into(k, key);
+            kernels::layer_norm_vec(key, g, b);
+            for v in key.iter_mut() {
                 *v *= inv_sqrt_d;
             }
         }
-        fill(&mut g[..d], &model.v_norm.gamma);
-        fill(&mut b[..d], &model.v_norm.beta);
-        let mut row = [0f32; gala_formats::MAX_DIM as usize];
+        fill(g, &model.v_norm.gamma);
+        fill(b, &model.v_norm.beta);
         for k in 0..n {
-            model.codebook_lang.row_into(k, &mut row[..d]);
-            kernels::layer_norm_vec(&mut row[..d], &g[..d], &b[..d]);
+            model.codebook_lang.row_into(k, row);
+            kernels::layer_norm_vec(row, g, b);
             for j in 0..d {
                 ws[lay.values_t + j * n + k] = row[j];
             }

@@ -232,9 +232,9 @@ fn evaluation_allocates_nothing_and_rejects_small_buffers() {
     ));
 }
 
-/// Stack bound: preparing the largest default head and evaluating it in both modes fits
-/// in a thread whose whole stack is `STACK` (docs/model-file.md).
-const STACK: usize = 48 * 1024;
+/// Stack bound: preparing the default head and evaluating it in both modes and with both
+/// kernel sets fits in a thread whose whole stack is `STACK` (glibc's minimum) (docs/model-file.md).
+const STACK: usize = 16 * 1024;
 
 #[test]
 fn runs_in_a_small_stack() {
