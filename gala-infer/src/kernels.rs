@@ -294,9 +294,9 @@ mod tests {
         }
         let mut idx = [0u16; BLOCK];
         argmax_lanes(&s, n, &mut idx);
-        for p in 0..BLOCK {
+        for (p, &i) in idx.iter().enumerate() {
             // Lane 5 ties codes 0 and 1: the first wins.
-            assert_eq!(idx[p], if p >= 5 { 0 } else { 1 }, "lane {p}");
+            assert_eq!(i, if p >= 5 { 0 } else { 1 }, "lane {p}");
         }
         softmax_lanes(&mut s, n);
         for p in 0..BLOCK {
