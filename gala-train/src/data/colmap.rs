@@ -273,6 +273,7 @@ pub fn parse_points_bin(b: &[u8]) -> std::result::Result<Vec<ColmapPoint>, Strin
         finite(&xyz, "point position")?;
         let rgb = r.arr::<3>()?;
         let error = r.f64()?;
+        finite(&[error], "point error")?;
         let nt = r.count(8, "track elements")?;
         let mut track = Vec::with_capacity(nt);
         for _ in 0..nt {
@@ -403,6 +404,8 @@ pub fn parse_points_txt(s: &str) -> std::result::Result<Vec<ColmapPoint>, String
         }
         let xyz = [num(t[1], ln)?, num(t[2], ln)?, num(t[3], ln)?];
         finite(&xyz, "point position")?;
+        let error: f64 = num(t[7], ln)?;
+        finite(&[error], "point error")?;
         let track = t[8..]
             .chunks_exact(2)
             .map(|c| Ok((num(c[0], ln)?, num(c[1], ln)?)))
@@ -411,7 +414,7 @@ pub fn parse_points_txt(s: &str) -> std::result::Result<Vec<ColmapPoint>, String
             id: num(t[0], ln)?,
             xyz,
             rgb: [num(t[4], ln)?, num(t[5], ln)?, num(t[6], ln)?],
-            error: num(t[7], ln)?,
+            error,
             track,
         });
     }

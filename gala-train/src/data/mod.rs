@@ -3,6 +3,8 @@
 pub mod cameras;
 pub mod colmap;
 pub mod embeddings;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod images;
 pub mod langsplat;
 pub mod lerf;

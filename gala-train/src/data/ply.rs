@@ -352,10 +352,12 @@ pub fn parse_element(bytes: &[u8], element: &str) -> std::result::Result<PlyTabl
         _ => el.properties.iter().map(|p| p.ty.size()).sum(),
     }
     .max(1);
+    // Ascii: every value takes a character and a separator, except maybe the last.
+    let slack = (h.format == PlyFormat::Ascii) as usize;
     if el
         .count
         .checked_mul(min_row)
-        .is_none_or(|need| need > remaining)
+        .is_none_or(|need| need > remaining + slack)
     {
         return Err(format!(
             "truncated PLY: {} `{element}` rows announced, {remaining} bytes left",

@@ -1,0 +1,73 @@
+//! Entry points shared by the cargo-fuzz targets (`fuzz/fuzz_targets/{colmap_bin,npy,ply}.rs`)
+//! and the seed-replay test, so both exercise exactly the same code. Each must return
+//! (never panic) on any input; what decodes must re-encode to something that decodes to
+//! the same value.
+
+use std::path::Path;
+
+/// COLMAP binary readers: the first byte picks cameras / images / points3D.
+pub fn colmap_bin(data: &[u8]) {
+    use super::colmap::*;
+    let Some((&sel, rest)) = data.split_first() else {
+        return;
+    };
+    match sel % 3 {
+        0 => {
+            if let Ok(c) = parse_cameras_bin(rest) {
+                let b = encode_cameras_bin(&c).expect("decoded cameras re-encode");
+                assert_eq!(parse_cameras_bin(&b).as_ref(), Ok(&c));
+            }
+        }
+        1 => {
+            if let Ok(i) = parse_images_bin(rest) {
+                // Names with NUL cannot be decoded, so every decoded model re-encodes.
+                assert_eq!(parse_images_bin(&encode_images_bin(&i)).as_ref(), Ok(&i));
+            }
+        }
+        _ => {
+            if let Ok(p) = parse_points_bin(rest) {
+                assert_eq!(parse_points_bin(&encode_points_bin(&p)).as_ref(), Ok(&p));
+            }
+        }
+    }
+}
+
+/// `.npy` parsing; decoded f32 arrays re-encode to an equal array.
+pub fn npy(data: &[u8]) {
+    use super::npy::*;
+    if let Ok(a) = parse_npy(data, "fuzz.npy") {
+        assert_eq!(a.len(), a.shape.iter().product::<usize>());
+        if let NpyData::F32(v) = &a.data {
+            let b = encode_npy(&a.shape, v).expect("decoded array re-encodes");
+            let back = parse_npy(&b, "fuzz.npy").expect("re-encoded array decodes");
+            assert_eq!(back.shape, a.shape);
+            let same = match &back.data {
+                NpyData::F32(w) => w.iter().zip(v).all(|(x, y)| x.to_bits() == y.to_bits()),
+                _ => false,
+            };
+            assert!(same);
+        }
+    }
+}
+
+/// PLY parsing as 3DGS Gaussians and as a labelled point cloud; decoded Gaussians
+/// re-encode (binary LE) to bit-identical Gaussians.
+pub fn ply(data: &[u8]) {
+    let p = Path::new("fuzz.ply");
+    if let Ok(g) = super::ply::parse_ply(data, p) {
+        let b = super::ply::encode_ply(&g).expect("decoded Gaussians re-encode");
+        let back = super::ply::parse_ply(&b, p).expect("re-encoded PLY decodes");
+        let bits = |g: &crate::Gaussians| {
+            let mut v: Vec<u32> = Vec::new();
+            v.extend(g.means.iter().flatten().map(|x| x.to_bits()));
+            v.extend(g.rotations.iter().flatten().map(|x| x.to_bits()));
+            v.extend(g.log_scales.iter().flatten().map(|x| x.to_bits()));
+            v.extend(g.opacity_logits.iter().map(|x| x.to_bits()));
+            v.extend(g.sh.iter().map(|x| x.to_bits()));
+            v.extend(g.features.iter().map(|x| x.to_bits()));
+            (v, g.sh_degree, g.feature_dim)
+        };
+        assert_eq!(bits(&back), bits(&g));
+    }
+    let _ = super::scannet::parse_labelled_ply(data, p);
+}
