@@ -121,17 +121,35 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
         }
         let bs = select(range.x, be - sg_size, be - range.x > sg_size);
         let cnt = be - bs;
+        // Lane l loads splat bs + l whole; the batch is shared with shuffles.
         var g = 0u;
         var m = vec2<f32>(0.0);
         var co = vec4<f32>(0.0);
+        var col = vec4<f32>(0.0);
+        var zl = 0.0;
+        var fl: array<f32, 32>;
         if sg_id < cnt {
             g = ids[bs + sg_id];
             m = means2d[g];
             co = conic_opacity[g];
+            zl = depths[g];
+            for (var ch = 0u; ch < c; ch++) {
+                col[ch] = colors[g * c + ch];
+            }
+            if f16f {
+                for (var k = 0u; k < words; k++) {
+                    let v = unpack2x16float(features[g * words + k]);
+                    fl[2u * k] = v.x;
+                    fl[2u * k + 1u] = v.y;
+                }
+            } else {
+                for (var k = 0u; k < d; k++) {
+                    fl[k] = bitcast<f32>(features[g * d + k]);
+                }
+            }
         }
         for (var jj = 0u; jj < cnt; jj++) {
             let j = cnt - 1u - jj;
-            let gj = subgroupShuffle(g, j);
             let mj = subgroupShuffle(m, j);
             let cj = subgroupShuffle(co, j);
             let pos = bs + j - range.x;
@@ -142,9 +160,12 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
             let gs = exp(-sigma);
             let alpha = min(cj.w * gs, ALPHA_MAX);
             valid = valid && alpha >= ALPHA_MIN;
-            if subgroupAll(!valid) {
+            if !subgroupAny(valid) {
                 continue;
             }
+            let gj = subgroupShuffle(g, j);
+            let colj = subgroupShuffle(col, j);
+            let zj = subgroupShuffle(zl, j);
             var wgt = 0.0;
             var ra = 1.0;
             var v_alpha = 0.0;
@@ -154,9 +175,8 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
                 wgt = alpha * tr;
                 v_alpha = v_a * t_final * ra;
                 for (var ch = 0u; ch < c; ch++) {
-                    let col = colors[gj * c + ch];
-                    v_alpha += (col * tr - s_c[ch] * ra) * v_c[ch];
-                    s_c[ch] += wgt * col;
+                    v_alpha += (colj[ch] * tr - s_c[ch] * ra) * v_c[ch];
+                    s_c[ch] += wgt * colj[ch];
                 }
             }
             let base = gj * stride;
@@ -168,14 +188,8 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
             }
             var v_alpha_f = 0.0;
             for (var k = 0u; k < d; k++) {
-                var f = 0.0;
+                let f = subgroupShuffle(fl[k], j);
                 if valid {
-                    if f16f {
-                        let v = unpack2x16float(features[gj * words + k / 2u]);
-                        f = select(v.x, v.y, (k & 1u) == 1u);
-                    } else {
-                        f = bitcast<f32>(features[gj * d + k]);
-                    }
                     v_alpha_f += (f * tr - s_f[k] * ra) * v_f[k];
                     s_f[k] += wgt * f;
                 }
@@ -192,10 +206,9 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
                 if !detach {
                     v_alpha += v_alpha_f;
                 }
-                let z = depths[gj];
                 gz = wgt * v_dacc;
-                v_alpha += (z * tr - s_z * ra) * v_dacc;
-                s_z += wgt * z;
+                v_alpha += (zj * tr - s_z * ra) * v_dacc;
+                s_z += wgt * zj;
                 if cj.w * gs <= ALPHA_MAX {
                     gop = gs * v_alpha;
                     let v_sigma = -cj.w * gs * v_alpha;

@@ -2,7 +2,8 @@
 // workgroup of 256 lanes per 16×16 tile, one lane per pixel, front to back.
 // Splat geometry is loaded one splat per lane and shared with subgroupShuffle (fast on
 // lavapipe, DESIGN §7); no subgroup size is assumed (256 is a multiple of all of them).
-// Colours and features are read only for contributions that pass the 1/255 test.
+// Colours and features are loaded per lane too and shuffled only when some lane of the
+// subgroup takes the splat.
 
 struct Params {
     width: u32,
@@ -68,57 +69,65 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
         if b >= range.y || subgroupAll(done) {
             break;
         }
+        // Lane l loads splat b + l whole: geometry, colour, depth and features; the batch
+        // is then shared with shuffles (per-lane loads beat per-pair storage reads).
         let idx = b + sg_id;
-        var g = 0u;
         var m = vec2<f32>(0.0);
         var co = vec4<f32>(0.0);
+        var col = vec4<f32>(0.0);
+        var z = 0.0;
+        var fl: array<f32, 32>;
         if idx < range.y {
-            g = ids[idx];
+            let g = ids[idx];
             m = means2d[g];
             co = conic_opacity[g];
-        }
-        let cnt = min(sg_size, range.y - b);
-        for (var j = 0u; j < cnt; j++) {
-            let gj = subgroupShuffle(g, j);
-            let mj = subgroupShuffle(m, j);
-            let cj = subgroupShuffle(co, j);
-            if done {
-                continue;
-            }
-            let dl = mj - pf;
-            let sigma = 0.5 * (cj.x * dl.x * dl.x + cj.z * dl.y * dl.y) + cj.y * dl.x * dl.y;
-            if sigma < 0.0 {
-                continue;
-            }
-            let alpha = min(cj.w * exp(-sigma), ALPHA_MAX);
-            if alpha < ALPHA_MIN {
-                continue;
-            }
-            let next_t = tr * (1.0 - alpha);
-            if next_t < T_MIN {
-                done = true;
-                continue;
-            }
-            let w = alpha * tr;
+            z = depths[g];
             for (var ch = 0u; ch < c; ch++) {
-                acc_c[ch] += w * colors[gj * c + ch];
+                col[ch] = colors[g * c + ch];
             }
             if f16f {
                 for (var k = 0u; k < words; k++) {
-                    let v = unpack2x16float(features[gj * words + k]);
-                    acc_f[2u * k] += w * v.x;
-                    if 2u * k + 1u < d {
-                        acc_f[2u * k + 1u] += w * v.y;
-                    }
+                    let v = unpack2x16float(features[g * words + k]);
+                    fl[2u * k] = v.x;
+                    fl[2u * k + 1u] = v.y;
                 }
             } else {
                 for (var k = 0u; k < d; k++) {
-                    acc_f[k] += w * bitcast<f32>(features[gj * d + k]);
+                    fl[k] = bitcast<f32>(features[g * d + k]);
                 }
             }
-            acc_z += w * depths[gj];
-            tr = next_t;
-            last = b - range.x + j + 1u;
+        }
+        let cnt = min(sg_size, range.y - b);
+        for (var j = 0u; j < cnt; j++) {
+            let mj = subgroupShuffle(m, j);
+            let cj = subgroupShuffle(co, j);
+            var contrib = false;
+            var alpha = 0.0;
+            if !done {
+                let dl = mj - pf;
+                let sigma = 0.5 * (cj.x * dl.x * dl.x + cj.z * dl.y * dl.y) + cj.y * dl.x * dl.y;
+                alpha = min(cj.w * exp(-sigma), ALPHA_MAX);
+                if sigma >= 0.0 && alpha >= ALPHA_MIN {
+                    if tr * (1.0 - alpha) < T_MIN {
+                        done = true;
+                    } else {
+                        contrib = true;
+                    }
+                }
+            }
+            if !subgroupAny(contrib) {
+                continue;
+            }
+            let w = select(0.0, alpha * tr, contrib);
+            acc_c += w * subgroupShuffle(col, j);
+            acc_z += w * subgroupShuffle(z, j);
+            for (var k = 0u; k < d; k++) {
+                acc_f[k] += w * subgroupShuffle(fl[k], j);
+            }
+            if contrib {
+                tr = tr * (1.0 - alpha);
+                last = b - range.x + j + 1u;
+            }
         }
         b += sg_size;
     }

@@ -67,9 +67,31 @@ pub fn record_backward<'a>(
     grads_in: &ImageGradBuffers<'a>,
     grads: &'a Buffer<f32>,
 ) -> Result<()> {
+    let cas = !rec.ctx().info().float_atomic_add;
+    record_backward_variant(rec, p, splats, inp, fwd, grads_in, grads, cas)
+}
+
+/// [`record_backward`] with the atomic variant chosen by the caller: `cas = true` forces
+/// the compare-and-swap kernel (tests run it on devices that have float atomics too).
+#[allow(clippy::too_many_arguments)]
+pub fn record_backward_variant<'a>(
+    rec: &mut Recorder<'a>,
+    p: &RasterParams,
+    splats: &SplatBuffers<'a>,
+    inp: &RasterBuffers<'a>,
+    fwd: &ImageBuffers<'a>,
+    grads_in: &ImageGradBuffers<'a>,
+    grads: &'a Buffer<f32>,
+    cas: bool,
+) -> Result<()> {
     p.validate()?;
     let ctx = rec.ctx();
-    let spirv = if ctx.info().float_atomic_add {
+    if !cas && !ctx.info().float_atomic_add {
+        return Err(crate::Error::Gpu(
+            "float atomic add is not supported on this device".into(),
+        ));
+    }
+    let spirv = if !cas {
         gpu::shaders::RASTERIZE_BACKWARD
     } else {
         gpu::shaders::RASTERIZE_BACKWARD_CAS
