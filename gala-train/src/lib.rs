@@ -8,6 +8,7 @@
 pub mod camera;
 pub mod cli;
 pub mod data;
+pub mod demo;
 pub mod error;
 pub mod eval;
 pub mod gaussians;

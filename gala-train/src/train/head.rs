@@ -8,6 +8,7 @@
 //! Shapes: `d` = d_ins (= d_c), `n_c` codes, MLP widths `[d, w1, …, d_lang]`.
 //! Weights are PyTorch-ordered `[out, in]`, row-major.
 
+use crate::synth::rng::Rng;
 use rayon::prelude::*;
 use std::ops::Range;
 
@@ -163,11 +164,11 @@ impl HeadLayout {
     /// Initial parameters: LayerNorm gains 1 / biases 0, linear layers uniform in
     /// ±1/sqrt(fan_in) (PyTorch's default), codebooks N(0, 1) — deterministic per `seed`.
     pub fn init(&self, seed: u64) -> Vec<f32> {
-        let mut rng = SplitMix(seed);
+        let mut rng = Rng::new(seed);
         let mut p = vec![0f32; self.len];
         let mut uniform = |p: &mut [f32], r: &Range<usize>, bound: f32| {
             for x in &mut p[r.clone()] {
-                *x = (rng.next_f32() * 2.0 - 1.0) * bound;
+                *x = (rng.f32() * 2.0 - 1.0) * bound;
             }
         };
         let bq = 1.0 / (self.d as f32).sqrt();
@@ -181,33 +182,13 @@ impl HeadLayout {
         for ln in [&self.q_norm, &self.k_norm, &self.v_norm] {
             p[ln[0].clone()].fill(1.0);
         }
-        let mut rng = SplitMix(seed ^ 0x9e37_79b9);
+        let mut rng = Rng::fork(seed, 1);
         for r in [&self.codebook_ins, &self.codebook_lang] {
             for x in &mut p[r.clone()] {
-                *x = rng.next_normal();
+                *x = rng.normal();
             }
         }
         p
-    }
-}
-
-/// A tiny deterministic generator for initialisation (SplitMix64).
-struct SplitMix(u64);
-impl SplitMix {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-    fn next_f32(&mut self) -> f32 {
-        (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32
-    }
-    fn next_normal(&mut self) -> f32 {
-        let u = self.next_f32().max(1e-7);
-        let v = self.next_f32();
-        (-2.0 * u.ln()).sqrt() * (std::f32::consts::TAU * v).cos()
     }
 }
 
@@ -658,9 +639,9 @@ mod tests {
         for (i, x) in p.iter_mut().enumerate() {
             *x += 0.05 * ((i as f64 * 0.37).sin());
         }
-        let mut rng = SplitMix(11);
-        let ms: Vec<f64> = (0..6 * 4).map(|_| rng.next_normal() as f64).collect();
-        let mut t: Vec<f64> = (0..6 * 6).map(|_| rng.next_normal() as f64).collect();
+        let mut rng = Rng::new(11);
+        let ms: Vec<f64> = (0..6 * 4).map(|_| rng.normal() as f64).collect();
+        let mut t: Vec<f64> = (0..6 * 6).map(|_| rng.normal() as f64).collect();
         for row in t.chunks_mut(6) {
             let n = norm(row);
             row.iter_mut().for_each(|x| *x /= n);
@@ -726,12 +707,12 @@ mod tests {
     fn adam_fits_two_clusters() {
         let l = HeadLayout::new(4, 8, &[4, 16, 8]).unwrap();
         let mut p = l.init(1);
-        let mut rng = SplitMix(5);
+        let mut rng = Rng::new(5);
         let (mut ms, mut ts) = (vec![], vec![]);
         for s in 0..64 {
             let c = s % 2;
             for i in 0..4 {
-                ms.push(if i == c { 2.0 } else { 0.0 } + 0.1 * rng.next_normal());
+                ms.push(if i == c { 2.0 } else { 0.0 } + 0.1 * rng.normal());
             }
             for i in 0..8 {
                 ts.push(if i == c * 3 { 1.0 } else { 0.0 });

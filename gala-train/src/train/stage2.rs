@@ -6,6 +6,7 @@
 //! step on `1 − cos(L̂, L) + λ_ent · entropy(P)` (DESIGN §1).
 
 use super::head::{head_loss_grad, Adam, HeadLayout, HeadLoss};
+use crate::synth::rng::Rng;
 use crate::{Error, Result};
 
 /// One training view of stage 2.
@@ -120,7 +121,7 @@ pub fn train_stage2(
     let loss = HeadLoss {
         lambda_ent: cfg.lambda_ent,
     };
-    let mut rng = cfg.seed ^ 0x5eed_5eed;
+    let mut rng = Rng::fork(cfg.seed, 2);
     let batch = (cfg.batch as usize).max(1);
     let (mut ms, mut ts) = (
         Vec::with_capacity(batch * d),
@@ -131,7 +132,7 @@ pub fn train_stage2(
         ms.clear();
         ts.clear();
         for _ in 0..batch {
-            let (vi, pi) = pool[(splitmix(&mut rng) % pool.len() as u64) as usize];
+            let (vi, pi) = pool[rng.below(pool.len())];
             let v = &views[vi as usize];
             let pi = pi as usize;
             ms.extend_from_slice(&v.features[pi * d..(pi + 1) * d]);
@@ -155,14 +156,6 @@ pub fn train_stage2(
         params,
         losses,
     })
-}
-
-fn splitmix(s: &mut u64) -> u64 {
-    *s = s.wrapping_add(0x9e37_79b9_7f4a_7c15);
-    let mut z = *s;
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
 }
 
 /// Serialises trained head parameters as a safetensors file with PyTorch state-dict
@@ -205,7 +198,7 @@ mod tests {
             row[k * 4] = 1.0;
             row[k * 4 + 1] = 0.5;
         }
-        let mut s = 7u64;
+        let mut rng = Rng::new(7);
         let mut views = vec![];
         for _ in 0..2 {
             let mut features = vec![];
@@ -213,10 +206,7 @@ mod tests {
             for p in 0..(w * h) as usize {
                 let k = p % 4;
                 let c = centers[k.min(2)];
-                features.extend(
-                    c.iter()
-                        .map(|x| x + 0.05 * ((splitmix(&mut s) % 1000) as f32 / 500.0 - 1.0)),
-                );
+                features.extend(c.iter().map(|x| x + 0.05 * rng.range(-1.0, 1.0)));
                 mask_ids.push(if k == 3 { -1 } else { k as i32 });
             }
             views.push(Stage2View {

@@ -1,0 +1,442 @@
+//! `gala-train demo`: the GALA pipeline end to end on a synthetic scene, in minutes on a CPU.
+//!
+//! 1. `synth` writes a room with ground truth in the formats of real data.
+//! 2. Gaussians are initialised from the scene's SfM points (as 3DGS does). Their geometry
+//!    and colours stay at this initialisation: stage 1's photometric training and anchor
+//!    growing are not built yet.
+//! 3. Instance field: each Gaussian's 16-d feature is trained with GALA's SAM-mask contrast
+//!    loss (`train::instance`) through the Vulkan rasterizer's forward and backward passes on
+//!    detached geometry — from the flawed, view-inconsistent SAM-like masks only, never from
+//!    ground-truth instances.
+//! 4. Stage 2 fits the attention head on the rendered instance maps against the LangSplat
+//!    level-3 CLIP targets (`train::stage2`).
+//! 5. The head is exported to `.gala` (f32 and int8), queried on held-out labelled views
+//!    through `gala-infer`, and scored with the LERF-OVS 2D protocol.
+//!
+//! Labelled views are held out of both training stages.
+
+use crate::data::embeddings::Embeddings;
+use crate::data::langsplat::{read_features, GALA_LEVEL};
+use crate::data::npy::{write_npy, NpyArray, NpyData};
+use crate::error::write_atomic;
+use crate::eval::lerf_ovs::{self, Metrics, Relevancy};
+use crate::gpu::Context;
+use crate::model::eval::{evaluate, EvalOptions};
+use crate::model::ModelSpec;
+use crate::raster::pipeline::{encode_png, GpuRasterizer};
+use crate::raster::points::{gaussians_from_points, read_colmap_points};
+use crate::raster::reference::OutputGrads;
+use crate::synth::{self, rng::Rng, SynthConfig};
+use crate::train::head::Adam;
+use crate::train::instance::{instance_loss_grad, prototypes};
+use crate::train::stage2::{head_to_safetensors, train_stage2, Stage2Config, Stage2View};
+use crate::{Camera, Error, Gaussians, Result};
+use gala_formats::Precision;
+use gala_infer::{f16, Mode, Simd};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::{Path, PathBuf};
+
+/// Instance feature width (DESIGN §1: d_ins = 16).
+pub const D_INS: usize = 16;
+
+/// Options of the demo.
+#[derive(Clone, Debug)]
+pub struct DemoOptions {
+    /// Output directory (scene, renders, model, metrics).
+    pub out: PathBuf,
+    /// Scene and training seed.
+    pub seed: u64,
+    /// Instance-field steps (one view each).
+    pub instance_steps: u32,
+    /// Pixels sampled per instance step (GALA: 8192).
+    pub instance_pixels: u32,
+    /// Stage-2 steps.
+    pub stage2_steps: u32,
+    /// Stage-2 pixels per step.
+    pub stage2_batch: u32,
+    /// SfM points sampled per synthetic view (density of the initialisation).
+    pub points_per_view: u32,
+}
+
+impl Default for DemoOptions {
+    fn default() -> Self {
+        DemoOptions {
+            out: PathBuf::from("demo-out"),
+            seed: 0,
+            instance_steps: 400,
+            instance_pixels: 8192,
+            stage2_steps: 300,
+            stage2_batch: 1024,
+            points_per_view: 600,
+        }
+    }
+}
+
+/// What the demo measured.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct DemoReport {
+    /// Vulkan device used.
+    pub device: String,
+    /// Number of Gaussians.
+    pub gaussians: usize,
+    /// Training / held-out views.
+    pub views: (usize, usize),
+    /// Instance loss, mean of the first and last 10% of steps.
+    pub instance_loss: (f32, f32),
+    /// Stage-2 loss, mean of the first and last 10% of steps.
+    pub stage2_loss: (f64, f64),
+    /// LERF-OVS 2D on the held-out labelled views, f32 model.
+    pub miou: f64,
+    /// Localisation accuracy, f32 model.
+    pub macc: f64,
+    /// The same with the int8 model.
+    pub miou_int8: f64,
+    /// Localisation accuracy, int8 model.
+    pub macc_int8: f64,
+    /// File sizes of the f32 and int8 models, bytes.
+    pub model_bytes: (usize, usize),
+}
+
+fn bar(len: u64, what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(len);
+    pb.set_style(
+        ProgressStyle::with_template("{prefix:>12} [{bar:30}] {pos}/{len} {msg} ({elapsed})")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    pb.set_prefix(what.to_string());
+    pb
+}
+
+fn mean(v: &[f64]) -> f64 {
+    v.iter().sum::<f64>() / v.len().max(1) as f64
+}
+
+/// First and last 10% means of a loss curve.
+fn ends(v: &[f64]) -> (f64, f64) {
+    let k = (v.len() / 10).max(1).min(v.len());
+    (mean(&v[..k]), mean(&v[v.len() - k..]))
+}
+
+/// A view with its masks, offset into the shared CLIP table.
+struct View {
+    cam: Camera,
+    mask_ids: Vec<i32>,
+    labelled: bool,
+}
+
+/// Runs the demo; returns what it measured (also written to `out/report.json`).
+pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport> {
+    let out = &opts.out;
+    let scene_dir = out.join("scene");
+    let cfg = SynthConfig {
+        seed: opts.seed,
+        points_per_view: opts.points_per_view,
+        ..Default::default()
+    };
+    let summary = synth::generate(&cfg, &scene_dir, true)?;
+    eprintln!(
+        "scene: {} views, {} objects, {} SfM points",
+        summary.views, summary.objects, summary.points
+    );
+
+    let pts = read_colmap_points(&scene_dir)?;
+    let mut g = gaussians_from_points(&pts, 0.8, 0.9)?;
+    let mut rng = Rng::fork(opts.seed, 0xfea7);
+    g.feature_dim = D_INS as u32;
+    g.features = (0..g.len() * D_INS).map(|_| rng.normal()).collect();
+    let embeddings = Embeddings::load(scene_dir.join("embeddings.json"))?;
+    let labels = crate::data::lerf::read_label_dir(scene_dir.join("label"))?;
+    let (views, table) = load_views(&scene_dir, &pts.cameras, &labels)?;
+    let d_lang = embeddings.dim;
+    let train: Vec<&View> = views.iter().filter(|v| !v.labelled).collect();
+    let held: Vec<&View> = views.iter().filter(|v| v.labelled).collect();
+    if train.is_empty() || held.is_empty() {
+        return Err(Error::invalid(
+            "demo: the scene needs both training and labelled views",
+        ));
+    }
+
+    let mut gpu = GpuRasterizer::new(Context::new()?);
+    let device = gpu.ctx().info().name.clone();
+    eprintln!("vulkan device: {device}; {} Gaussians", g.len());
+    let renders = out.join("renders");
+    write_rgb_renders(&mut gpu, &g, &views, &renders)?;
+
+    // Instance field through the GPU rasterizer.
+    let pb = bar(opts.instance_steps as u64, "instance");
+    let mut adam = Adam::new(g.features.len(), 0.02);
+    let mut inst_losses = Vec::new();
+    for step in 0..opts.instance_steps {
+        let v = train[step as usize % train.len()];
+        let scene = gpu.upload(&g)?;
+        let img = gpu.render(&scene, &v.cam, [0.0; 3])?;
+        let (sampled, ids) = sample_pixels(&v.mask_ids, opts.instance_pixels as usize, &mut rng);
+        let feats: Vec<f32> = sampled
+            .iter()
+            .flat_map(|&p| img.features[p * D_INS..(p + 1) * D_INS].iter().copied())
+            .collect();
+        let pr = prototypes(&feats, &ids, D_INS);
+        let (loss, grad) = instance_loss_grad(&feats, D_INS, &pr);
+        let mut dimg = vec![0f32; img.features.len()];
+        for (s, &p) in sampled.iter().enumerate() {
+            for i in 0..D_INS {
+                dimg[p * D_INS + i] += grad[s * D_INS + i];
+            }
+        }
+        let og = OutputGrads {
+            color: &[],
+            features: &dimg,
+            depth: &[],
+            alpha: &[],
+        };
+        let pg = gpu.backward(&scene, &og, true)?;
+        if pg.features.iter().any(|x| !x.is_finite()) {
+            return Err(Error::invalid(format!(
+                "instance step {step}: non-finite gradient"
+            )));
+        }
+        adam.step(&mut g.features, &pg.features);
+        inst_losses.push(loss as f64);
+        pb.set_message(format!("loss {loss:.3}"));
+        pb.inc(1);
+    }
+    pb.finish();
+    let instance_loss = ends(&inst_losses);
+
+    // Stage 2 on rendered instance maps.
+    let scene = gpu.upload(&g)?;
+    let mut s2views = Vec::new();
+    for v in &train {
+        let img = gpu.render(&scene, &v.cam, [0.0; 3])?;
+        s2views.push(Stage2View {
+            width: v.cam.width,
+            height: v.cam.height,
+            features: img.features,
+            mask_ids: v.mask_ids.clone(),
+        });
+    }
+    write_instance_pictures(&mut gpu, &scene, &views, &renders)?;
+    let s2cfg = Stage2Config {
+        steps: opts.stage2_steps,
+        batch: opts.stage2_batch,
+        seed: opts.seed,
+        ..Default::default()
+    };
+    let pb = bar(opts.stage2_steps as u64, "stage 2");
+    let trained = train_stage2(&s2views, &table, d_lang, &s2cfg, |_, l| {
+        pb.set_message(format!("loss {l:.4}"));
+        pb.inc(1);
+    })?;
+    pb.finish();
+    let stage2_loss = ends(&trained.losses);
+
+    // Export through the same import path users take (safetensors → .gala).
+    let st = head_to_safetensors(&trained.layout, &trained.params)?;
+    write_atomic(out.join("head.safetensors"), &st)?;
+    let head = crate::model::safetensors_io::import(&st, &out.join("head.safetensors"))?;
+    let spec = ModelSpec {
+        head,
+        negatives: embeddings.negative_vectors(),
+        vocab: embeddings.vocabulary(),
+        scene: format!("synth seed {}", opts.seed),
+        source: "gala-train demo".into(),
+    };
+    let f32_bytes = spec.encode(Precision::F32)?;
+    let int8_bytes = spec.encode(Precision::I8)?;
+    write_atomic(out.join("model.gala"), &f32_bytes)?;
+    write_atomic(out.join("model-int8.gala"), &int8_bytes)?;
+
+    // Query the held-out views and score them.
+    let mut metrics = Vec::new();
+    for (name, bytes) in [("f32", &f32_bytes), ("int8", &int8_bytes)] {
+        let model = crate::model::decode(bytes, Path::new(name))?;
+        let rel_dir = out.join(format!("relevancy-{name}"));
+        let mut maps: Vec<(String, String, Vec<f32>, u32, u32)> = Vec::new();
+        for v in &held {
+            let img = gpu.render(&scene, &v.cam, [0.0; 3])?;
+            let map = NpyArray {
+                shape: vec![v.cam.height as usize, v.cam.width as usize, D_INS],
+                data: NpyData::F16(img.features.iter().map(|&x| f16::from_f32(x)).collect()),
+            };
+            let frame = labels
+                .iter()
+                .find(|(s, _)| *s == v.cam.name)
+                .map(|(_, f)| f)
+                .ok_or_else(|| Error::invalid("label frame lost"))?;
+            for cat in frame.categories() {
+                let text = embeddings.require(&cat)?;
+                let eo = EvalOptions {
+                    mode: Mode::Exact,
+                    text: Some(text),
+                    negatives: None,
+                    simd: Simd::detect(),
+                };
+                let r = evaluate(&model, &map, Path::new(&v.cam.name), &eo)?;
+                let rel = r.relevancy.ok_or_else(|| Error::invalid("no relevancy"))?;
+                write_npy(
+                    rel_dir.join(&v.cam.name).join(format!("{cat}.npy")),
+                    &[v.cam.height as usize, v.cam.width as usize],
+                    &rel,
+                )?;
+                maps.push((v.cam.name.clone(), cat, rel, v.cam.width, v.cam.height));
+            }
+        }
+        let m: Metrics = lerf_ovs::evaluate(&labels, lerf_ovs::MASK_THRESH, |f, c| {
+            maps.iter()
+                .find(|(mf, mc, ..)| mf == f && mc == c)
+                .map(|(_, _, r, w, h)| Relevancy {
+                    w: *w as usize,
+                    h: *h as usize,
+                    levels: vec![r.clone()],
+                })
+                .ok_or_else(|| Error::invalid(format!("no relevancy for {f}/{c}")))
+        })?;
+        write_atomic(
+            out.join(format!("metrics-{name}.json")),
+            serde_json::to_string_pretty(&m)
+                .map_err(|e| Error::invalid(e.to_string()))?
+                .as_bytes(),
+        )?;
+        if name == "f32" {
+            for (f, c, r, w, h) in maps.iter().take(6) {
+                let png = encode_png(*w, *h, &heatmap(r))?;
+                write_atomic(
+                    renders.join(format!("{f}_{}.png", c.replace(' ', "_"))),
+                    &png,
+                )?;
+            }
+        }
+        metrics.push(m);
+    }
+    let report = DemoReport {
+        device,
+        gaussians: g.len(),
+        views: (train.len(), held.len()),
+        instance_loss: (instance_loss.0 as f32, instance_loss.1 as f32),
+        stage2_loss,
+        miou: metrics[0].miou,
+        macc: metrics[0].macc,
+        miou_int8: metrics[1].miou,
+        macc_int8: metrics[1].macc,
+        model_bytes: (f32_bytes.len(), int8_bytes.len()),
+    };
+    write_atomic(
+        out.join("report.json"),
+        serde_json::to_string_pretty(&report)
+            .map_err(|e| Error::invalid(e.to_string()))?
+            .as_bytes(),
+    )?;
+    Ok(report)
+}
+
+/// Loads every view's level-3 masks; mask ids are offset into one shared CLIP table.
+fn load_views(
+    scene: &Path,
+    cams: &[Camera],
+    labels: &[(String, crate::data::lerf::LabelFrame)],
+) -> Result<(Vec<View>, Vec<f32>)> {
+    let dir = scene.join("language_features");
+    let mut views = Vec::new();
+    let mut table = Vec::new();
+    let mut rows = 0i32;
+    for cam in cams {
+        let lf = read_features(&dir, &cam.name)?;
+        if (lf.width, lf.height) != (cam.width as usize, cam.height as usize) {
+            return Err(Error::invalid(format!(
+                "{}: language features are {}x{}, camera {}x{}",
+                cam.name, lf.width, lf.height, cam.width, cam.height
+            )));
+        }
+        let mask_ids = lf
+            .level(GALA_LEVEL)
+            .iter()
+            .map(|&i| if i >= 0 { i + rows } else { -1 })
+            .collect();
+        rows += lf.rows() as i32;
+        table.extend_from_slice(&lf.features);
+        views.push(View {
+            cam: cam.clone(),
+            mask_ids,
+            labelled: labels.iter().any(|(s, _)| *s == cam.name),
+        });
+    }
+    Ok((views, table))
+}
+
+/// Up to `n` distinct masked pixels (all of them when fewer), with their mask ids.
+fn sample_pixels(mask_ids: &[i32], n: usize, rng: &mut Rng) -> (Vec<usize>, Vec<i32>) {
+    let mut px: Vec<usize> = (0..mask_ids.len()).filter(|&p| mask_ids[p] >= 0).collect();
+    let take = n.min(px.len());
+    for i in 0..take {
+        let j = i + rng.below(px.len() - i);
+        px.swap(i, j);
+    }
+    px.truncate(take);
+    let ids = px.iter().map(|&p| mask_ids[p]).collect();
+    (px, ids)
+}
+
+fn write_rgb_renders(
+    gpu: &mut GpuRasterizer,
+    g: &Gaussians,
+    views: &[View],
+    dir: &Path,
+) -> Result<()> {
+    let scene = gpu.upload(g)?;
+    for v in views.iter().step_by(6) {
+        let img = gpu.render(&scene, &v.cam, [0.0; 3])?;
+        write_atomic(
+            dir.join(format!("{}_rgb_init.png", v.cam.name)),
+            &encode_png(v.cam.width, v.cam.height, &img.color)?,
+        )?;
+    }
+    Ok(())
+}
+
+/// Instance maps as pictures: features projected on three fixed directions.
+fn write_instance_pictures(
+    gpu: &mut GpuRasterizer,
+    scene: &crate::raster::pipeline::GpuScene,
+    views: &[View],
+    dir: &Path,
+) -> Result<()> {
+    let mut rng = Rng::new(42);
+    let proj: Vec<f32> = (0..3 * D_INS).map(|_| rng.normal()).collect();
+    let proj = &proj;
+    for v in views.iter().step_by(6) {
+        let img = gpu.render(scene, &v.cam, [0.0; 3])?;
+        let rgb: Vec<f32> = img
+            .features
+            .chunks(D_INS)
+            .flat_map(|f| {
+                let n = f.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-6);
+                (0..3).map(move |c| {
+                    0.5 + 0.35
+                        * (0..D_INS)
+                            .map(|i| f[i] / n * proj[c * D_INS + i])
+                            .sum::<f32>()
+                })
+            })
+            .collect();
+        write_atomic(
+            dir.join(format!("{}_instance.png", v.cam.name)),
+            &encode_png(v.cam.width, v.cam.height, &rgb)?,
+        )?;
+    }
+    Ok(())
+}
+
+/// Relevancy in [0, 1] (min–max) as a blue→red ramp.
+fn heatmap(r: &[f32]) -> Vec<f32> {
+    let (lo, hi) = r
+        .iter()
+        .fold((f32::MAX, f32::MIN), |(a, b), &x| (a.min(x), b.max(x)));
+    let span = (hi - lo).max(1e-6);
+    r.iter()
+        .flat_map(|&x| {
+            let t = (x - lo) / span;
+            [t, 1.0 - (2.0 * t - 1.0).abs(), 1.0 - t]
+        })
+        .collect()
+}
