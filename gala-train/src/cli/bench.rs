@@ -29,6 +29,9 @@ pub struct RasterArgs {
     /// Feature channels composited beside RGB.
     #[arg(long, default_value_t = 16)]
     pub features: u32,
+    /// SH degree of the synthetic scenes.
+    #[arg(long, default_value_t = 3)]
+    pub sh_degree: u32,
     /// Timed repetitions per case (median reported).
     #[arg(long, default_value_t = 3)]
     pub iters: usize,
@@ -80,6 +83,7 @@ pub fn run(cmd: Command) -> Result<()> {
                 sizes,
                 resolutions: a.resolutions.clone(),
                 feature_dim: a.features,
+                sh_degree: a.sh_degree.min(3),
                 iters: a.iters,
                 backward: !a.no_backward,
                 skip_cpu: a.skip_cpu,

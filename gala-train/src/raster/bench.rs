@@ -16,6 +16,9 @@ pub struct BenchConfig {
     pub resolutions: Vec<(u32, u32)>,
     /// Feature channels D composited beside RGB.
     pub feature_dim: u32,
+    /// SH degree of the synthetic scenes (3 = 48 floats per Gaussian; lavapipe's 128 MiB
+    /// buffer limit caps degree 3 at about 690k Gaussians).
+    pub sh_degree: u32,
     /// Timed repetitions per case (after one warm-up); the median is reported.
     pub iters: usize,
     /// Also run forward+backward.
@@ -64,6 +67,11 @@ pub struct BenchRow {
 /// as `n^(-1/3)` so coverage stays like a trained scene's (tens to hundreds per tile),
 /// SH degree 3, `feature_dim` features.
 pub fn synthetic_scene(n: usize, feature_dim: u32, seed: u64) -> Gaussians {
+    synthetic_scene_sh(n, feature_dim, 3, seed)
+}
+
+/// [`synthetic_scene`] with SH degree `sh_degree` (0..=3).
+pub fn synthetic_scene_sh(n: usize, feature_dim: u32, sh_degree: u32, seed: u64) -> Gaussians {
     let mut s = seed.max(1);
     let mut f = move || {
         s ^= s >> 12;
@@ -71,8 +79,8 @@ pub fn synthetic_scene(n: usize, feature_dim: u32, seed: u64) -> Gaussians {
         s ^= s >> 27;
         ((s.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 40) as f32) / (1u64 << 24) as f32
     };
-    let deg = 3u32;
-    let k = 16usize;
+    let deg = sh_degree.min(3);
+    let k = ((deg + 1) * (deg + 1)) as usize;
     let base = (1.2 / (n.max(1) as f32).cbrt()).ln();
     let mut g = Gaussians {
         sh_degree: deg,
@@ -129,7 +137,7 @@ pub fn run_bench(gpu: Option<&mut GpuRasterizer>, cfg: &BenchConfig) -> Result<V
     let iters = cfg.iters.max(1);
     let bar = indicatif::ProgressBar::new((cfg.sizes.len() * cfg.resolutions.len()) as u64);
     for &n in &cfg.sizes {
-        let g = synthetic_scene(n, cfg.feature_dim, 12345 + n as u64);
+        let g = synthetic_scene_sh(n, cfg.feature_dim, cfg.sh_degree, 12345 + n as u64);
         let params = GaussianParams::<f32>::from_gaussians(&g);
         for &(w, h) in &cfg.resolutions {
             bar.set_message(format!("N={n} {w}x{h}"));

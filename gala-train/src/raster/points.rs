@@ -274,7 +274,14 @@ pub fn gaussians_from_points(
     if scene.points.len() != scene.colors.len() {
         return Err(Error::invalid("points and colours differ in number"));
     }
-    let dist = knn3_mean_distance(&scene.points);
+    let mut dist = knn3_mean_distance(&scene.points);
+    // Isolated points (sky, outliers) would become huge blurry blobs: cap at 3× the median.
+    if !dist.is_empty() {
+        let mut sorted = dist.clone();
+        sorted.sort_by(|a, b| a.total_cmp(b));
+        let cap = 3.0 * sorted[sorted.len() / 2];
+        dist.iter_mut().for_each(|d| *d = d.min(cap));
+    }
     let o = opacity.clamp(1e-4, 1.0 - 1e-4);
     let logit = (o / (1.0 - o)).ln();
     let mut g = Gaussians::default();
