@@ -95,6 +95,8 @@ pub struct DemoReport {
     pub macc_int8: f64,
     /// File sizes of the f32 and int8 models, bytes.
     pub model_bytes: (usize, usize),
+    /// Wall-clock seconds of: synth, instance field, stage 2, export + query + eval.
+    pub seconds: [f64; 4],
 }
 
 fn bar(len: u64, what: &str) -> ProgressBar {
@@ -128,6 +130,12 @@ struct View {
 /// Runs the demo; returns what it measured (also written to `out/report.json`).
 pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport> {
     let out = &opts.out;
+    let mut clock = std::time::Instant::now();
+    let mut seconds = [0f64; 4];
+    let mut lap = |i: usize| {
+        seconds[i] = clock.elapsed().as_secs_f64();
+        clock = std::time::Instant::now();
+    };
     let scene_dir = out.join("scene");
     let cfg = SynthConfig {
         seed: opts.seed,
@@ -157,6 +165,7 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport> {
         ));
     }
 
+    lap(0);
     let mut gpu = GpuRasterizer::new(Context::new()?);
     let device = gpu.ctx().info().name.clone();
     eprintln!("vulkan device: {device}; {} Gaussians", g.len());
@@ -203,6 +212,7 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport> {
     }
     pb.finish();
     let instance_loss = ends(&inst_losses);
+    lap(1);
 
     // Stage 2 on rendered instance maps.
     let scene = gpu.upload(&g)?;
@@ -230,6 +240,7 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport> {
     })?;
     pb.finish();
     let stage2_loss = ends(&trained.losses);
+    lap(2);
 
     // Export through the same import path users take (safetensors → .gala).
     let st = head_to_safetensors(&trained.layout, &trained.params)?;
@@ -309,6 +320,7 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport> {
         }
         metrics.push(m);
     }
+    lap(3);
     let report = DemoReport {
         device,
         gaussians: g.len(),
@@ -320,6 +332,7 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport> {
         miou_int8: metrics[1].miou,
         macc_int8: metrics[1].macc,
         model_bytes: (f32_bytes.len(), int8_bytes.len()),
+        seconds,
     };
     write_atomic(
         out.join("report.json"),
