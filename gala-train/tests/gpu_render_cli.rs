@@ -100,3 +100,24 @@ fn render_cli_rejects_bad_input_with_one_line() {
         "{err}"
     );
 }
+
+#[test]
+fn no_vulkan_driver_is_one_line_with_what_to_install() {
+    // Point the loader at a driver list that does not exist: ERROR_INCOMPATIBLE_DRIVER
+    // (or no loader at all on machines without libvulkan) must become one clear line.
+    let exe = env!("CARGO_BIN_EXE_gala-train");
+    let out = Command::new(exe)
+        .args(["bench", "raster", "--sizes", "10", "--resolutions", "16x16"])
+        .env("VK_DRIVER_FILES", "/nonexistent/icd.json")
+        .env("VK_ICD_FILENAMES", "/nonexistent/icd.json")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    let last = err.trim().lines().last().unwrap_or_default().to_string();
+    assert!(
+        last.starts_with("error: no Vulkan device")
+            && last.contains("install libvulkan1 and mesa-vulkan-drivers"),
+        "{err}"
+    );
+}

@@ -46,7 +46,6 @@ pub struct Recorder<'a> {
     queries: Option<vk::QueryPool>,
     labels: Vec<String>,
     pending: bool,
-    failed: Option<Error>,
 }
 
 impl Context {
@@ -93,7 +92,6 @@ impl Context {
                 queries,
                 labels: Vec::new(),
                 pending: false,
-                failed: None,
             };
             d.begin_command_buffer(
                 cb,
@@ -343,9 +341,6 @@ impl<'a> Recorder<'a> {
 
     /// Submits, waits for completion, and returns the timestamps.
     pub fn submit_wait(mut self) -> Result<Timings> {
-        if let Some(e) = self.failed.take() {
-            return Err(e);
-        }
         let d = &self.ctx.shared.device;
         let mb = [vk::MemoryBarrier::default()
             .src_access_mask(vk::AccessFlags::SHADER_WRITE | vk::AccessFlags::TRANSFER_WRITE)

@@ -232,7 +232,10 @@ impl<T: bytemuck::Pod> Grow<T> {
         let len = len.max(1);
         if self.buf.as_ref().is_none_or(|b| b.len() < len) {
             self.buf = None;
-            self.buf = Some(ctx.buffer_uninit(len + len / 2)?);
+            // Headroom, but never past the device's binding limit when `len` itself fits.
+            let max = (ctx.info().max_storage_buffer_range / std::mem::size_of::<T>() as u64)
+                .saturating_sub(4) as usize;
+            self.buf = Some(ctx.buffer_uninit((len + len / 2).min(max).max(len))?);
         }
         Ok(self.buf.as_ref().unwrap())
     }
