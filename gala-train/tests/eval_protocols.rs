@@ -252,7 +252,7 @@ fn lerf_ovs_3d_with_a_simple_renderer() {
     let f = frame(40, 20, vec![rect("left", 10.0, 6.0, 19.0, 13.0)]);
     let m = lerf_ovs_3d::evaluate(
         &g,
-        &[cam.clone()],
+        std::slice::from_ref(&cam),
         &[("frame_00001".into(), f)],
         |_| Ok(r.clone()),
         &render,

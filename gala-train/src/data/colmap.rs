@@ -364,7 +364,7 @@ pub fn parse_images_txt(s: &str) -> std::result::Result<BTreeMap<u32, ColmapImag
         // COLMAP reads the next line unconditionally as the 2D points.
         let pts_line = lines.next().map(|(_, l)| l).unwrap_or("");
         let p: Vec<&str> = pts_line.split_whitespace().collect();
-        if p.len() % 3 != 0 {
+        if !p.len().is_multiple_of(3) {
             return Err(format!("line {}: 2D points must come in triples", ln + 1));
         }
         let points2d = p
@@ -397,7 +397,7 @@ pub fn parse_points_txt(s: &str) -> std::result::Result<Vec<ColmapPoint>, String
     let mut out = Vec::new();
     for (ln, l) in text_lines(s) {
         let t: Vec<&str> = l.split_whitespace().collect();
-        if t.len() < 8 || (t.len() - 8) % 2 != 0 {
+        if t.len() < 8 || !(t.len() - 8).is_multiple_of(2) {
             return Err(format!(
                 "line {ln}: expected `ID X Y Z R G B ERROR (IMAGE_ID POINT2D_IDX)...`"
             ));

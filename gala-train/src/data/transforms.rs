@@ -90,10 +90,8 @@ pub fn parse_transforms(text: &str, path: &Path) -> Result<Vec<TransformsFrame>>
         };
         let cx = val("cx").unwrap_or(0.5 * w);
         let cy = val("cy").unwrap_or(0.5 * h);
-        if !(fx.is_finite() && fy.is_finite() && fx > 0.0 && fy > 0.0)
-            || !cx.is_finite()
-            || !cy.is_finite()
-        {
+        let ok = fx.is_finite() && fy.is_finite() && fx > 0.0 && fy > 0.0;
+        if !ok || !cx.is_finite() || !cy.is_finite() {
             return Err(err("bad intrinsics".into()));
         }
         let m = fr

@@ -222,7 +222,7 @@ fn fill_edges(m: &mut Mask, mut edges: Vec<Edge>, color: u8) {
     if y_max < 0 || y_min >= h || x_max < 0 || x_min >= (w << XY_SHIFT) {
         return;
     }
-    edges.sort_by(|a, b| (a.y0, a.x, a.dx).cmp(&(b.y0, b.x, b.dx)));
+    edges.sort_by_key(|e| (e.y0, e.x, e.dx));
     // Active edge list as indices, kept sorted by x like OpenCV's linked list. OpenCV's
     // traversal pairs consecutive active edges (draw toggles) and inserts new edges in
     // x order as it walks; we reproduce that walk exactly.

@@ -9,6 +9,7 @@
 //! 3. Localisation: `b_l = box30(r_l)`; the level with the largest `max(b_l)` is chosen;
 //!    the query is correct if any pixel attaining that maximum lies inside any of the
 //!    category's boxes (inclusive, corners in either order).
+//!
 //! mIoU = mean IoU over all (frame, query) pairs; mAcc = correct / number of pairs.
 //! An empty union (empty GT and empty prediction) gives NaN in the script; it is
 //! reported here as IoU 0 and counted in `empty_unions`.

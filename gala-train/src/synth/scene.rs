@@ -521,7 +521,8 @@ pub fn build(seed: u64) -> Scene {
     }
     let top = TABLE_H;
     let red = [0.75, 0.08, 0.06];
-    let items: Vec<(&str, f32, [f32; 3], [f32; 3], Pattern, f32)> = vec![
+    type Item<'a> = (&'a str, f32, [f32; 3], [f32; 3], Pattern, f32);
+    let items: Vec<Item> = vec![
         (
             "red apple",
             0.085,
