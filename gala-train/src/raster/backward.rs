@@ -91,10 +91,14 @@ pub fn record_backward_variant<'a>(
             "float atomic add is not supported on this device".into(),
         ));
     }
-    let spirv = if !cas {
-        gpu::shaders::RASTERIZE_BACKWARD
-    } else {
-        gpu::shaders::RASTERIZE_BACKWARD_CAS
+    use gpu::shaders as sh;
+    let spirv = match (cas, p.feature_dim) {
+        (false, 0) => sh::RASTERIZE_BACKWARD_D0,
+        (false, 16) => sh::RASTERIZE_BACKWARD_D16,
+        (false, _) => sh::RASTERIZE_BACKWARD,
+        (true, 0) => sh::RASTERIZE_BACKWARD_CAS_D0,
+        (true, 16) => sh::RASTERIZE_BACKWARD_CAS_D16,
+        (true, _) => sh::RASTERIZE_BACKWARD_CAS,
     };
     let k = ctx.kernel::<RasterParams>(spirv, "main", 15)?;
     let tiles_y = p.height.div_ceil(crate::raster::TILE_SIZE);

@@ -5,6 +5,19 @@ use super::project::SplatBuffers;
 use crate::gpu::{self, Buffer, Recorder};
 use crate::{Error, Result};
 
+/// Feature counts with kernels specialised at compile time (loops unrolled, arrays in
+/// registers; `shaders/raster_templates/gen.py`); other counts use the generic kernels.
+pub const FIXED_FEATURE_DIMS: [u32; 2] = [0, 16];
+
+/// The forward kernel for `feature_dim` features.
+pub fn forward_spirv(feature_dim: u32) -> &'static [u32] {
+    match feature_dim {
+        0 => gpu::shaders::RASTERIZE_FORWARD_D0,
+        16 => gpu::shaders::RASTERIZE_FORWARD_D16,
+        _ => gpu::shaders::RASTERIZE_FORWARD,
+    }
+}
+
 /// Most colour channels the GPU kernels carry.
 pub const MAX_CHANNELS: u32 = 4;
 
@@ -91,7 +104,7 @@ pub fn record_forward<'a>(
     p.validate()?;
     let k = rec
         .ctx()
-        .kernel::<RasterParams>(gpu::shaders::RASTERIZE_FORWARD, "main", 13)?;
+        .kernel::<RasterParams>(forward_spirv(p.feature_dim), "main", 13)?;
     let tiles_y = p.height.div_ceil(crate::raster::TILE_SIZE);
     rec.dispatch(
         &k,

@@ -62,6 +62,9 @@ pub(crate) struct TileSplats<T> {
     pub cb: Vec<T>,
     pub cc: Vec<T>,
     pub op: Vec<T>,
+    /// `ln(o/ALPHA_MIN) + 1e-3`: beyond this σ the alpha is surely below 1/255, so the
+    /// `exp` can be skipped without changing any decision (the margin covers rounding).
+    pub sig_max: Vec<T>,
     pub z: Vec<T>,
     pub col: Vec<T>,
     pub feat: Vec<T>,
@@ -77,6 +80,7 @@ impl<T: Real> TileSplats<T> {
             cb: Vec::with_capacity(ids.len()),
             cc: Vec::with_capacity(ids.len()),
             op: Vec::with_capacity(ids.len()),
+            sig_max: Vec::with_capacity(ids.len()),
             z: Vec::with_capacity(ids.len()),
             col: Vec::with_capacity(ids.len() * c),
             feat: Vec::with_capacity(ids.len() * d),
@@ -90,6 +94,8 @@ impl<T: Real> TileSplats<T> {
             t.cb.push(s.conic[1]);
             t.cc.push(s.conic[2]);
             t.op.push(s.opacity);
+            t.sig_max
+                .push((s.opacity / T::c(ALPHA_MIN as f64)).ln() + T::c(1e-3));
             t.z.push(s.depth);
             t.col.extend_from_slice(&inp.colors[g * c..(g + 1) * c]);
             t.feat.extend_from_slice(&inp.features[g * d..(g + 1) * d]);
@@ -105,7 +111,7 @@ impl<T: Real> TileSplats<T> {
         let dy = self.my[k] - py;
         let sigma =
             T::c(0.5) * (self.ca[k] * dx * dx + self.cc[k] * dy * dy) + self.cb[k] * dx * dy;
-        if sigma < T::zero() {
+        if sigma < T::zero() || sigma > self.sig_max[k] {
             return None;
         }
         let g = (-sigma).exp();
