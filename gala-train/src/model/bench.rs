@@ -52,7 +52,7 @@ pub struct BenchRow {
     pub ms_per_map: f64,
     /// Useful GFLOP/s (2 per multiply-add of the exact head; exact mode only).
     pub gflops: Option<f64>,
-    /// Fraction of the measured single-core FMA peak (exact mode only).
+    /// Fraction of the single-core FMA peak measured just before this case (exact only).
     pub of_peak: Option<f64>,
     /// Speed relative to the reference loop of the same mode.
     pub vs_reference: f64,
@@ -67,7 +67,8 @@ pub struct BenchReport {
     pub dims: [usize; 3],
     /// Multiply-adds per exact evaluation.
     pub macs_per_item: u64,
-    /// Measured single-core peak, GFLOP/s, of the detected kernels' FMA instructions.
+    /// Highest single-core peak measured in the run, GFLOP/s, of the detected kernels'
+    /// FMA instructions.
     pub peak_gflops: f64,
     /// Kernels detected.
     pub kernels: String,
@@ -121,6 +122,7 @@ pub fn run(
     let simd = Simd::detect();
     progress("measuring the FMA peak");
     let peak = measure_peak(simd);
+    let mut peak_max = peak;
 
     // The plain reference loop, same features (already rounded to f16).
     progress("reference loop");
@@ -146,7 +148,7 @@ pub fn run(
             "reference",
             t_ref_exact * n as f64,
             n,
-            None,
+            Some((macs_of(h), peak)),
             t_ref_exact,
         ),
         row(
@@ -186,6 +188,9 @@ pub fn run(
             let head = Head::new(&model, &mut ws, &mut scratch, k)
                 .map_err(|e| Error::invalid(e.to_string()))?;
             progress(&format!("{} exact ({})", p.name(), k.name()));
+            // The machine may be shared: the peak is re-measured next to each case.
+            let local_peak = measure_peak(simd);
+            peak_max = peak_max.max(local_peak);
             let t = best_of(opts.repeats, || {
                 let out = Outputs {
                     lang: Some(&mut out_lang),
@@ -201,7 +206,7 @@ pub fn run(
                 k.name(),
                 t,
                 n,
-                Some((macs, peak)),
+                Some((macs, local_peak)),
                 t_ref_exact,
             );
             r.vs_reference = t_ref_exact * n as f64 / t;
@@ -238,12 +243,22 @@ pub fn run(
         map: [opts.height, opts.width],
         dims: [h.d_ins, h.n_codes, h.d_lang],
         macs_per_item: macs,
-        peak_gflops: peak,
+        peak_gflops: peak_max,
         kernels: simd.name().into(),
         file_bytes,
         rows,
         codebook_mean_cosine: cosine,
     })
+}
+
+fn macs_of(h: &super::HeadWeights) -> u64 {
+    let (d, n) = (h.d_ins as u64, h.n_codes as u64);
+    d * d
+        + 2 * n * d
+        + h.lift
+            .iter()
+            .map(|l| (l.out_dim * l.in_dim) as u64)
+            .sum::<u64>()
 }
 
 fn row(
