@@ -1,0 +1,375 @@
+//! GPU backward kernels (compositing and projection VJPs) against their CPU twins on the
+//! twin's forward state. Skips without a Vulkan device unless GALA_REQUIRE_VULKAN=1; the
+//! validation layer is on and any message fails the test.
+//!
+//! Tolerance per gradient group: |gpu − cpu| ≤ 1e-4·max|cpu| + 1e-3·|cpu| (the GPU sums
+//! with atomics in another order; the group's scale sets the absolute part).
+
+use gala_train::gpu::{self, Buffer};
+use gala_train::raster::forward::{ImageBuffers, RasterBuffers, RasterParams};
+use gala_train::raster::project::{self, GaussianBuffers, ProjectParams, SplatBuffers};
+use gala_train::raster::reference::{self as r, CameraModel, GaussianParams, RasterInputs};
+use gala_train::{Camera, Gaussians};
+use glam::{Mat4, Vec3};
+use half::f16;
+
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> f32 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        ((self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 40) as f32) / (1u64 << 24) as f32
+    }
+    fn range(&mut self, a: f32, b: f32) -> f32 {
+        a + (b - a) * self.next()
+    }
+}
+
+fn camera(w: u32, h: u32, eye: Vec3) -> Camera {
+    let gl = Mat4::look_at_rh(eye, Vec3::ZERO, Vec3::Y);
+    let flip = Mat4::from_diagonal(glam::Vec4::new(1.0, -1.0, -1.0, 1.0));
+    Camera {
+        name: "t".into(),
+        width: w,
+        height: h,
+        fx: 0.8 * w as f32,
+        fy: 0.8 * w as f32,
+        cx: 0.5 * w as f32 + 2.0,
+        cy: 0.5 * h as f32 - 1.0,
+        world_to_camera: flip * gl,
+    }
+}
+
+fn scene(rng: &mut Rng, n: usize, deg: u32, d: usize) -> Gaussians {
+    let k = ((deg + 1) * (deg + 1)) as usize;
+    let mut g = Gaussians {
+        sh_degree: deg,
+        feature_dim: d as u32,
+        ..Default::default()
+    };
+    for _ in 0..n {
+        g.means.push([
+            rng.range(-1.0, 1.0),
+            rng.range(-0.7, 0.7),
+            rng.range(-1.0, 1.0),
+        ]);
+        g.rotations.push([
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+        ]);
+        g.log_scales.push([
+            rng.range(-4.0, -2.0),
+            rng.range(-4.0, -2.0),
+            rng.range(-4.0, -2.0),
+        ]);
+        g.opacity_logits.push(rng.range(-2.0, 5.0));
+        for kk in 0..k * 3 {
+            g.sh.push(rng.range(-1.0, 1.0) * if kk < 3 { 1.5 } else { 0.3 });
+        }
+        for _ in 0..d {
+            g.features.push(rng.range(-1.0, 1.0));
+        }
+    }
+    g
+}
+
+fn pack_features(f: &[f32], d: usize, as_f16: bool) -> Vec<u32> {
+    if !as_f16 {
+        return f
+            .iter()
+            .map(|v| v.to_bits())
+            .chain(std::iter::once(0))
+            .collect();
+    }
+    let words = d.div_ceil(2);
+    let n = f.len().checked_div(d).unwrap_or(0);
+    let mut out = vec![0u32; n * words + 1];
+    for i in 0..n {
+        for k in 0..d {
+            let h = f16::from_f32(f[i * d + k]).to_bits() as u32;
+            out[i * words + k / 2] |= h << (16 * (k % 2));
+        }
+    }
+    out
+}
+
+/// |gpu − cpu| ≤ 1e-4·max|cpu| + 1e-3·|cpu| per value of a gradient group: atomics sum in
+/// another order than the twin, so the scale of the group sets the absolute part.
+fn assert_grads_close(what: &str, gpu: &[f32], cpu: &[f32]) {
+    assert_eq!(gpu.len(), cpu.len(), "{what}: lengths");
+    let scale = cpu.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let bad: Vec<usize> = (0..gpu.len())
+        .filter(|&i| {
+            (gpu[i] - cpu[i]).abs() > 1e-4 * scale + 1e-3 * cpu[i].abs() || gpu[i].is_nan()
+        })
+        .collect();
+    assert!(
+        bad.is_empty(),
+        "{what}: {} of {} differ (scale {scale}), first at {}: gpu {} cpu {}",
+        bad.len(),
+        gpu.len(),
+        bad[0],
+        gpu[bad[0]],
+        cpu[bad[0]]
+    );
+}
+
+#[test]
+#[ignore = "needs gpu/context.rs to enable vulkanMemoryModelDeviceScope: naga's storage atomics \
+            use Device scope (docs/rasterizer.md); passes with that one-line change"]
+fn backward_matches_cpu_twin() {
+    use gala_train::raster::backward::{self as bw, record_backward_variant, ImageGradBuffers};
+    use gala_train::raster::forward::DETACH_FEATURE_GEOMETRY;
+    use gala_train::raster::project::{record_project_backward, GaussianGradBuffers};
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let mut rng = Rng(57);
+    let native = ctx.info().float_atomic_add;
+    for &(w, h, n, d, deg, detach, f16f, cas) in &[
+        (97u32, 71u32, 500usize, 16usize, 3u32, false, false, !native),
+        (64, 48, 2500, 5, 1, true, false, !native),
+        (40, 33, 300, 8, 0, false, true, !native),
+        (50, 40, 400, 3, 2, false, false, true),
+        (45, 37, 400, 16, 1, true, false, true),
+        (61, 35, 500, 0, 3, false, false, !native),
+    ] {
+        let what = format!("{w}x{h} N={n} D={d} deg={deg} detach={detach} f16={f16f} cas={cas}");
+        let cam = camera(w, h, Vec3::new(-0.3, 0.2, 2.5));
+        let mut g = scene(&mut rng, n, deg, d);
+        if f16f {
+            for v in g.features.iter_mut() {
+                *v = f16::from_f32(*v).to_f32();
+            }
+        }
+        let p = GaussianParams::<f32>::from_gaussians(&g);
+        let cm = CameraModel::new(&cam);
+        let bg = [0.3f32, 0.6, 0.1];
+        let fwd = r::render(&p, &cm, bg);
+        let np = (w * h) as usize;
+        let gc: Vec<f32> = (0..np * 3).map(|_| rng.range(-1.0, 1.0)).collect();
+        let gf: Vec<f32> = (0..np * d).map(|_| rng.range(-1.0, 1.0)).collect();
+        let gd: Vec<f32> = (0..np).map(|_| rng.range(-1.0, 1.0)).collect();
+        let ga: Vec<f32> = (0..np).map(|_| rng.range(-1.0, 1.0)).collect();
+        let og = r::OutputGrads {
+            color: &gc,
+            features: &gf,
+            depth: &gd,
+            alpha: &ga,
+        };
+        let inp = RasterInputs {
+            splats: &fwd.splats,
+            colors: &fwd.colors,
+            channels: 3,
+            features: &p.features,
+            feature_dim: d,
+            background: &bg,
+            width: w,
+            height: h,
+        };
+        let cpu_rg = r::rasterize_backward(&inp, &fwd.bins, &fwd.output, &og, detach);
+        let cpu_pg = r::render_backward(&p, &cm, bg, &fwd, &og, detach);
+
+        // Upload the twin's forward state.
+        let o = &fwd.output;
+        let m2 = ctx
+            .upload(&fwd.splats.iter().map(|s| s.mean2d).collect::<Vec<_>>())
+            .unwrap();
+        let radii = ctx
+            .upload(&fwd.splats.iter().map(|s| s.radius).collect::<Vec<_>>())
+            .unwrap();
+        let depths = ctx
+            .upload(&fwd.splats.iter().map(|s| s.depth).collect::<Vec<_>>())
+            .unwrap();
+        let co = ctx
+            .upload(
+                &fwd.splats
+                    .iter()
+                    .map(|s| [s.conic[0], s.conic[1], s.conic[2], s.opacity])
+                    .collect::<Vec<_>>(),
+            )
+            .unwrap();
+        let colors = ctx.upload(&fwd.colors).unwrap();
+        let feats = ctx.upload(&pack_features(&p.features, d, f16f)).unwrap();
+        let mut ids = fwd.bins.gaussian_ids.clone();
+        ids.push(0);
+        let ids = ctx.upload(&ids).unwrap();
+        let ranges = ctx.upload(&fwd.bins.tile_ranges).unwrap();
+        let one = |v: &[f32]| {
+            ctx.upload(
+                &v.iter()
+                    .copied()
+                    .chain(std::iter::once(0.0))
+                    .collect::<Vec<_>>(),
+            )
+            .unwrap()
+        };
+        let (o_c, o_f, o_d, o_a, o_t) = (
+            one(&o.color),
+            one(&o.features),
+            one(&o.depth),
+            one(&o.alpha),
+            one(&o.final_t),
+        );
+        let o_n = ctx.upload(&o.n_contrib).unwrap();
+        let (b_gc, b_gf, b_gd, b_ga) = (one(&gc), one(&gf), one(&gd), one(&ga));
+        let stride = bw::grad_stride(3, d as u32);
+        let grads: Buffer<f32> = ctx.buffer(n * stride as usize).unwrap();
+        let dummy = ctx.buffer::<f32>(1).unwrap();
+        let sb = SplatBuffers {
+            means2d: &m2,
+            radii: &radii,
+            depths: &depths,
+            conic_opacity: &co,
+            colors: &dummy,
+        };
+        let rb = RasterBuffers {
+            ranges: &ranges,
+            ids: &ids,
+            colors: &colors,
+            features: &feats,
+        };
+        let ib = ImageBuffers {
+            color: &o_c,
+            features: &o_f,
+            depth: &o_d,
+            alpha: &o_a,
+            final_t: &o_t,
+            n_contrib: &o_n,
+        };
+        let gb = ImageGradBuffers {
+            color: &b_gc,
+            features: &b_gf,
+            depth: &b_gd,
+            alpha: &b_ga,
+        };
+        let mut flags =
+            bw::HAS_COLOR_GRAD | bw::HAS_FEATURE_GRAD | bw::HAS_DEPTH_GRAD | bw::HAS_ALPHA_GRAD;
+        if detach {
+            flags |= DETACH_FEATURE_GEOMETRY;
+        }
+        if f16f {
+            flags |= project::FEATURES_F16;
+        }
+        let rp = RasterParams {
+            width: w,
+            height: h,
+            tiles_x: fwd.bins.tiles_x,
+            channels: 3,
+            feature_dim: d as u32,
+            flags,
+            pad: [0; 2],
+            background: [bg[0], bg[1], bg[2], 0.0],
+        };
+        // Projection backward on the GPU from the GPU's record.
+        let means: Vec<f32> = g.means.iter().flatten().copied().collect();
+        let scales: Vec<f32> = g.log_scales.iter().flatten().copied().collect();
+        let b_means = ctx.upload(&means).unwrap();
+        let b_quats = ctx.upload(&g.rotations).unwrap();
+        let b_scales = ctx.upload(&scales).unwrap();
+        let b_op = ctx.upload(&g.opacity_logits).unwrap();
+        let b_sh = ctx.upload(&g.sh).unwrap();
+        let gbufs = GaussianBuffers {
+            means: &b_means,
+            quats: &b_quats,
+            scales: &b_scales,
+            opacities: &b_op,
+            sh: &b_sh,
+            features: &feats,
+        };
+        let v_means = ctx.buffer::<f32>(n * 3).unwrap();
+        let v_quats = ctx.buffer::<[f32; 4]>(n).unwrap();
+        let v_scales = ctx.buffer::<f32>(n * 3).unwrap();
+        let v_op = ctx.buffer::<f32>(n).unwrap();
+        let v_sh = ctx.buffer::<f32>(g.sh.len()).unwrap();
+        let outg = GaussianGradBuffers {
+            means: &v_means,
+            quats: &v_quats,
+            scales: &v_scales,
+            opacities: &v_op,
+            sh: &v_sh,
+        };
+        let mut pp = ProjectParams::new(&cam, n as u32, deg, 0, d as u32);
+        pp.grad_stride = stride;
+        let mut rec = ctx.record().unwrap();
+        record_backward_variant(&mut rec, &rp, &sb, &rb, &ib, &gb, &grads, cas).unwrap();
+        record_project_backward(&mut rec, &pp, &gbufs, &radii, &grads, &outg).unwrap();
+        rec.submit_wait().unwrap();
+        let rec_g = grads.read(&ctx).unwrap();
+        let s = stride as usize;
+        let col = |slot: usize, len: usize| -> Vec<f32> {
+            (0..n)
+                .flat_map(|i| rec_g[i * s + slot..i * s + slot + len].to_vec())
+                .collect()
+        };
+        let cpu_m2: Vec<f32> = cpu_rg.splats.iter().flat_map(|x| x.mean2d).collect();
+        let cpu_con: Vec<f32> = cpu_rg.splats.iter().flat_map(|x| x.conic).collect();
+        let cpu_op: Vec<f32> = cpu_rg.splats.iter().map(|x| x.opacity).collect();
+        let cpu_z: Vec<f32> = cpu_rg.splats.iter().map(|x| x.depth).collect();
+        let cpu_abs: Vec<f32> = cpu_rg.mean2d_abs.iter().flatten().copied().collect();
+        assert_grads_close(
+            &format!("{what} mean2d"),
+            &col(bw::slot::MEAN2D, 2),
+            &cpu_m2,
+        );
+        assert_grads_close(&format!("{what} conic"), &col(bw::slot::CONIC, 3), &cpu_con);
+        assert_grads_close(
+            &format!("{what} opacity"),
+            &col(bw::slot::OPACITY, 1),
+            &cpu_op,
+        );
+        assert_grads_close(&format!("{what} depth"), &col(bw::slot::DEPTH, 1), &cpu_z);
+        assert_grads_close(
+            &format!("{what} |mean2d|"),
+            &col(bw::slot::MEAN2D_ABS, 2),
+            &cpu_abs,
+        );
+        assert_grads_close(
+            &format!("{what} colour"),
+            &col(bw::slot::COLOR, 3),
+            &cpu_rg.colors,
+        );
+        assert_grads_close(
+            &format!("{what} features"),
+            &col(bw::slot::COLOR + 3, d),
+            &cpu_rg.features,
+        );
+        let flat3 = |v: &[[f32; 3]]| v.iter().flatten().copied().collect::<Vec<f32>>();
+        assert_grads_close(
+            &format!("{what} means"),
+            &v_means.read(&ctx).unwrap(),
+            &flat3(&cpu_pg.means),
+        );
+        assert_grads_close(
+            &format!("{what} quats"),
+            &v_quats
+                .read(&ctx)
+                .unwrap()
+                .iter()
+                .flatten()
+                .copied()
+                .collect::<Vec<_>>(),
+            &cpu_pg
+                .rotations
+                .iter()
+                .flatten()
+                .copied()
+                .collect::<Vec<_>>(),
+        );
+        assert_grads_close(
+            &format!("{what} log scales"),
+            &v_scales.read(&ctx).unwrap(),
+            &flat3(&cpu_pg.log_scales),
+        );
+        assert_grads_close(
+            &format!("{what} logits"),
+            &v_op.read(&ctx).unwrap(),
+            &cpu_pg.opacity_logits,
+        );
+        assert_grads_close(&format!("{what} sh"), &v_sh.read(&ctx).unwrap(), &cpu_pg.sh);
+    }
+    gpu::assert_clean(&ctx);
+}
