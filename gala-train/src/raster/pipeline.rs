@@ -656,6 +656,18 @@ impl GpuRasterizer {
         grads: &OutputGrads<'_, f32>,
         detach_feature_geometry: bool,
     ) -> Result<ParamGrads<f32>> {
+        self.backward_on_device(scene, grads, detach_feature_geometry)?;
+        self.read_grads(scene)
+    }
+
+    /// [`GpuRasterizer::backward`] leaving the gradients on the device (see
+    /// [`GpuRasterizer::device_grads`]; a trainer's optimiser kernels read them there).
+    pub fn backward_on_device(
+        &mut self,
+        scene: &GpuScene,
+        grads: &OutputGrads<'_, f32>,
+        detach_feature_geometry: bool,
+    ) -> Result<()> {
         let last = self
             .last
             .filter(|l| l.n == scene.n)
@@ -772,6 +784,41 @@ impl GpuRasterizer {
             )?;
         }
         rec.submit_wait()?;
+        Ok(())
+    }
+
+    /// The gradient buffers of the last backward: the compositor's per-Gaussian record
+    /// (`[N][backward::grad_stride(3, D)]`, slots in `backward::slot`; features at
+    /// `slot::COLOR + 3`) and the parameter gradients.
+    pub fn device_grads(&self) -> Option<(&Buffer<f32>, GaussianGradBuffers<'_>)> {
+        let ws = &self.ws;
+        Some((
+            ws.raster_grads.buf.as_ref()?,
+            GaussianGradBuffers {
+                means: ws.g_means.buf.as_ref()?,
+                quats: ws.g_quats.buf.as_ref()?,
+                scales: ws.g_scales.buf.as_ref()?,
+                opacities: ws.g_opacities.buf.as_ref()?,
+                sh: ws.g_sh.buf.as_ref()?,
+            },
+        ))
+    }
+
+    /// Reads the gradients of the last backward for `scene` back to the host.
+    pub fn read_grads(&self, scene: &GpuScene) -> Result<ParamGrads<f32>> {
+        let ctx = &self.ctx;
+        let n = scene.n as usize;
+        let d = scene.feature_dim as usize;
+        let k = ((scene.sh_degree + 1) * (scene.sh_degree + 1)) as usize;
+        let stride = backward::grad_stride(3, scene.feature_dim) as usize;
+        let (rg, out) = self
+            .device_grads()
+            .ok_or_else(|| Error::invalid("read_grads before backward"))?;
+        if rg.len() < n * stride {
+            return Err(Error::invalid(
+                "read_grads: scene differs from the last backward",
+            ));
+        }
         let rec_host = rg.read_range(ctx, 0, n * stride)?;
         let slot = |i: usize, s: usize| rec_host[i * stride + s];
         use backward::slot;
