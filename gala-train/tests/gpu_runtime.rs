@@ -233,3 +233,43 @@ fn validation_messages_are_captured() {
     assert!(msgs.iter().any(|m| m.contains("00912")), "{msgs:?}");
     gpu::assert_clean(&ctx);
 }
+
+#[test]
+fn device_choice_by_name_and_pipeline_cache_on_disk() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let name = ctx.info().name.clone();
+    let k = ctx.kernel::<Saxpy>(shaders::SAXPY, "main", 2).unwrap();
+    drop(k);
+    drop(ctx);
+    // test_context pointed XDG_CACHE_HOME at a private directory; dropping the context
+    // saved the driver's pipeline cache there.
+    let cache =
+        std::path::PathBuf::from(std::env::var_os("XDG_CACHE_HOME").unwrap()).join("gala-train");
+    let saved = std::fs::read_dir(&cache)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .any(|e| e.file_name().to_string_lossy().starts_with("pipelines-"));
+    assert!(saved, "no pipeline cache in {}", cache.display());
+    // A substring of the device's name picks it; a name that matches nothing is a
+    // NoVulkan error listing what exists.
+    let sub: String = name.chars().take(4).collect();
+    let opts = gpu::ContextOptions {
+        validation: true,
+        device: Some(sub.to_lowercase()),
+        ..Default::default()
+    };
+    let ctx = gpu::Context::with_options(&opts).unwrap();
+    assert_eq!(ctx.info().name, name);
+    gpu::assert_clean(&ctx);
+    let opts = gpu::ContextOptions {
+        device: Some("no-such-device-xyz".into()),
+        ..Default::default()
+    };
+    match gpu::Context::with_options(&opts) {
+        Err(gala_train::Error::NoVulkan(m)) => assert!(m.contains(&name), "{m}"),
+        Err(e) => panic!("wrong error: {e}"),
+        Ok(_) => panic!("a device matched no-such-device-xyz"),
+    }
+}
