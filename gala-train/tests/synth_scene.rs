@@ -283,9 +283,19 @@ fn default_scene_is_consistent() {
                 .map(|o| o["category"].as_str().unwrap().to_string())
                 .unwrap();
             let f = &lf.features[id as usize * 512..(id as usize + 1) * 512];
-            let c: f32 = f.iter().zip(e.get(&cat).unwrap()).map(|(a, b)| a * b).sum();
+            let dot =
+                |p: &str| -> f32 { f.iter().zip(e.get(p).unwrap()).map(|(a, b)| a * b).sum() };
+            // Image features sit ~0.3 from their text (the modality gap) and nearer to it
+            // than to any other phrase of the table.
+            let c = dot(&cat);
+            let nearest = e
+                .map
+                .keys()
+                .max_by(|a, b| dot(a).total_cmp(&dot(b)))
+                .unwrap()
+                .clone();
             total += 1;
-            if cnt * 10 >= px.len() * 8 && c > 0.7 {
+            if cnt * 10 >= px.len() * 8 && c > 0.25 && c < 0.5 && nearest == cat {
                 good += 1;
             }
         }

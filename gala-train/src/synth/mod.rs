@@ -318,6 +318,12 @@ pub fn generate(cfg: &SynthConfig, out: &Path, progress: bool) -> Result<SynthSu
         b.finish_and_clear();
     }
 
+    let gap = {
+        let mut r = Rng::fork(cfg.seed, 6);
+        let mut v: Vec<f32> = (0..cfg.dim).map(|_| r.normal()).collect();
+        sam::normalize(&mut v);
+        v
+    };
     let img_dir = out.join("images");
     let lf_dir = out.join("language_features");
     let emb_of = |id: u16| table[&category_of(&scene, id)].clone();
@@ -331,7 +337,7 @@ pub fn generate(cfg: &SynthConfig, out: &Path, progress: bool) -> Result<SynthSu
             parts: &r.parts,
         };
         let mut rng = Rng::fork(cfg.seed, 100 + i as u64);
-        let lf = sam::language_features(&truth, cfg.dim, &emb_of, &mut rng);
+        let lf = sam::language_features(&truth, cfg.dim, &emb_of, &gap, &mut rng);
         crate::data::langsplat::write_features(&lf_dir, &name(i), &lf)?;
         let inst: Vec<u8> = r.ids.iter().map(|&v| v.min(255) as u8).collect();
         let png = crate::data::images::encode_png(cfg.width, cfg.height, 1, &inst)?;
@@ -546,7 +552,8 @@ pub fn generate(cfg: &SynthConfig, out: &Path, progress: bool) -> Result<SynthSu
                                          (default, s, m, l), -1 = no mask; flaws: eroded\n\
                                          borders, merges, splits, missed tiny regions\n\
          language_features/<stem>_f.npy  [N,{dim}] float32 unit mask features\n\
-                                         (category embedding + view noise)\n\
+                                         (category embedding + noise, plus a\n\
+                                         shared image-modality offset as in CLIP)\n\
          embeddings.json                 query table: categories, stuff, nouns, negatives\n\
          label/frame_XXXXX.json          LERF-OVS labels (every {le}th view from the 3rd)\n\
          gt/points.labels.ply            labelled surface points (ScanNet layout; label k =\n\

@@ -194,12 +194,20 @@ pub fn normalize(v: &mut [f32]) {
     v.iter_mut().for_each(|x| *x /= n);
 }
 
+/// Weight of the category text embedding in a mask feature.
+pub const TEXT_WEIGHT: f32 = 0.35;
+/// Weight of the shared image-modality direction (CLIP's modality gap: image features sit
+/// far from every text, so matching image–text cosines are ≈ 0.3, not ≈ 1).
+pub const GAP_WEIGHT: f32 = 0.9;
+
 /// Builds the four LangSplat levels of one view. `emb(id)` is the category embedding of an
-/// instance id (unit, `dim` long).
+/// instance id (unit, `dim` long); `gap` the unit image-modality direction. A mask's
+/// feature is `unit(0.35·(content embedding + noise) + 0.9·gap + drift)`.
 pub fn language_features(
     t: &PixelTruth,
     dim: usize,
     emb: &dyn Fn(u16) -> Vec<f32>,
+    gap: &[f32],
     rng: &mut Rng,
 ) -> LanguageFeatures {
     let n = t.w * t.h;
@@ -218,7 +226,9 @@ pub fn language_features(
             }
             let scale = r.sigma / (dim as f32).sqrt();
             for (k, a) in f.iter_mut().enumerate() {
-                *a += scale * rng.normal() + 0.12 * drift[k];
+                *a = TEXT_WEIGHT * (*a + scale * rng.normal())
+                    + GAP_WEIGHT * gap[k]
+                    + 0.05 * drift[k];
             }
             normalize(&mut f);
             features.extend_from_slice(&f);
