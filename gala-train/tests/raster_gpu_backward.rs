@@ -118,8 +118,6 @@ fn assert_grads_close(what: &str, gpu: &[f32], cpu: &[f32]) {
 }
 
 #[test]
-#[ignore = "needs gpu/context.rs to enable vulkanMemoryModelDeviceScope: naga's storage atomics \
-            use Device scope (docs/rasterizer.md); passes with that one-line change"]
 fn backward_matches_cpu_twin() {
     use gala_train::raster::backward::{self as bw, record_backward_variant, ImageGradBuffers};
     use gala_train::raster::forward::DETACH_FEATURE_GEOMETRY;
