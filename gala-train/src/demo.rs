@@ -54,8 +54,12 @@ pub struct DemoOptions {
     pub stage2_steps: u32,
     /// Stage-2 pixels per step.
     pub stage2_batch: u32,
+    /// Stage-2 learning rate (the paper's 1e-3 is for 15k steps; the demo runs hundreds).
+    pub stage2_lr: f32,
     /// SfM points sampled per synthetic view (density of the initialisation).
     pub points_per_view: u32,
+    /// Fail when the Vulkan validation layer (enabled on `ctx`) reported anything.
+    pub validate: bool,
 }
 
 impl Default for DemoOptions {
@@ -67,7 +71,9 @@ impl Default for DemoOptions {
             instance_pixels: 8192,
             stage2_steps: 300,
             stage2_batch: 1024,
+            stage2_lr: 5e-3,
             points_per_view: 600,
+            validate: false,
         }
     }
 }
@@ -127,8 +133,9 @@ struct View {
     labelled: bool,
 }
 
-/// Runs the demo; returns what it measured (also written to `out/report.json`).
-pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport> {
+/// Runs the demo on the Vulkan device of `ctx`; returns what it measured (also written to
+/// `out/report.json`).
+pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
     let out = &opts.out;
     let mut clock = std::time::Instant::now();
     let mut seconds = [0f64; 4];
@@ -166,7 +173,7 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport> {
     }
 
     lap(0);
-    let mut gpu = GpuRasterizer::new(Context::new()?);
+    let mut gpu = GpuRasterizer::new(ctx);
     let device = gpu.ctx().info().name.clone();
     eprintln!("vulkan device: {device}; {} Gaussians", g.len());
     let renders = out.join("renders");
@@ -230,6 +237,7 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport> {
     let s2cfg = Stage2Config {
         steps: opts.stage2_steps,
         batch: opts.stage2_batch,
+        lr: opts.stage2_lr,
         seed: opts.seed,
         ..Default::default()
     };

@@ -33,7 +33,7 @@ pub fn run(args: Args) -> crate::Result<()> {
         stage2_batch: args.stage2_batch,
         ..Default::default()
     };
-    let r = run_demo(&opts)?;
+    let r = run_demo(&opts, crate::gpu::Context::new()?)?;
     println!(
         "demo on {}: {} Gaussians, {} training / {} held-out views",
         r.device, r.gaussians, r.views.0, r.views.1

@@ -1,0 +1,89 @@
+//! The demo pipeline end to end on a small budget: synth → instance field through the
+//! Vulkan rasterizer → stage 2 → .gala (f32, int8) → gala-infer queries → LERF-OVS 2D.
+//! Asserts that each stage learns and that quantization does not change the answers.
+
+use gala_train::demo::{run_demo, DemoOptions};
+use gala_train::eval::lerf_ovs;
+
+#[test]
+fn demo_pipeline_learns_and_quantizes() {
+    let Some(ctx) = gala_train::gpu::test_context() else {
+        return;
+    };
+    let dir = std::env::temp_dir().join(format!("gala-e2e-{}", std::process::id()));
+    let opts = DemoOptions {
+        out: dir.clone(),
+        seed: 3,
+        instance_steps: 120,
+        instance_pixels: 4096,
+        stage2_steps: 120,
+        stage2_batch: 512,
+        points_per_view: 400,
+        validate: true,
+        ..Default::default()
+    };
+    let r = run_demo(&opts, ctx).expect("demo runs");
+    // The contrast loss falls by at least a third; stage 2's loss by half.
+    assert!(
+        r.instance_loss.1 < 0.67 * r.instance_loss.0,
+        "instance loss {:?}",
+        r.instance_loss
+    );
+    assert!(
+        r.stage2_loss.1 < 0.5 * r.stage2_loss.0,
+        "stage-2 loss {:?}",
+        r.stage2_loss
+    );
+    // Far above a relevancy that knows nothing: uniform noise maps on the same labels.
+    let labels = gala_train::data::lerf::read_label_dir(dir.join("scene/label")).unwrap();
+    let mut rng = gala_train::synth::rng::Rng::new(9);
+    let noise = lerf_ovs::evaluate(&labels, lerf_ovs::MASK_THRESH, |_, _| {
+        let (w, h) = (160, 120);
+        Ok(lerf_ovs::Relevancy {
+            w,
+            h,
+            levels: vec![(0..w * h).map(|_| rng.f32()).collect()],
+        })
+    })
+    .unwrap();
+    eprintln!(
+        "mIoU {:.3} mAcc {:.3}; noise maps: mIoU {:.3} mAcc {:.3}",
+        r.miou, r.macc, noise.miou, noise.macc
+    );
+    assert!(
+        r.miou > 0.1 && r.miou > 2.0 * noise.miou,
+        "mIoU {} vs noise {}",
+        r.miou,
+        noise.miou
+    );
+    assert!(
+        r.macc > 1.5 * noise.macc,
+        "mAcc {} vs noise {}",
+        r.macc,
+        noise.macc
+    );
+    // int8 answers the same queries: mIoU within 0.02, file ≤ 0.3× the f32 one.
+    assert!(
+        (r.miou - r.miou_int8).abs() < 0.02,
+        "{} vs {}",
+        r.miou,
+        r.miou_int8
+    );
+    assert!(
+        r.model_bytes.1 * 10 <= r.model_bytes.0 * 3,
+        "{:?}",
+        r.model_bytes
+    );
+    for f in [
+        "model.gala",
+        "model-int8.gala",
+        "metrics-f32.json",
+        "report.json",
+        "head.safetensors",
+    ] {
+        assert!(dir.join(f).is_file(), "{f} missing");
+    }
+    let bytes = std::fs::read(dir.join("model.gala")).unwrap();
+    gala_formats::Model::decode(&bytes).expect("the exported model decodes");
+    let _ = std::fs::remove_dir_all(&dir);
+}
