@@ -6,13 +6,13 @@
 //! before the Gaussian that would take its transmittance below 1e-4.
 
 pub mod backward;
+pub mod bench;
 pub mod forward;
+pub mod pipeline;
+pub mod points;
 pub mod project;
 pub mod reference;
 pub mod sort;
-pub mod pipeline;
-pub mod points;
-pub mod bench;
 
 /// Tile edge in pixels; tiles are `TILE_SIZE × TILE_SIZE`.
 pub const TILE_SIZE: u32 = 16;
