@@ -2,7 +2,9 @@
 //! Vulkan device unless GALA_REQUIRE_VULKAN=1.
 
 use gala_train::gpu;
-use gala_train::raster::sort::{self, RadixSort, Scan, SortBuffers};
+use gala_train::raster::sort::{self, RadixSort, Scan, SortBuffers, SortVariant};
+
+const VARIANTS: [SortVariant; 2] = [SortVariant::Digit4, SortVariant::Digit8];
 
 /// xorshift64*: deterministic pseudo-random words.
 struct Rng(u64);
@@ -40,14 +42,17 @@ fn sort_matches_stable_cpu_sort_for_awkward_sizes() {
     let Some(ctx) = gpu::test_context() else {
         return;
     };
-    for (i, &n) in [0usize, 1, 2, 63, 64, 65, 1000, 4097, 70_001]
-        .iter()
-        .enumerate()
-    {
-        let (hi, lo, vals) = keys(n, 300, 7 + i as u64);
-        let got = sort::sort_pairs_gpu(&ctx, &hi, &lo, &vals, sort::bits_for(299)).unwrap();
-        let want = sort::sort_pairs_cpu(&hi, &lo, &vals);
-        assert!(got == want, "n={n}");
+    for v in VARIANTS {
+        for (i, &n) in [0usize, 1, 2, 63, 64, 65, 255, 257, 1000, 4097, 70_001]
+            .iter()
+            .enumerate()
+        {
+            let (hi, lo, vals) = keys(n, 300, 7 + i as u64);
+            let got =
+                sort::sort_pairs_gpu_with(&ctx, &hi, &lo, &vals, sort::bits_for(299), v).unwrap();
+            let want = sort::sort_pairs_cpu(&hi, &lo, &vals);
+            assert!(got == want, "n={n} {v:?}");
+        }
     }
     gpu::assert_clean(&ctx);
 }
@@ -62,9 +67,11 @@ fn sort_two_million_keys_full_64_bits() {
     let hi: Vec<u32> = (0..n).map(|_| r.next()).collect();
     let lo: Vec<u32> = (0..n).map(|_| r.next()).collect();
     let vals: Vec<u32> = (0..n).map(|_| r.next()).collect();
-    let got = sort::sort_pairs_gpu(&ctx, &hi, &lo, &vals, 32).unwrap();
     let want = sort::sort_pairs_cpu(&hi, &lo, &vals);
-    assert!(got == want);
+    for v in VARIANTS {
+        let got = sort::sort_pairs_gpu_with(&ctx, &hi, &lo, &vals, 32, v).unwrap();
+        assert!(got == want, "{v:?}");
+    }
     gpu::assert_clean(&ctx);
 }
 

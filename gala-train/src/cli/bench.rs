@@ -12,6 +12,22 @@ pub enum Command {
     /// The GPU rasterizer vs the multithreaded CPU twin: forward and forward+backward time,
     /// pixel–Gaussian pairs per second, device memory.
     Raster(RasterArgs),
+    /// The GPU radix sort (both kernel variants) vs a stable CPU sort.
+    Sort(SortArgs),
+}
+
+/// Flags of `gala-train bench sort`.
+#[derive(clap::Args, Debug)]
+pub struct SortArgs {
+    /// Pairs to sort (comma-separated; `k`/`M` suffixes allowed).
+    #[arg(long, default_value = "100k,1M", value_delimiter = ',', value_parser = parse_count)]
+    pub sizes: Vec<usize>,
+    /// Tile-id bits in the keys' high word (1200 tiles at 640×480 → 11).
+    #[arg(long, default_value_t = 11)]
+    pub hi_bits: u32,
+    /// Repetitions (the best is reported).
+    #[arg(long, default_value_t = 5)]
+    pub iters: usize,
 }
 
 /// Flags of `gala-train bench raster`.
@@ -74,6 +90,16 @@ fn parse_res(s: &str) -> std::result::Result<(u32, u32), String> {
 /// Runs `gala-train bench ...`.
 pub fn run(cmd: Command) -> Result<()> {
     match cmd {
+        Command::Sort(a) => {
+            let ctx = crate::gpu::Context::new()?;
+            for &n in &a.sizes {
+                if n > u32::MAX as usize / 2 {
+                    return Err(Error::invalid("--sizes: too many pairs"));
+                }
+                bench::run_sort_bench(&ctx, n, a.hi_bits.min(32), a.iters)?;
+            }
+            Ok(())
+        }
         Command::Raster(a) => {
             let mut sizes = a.sizes.clone();
             if a.large && !sizes.contains(&1_000_000) {

@@ -284,3 +284,90 @@ fn print_row(r: &BenchRow) {
         r.gpu_scene_bytes_per_gaussian,
     );
 }
+
+/// One row of `gala-train bench sort`.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct SortBenchRow {
+    /// Pairs sorted.
+    pub n: usize,
+    /// Tile-id bits of the keys' high word.
+    pub hi_bits: u32,
+    /// Best GPU time of the 4-bit variant, ms (timestamps).
+    pub gpu_digit4_ms: f64,
+    /// Best GPU time of the 8-bit variant, ms (timestamps).
+    pub gpu_digit8_ms: f64,
+    /// Best time of the CPU twin (stable `sort_by_key` on one thread), ms.
+    pub cpu_ms: f64,
+}
+
+/// Sorts `n` rasterizer-like keys (`hi_bits` tile bits, positive f32 depths) with both GPU
+/// variants and the CPU twin, `iters` times each interleaved, reporting the best of each
+/// (the machine is shared; the minimum is the least disturbed run).
+pub fn run_sort_bench(
+    ctx: &crate::gpu::Context,
+    n: usize,
+    hi_bits: u32,
+    iters: usize,
+) -> Result<SortBenchRow> {
+    use super::sort::{self, RadixSort, SortBuffers, SortVariant};
+    let mut s = 0x9e37_79b9_7f4a_7c15u64;
+    let mut next = move || {
+        s ^= s >> 12;
+        s ^= s << 25;
+        s ^= s >> 27;
+        (s.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 32) as u32
+    };
+    let mask = if hi_bits >= 32 {
+        u32::MAX
+    } else {
+        (1u32 << hi_bits) - 1
+    };
+    let hi: Vec<u32> = (0..n).map(|_| next() & mask).collect();
+    let lo: Vec<u32> = (0..n)
+        .map(|_| (0.01 + (next() >> 8) as f32 * 1e-5).to_bits())
+        .collect();
+    let vals: Vec<u32> = (0..n as u32).collect();
+    let sorts = [
+        RadixSort::with_variant(ctx, n as u32, SortVariant::Digit4)?,
+        RadixSort::with_variant(ctx, n as u32, SortVariant::Digit8)?,
+    ];
+    let (bh, bl, bv) = (ctx.upload(&hi)?, ctx.upload(&lo)?, ctx.upload(&vals)?);
+    let mut best = [f64::MAX; 3];
+    for _ in 0..iters.max(1) {
+        for (k, srt) in sorts.iter().enumerate() {
+            bh.write(ctx, &hi)?;
+            bl.write(ctx, &lo)?;
+            bv.write(ctx, &vals)?;
+            let mut rec = ctx.record()?;
+            rec.timestamp("a");
+            let bufs = SortBuffers {
+                hi: &bh,
+                lo: &bl,
+                vals: &bv,
+            };
+            srt.record(&mut rec, &bufs, n as u32, hi_bits, 32)?;
+            rec.timestamp("b");
+            best[k] = best[k].min(rec.submit_wait()?.total());
+        }
+        let t = Instant::now();
+        std::hint::black_box(sort::sort_pairs_cpu(&hi, &lo, &vals));
+        best[2] = best[2].min(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let row = SortBenchRow {
+        n,
+        hi_bits,
+        gpu_digit4_ms: best[0],
+        gpu_digit8_ms: best[1],
+        cpu_ms: best[2],
+    };
+    println!(
+        "sort N={:>9} hi_bits={:>2} | gpu 4-bit {:>8.1} ms  8-bit {:>8.1} ms | cpu stable sort {:>8.1} ms | {:.1} Mkeys/s best gpu",
+        row.n,
+        row.hi_bits,
+        row.gpu_digit4_ms,
+        row.gpu_digit8_ms,
+        row.cpu_ms,
+        n as f64 / row.gpu_digit4_ms.min(row.gpu_digit8_ms) / 1e3
+    );
+    Ok(row)
+}

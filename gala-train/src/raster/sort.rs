@@ -4,7 +4,9 @@
 //! Design (lavapipe-first, portable): 4-bit digits; each thread owns a contiguous run of
 //! 64 elements and counts its digits privately (`sort_count`); one exclusive scan over the
 //! digit-major histogram `hist[digit · runs + run]` (`sort_scan`) gives each run's first
-//! slot per digit; the scatter walks the run in order (`sort_scatter`). Every step is
+//! slot per digit; the scatter walks the run in order (`sort_scatter`). An 8-bit-digit
+//! variant with 256-key runs halves the passes but measured slower at ≥ 1M keys on
+//! lavapipe ([`SortVariant`]). Every step is
 //! deterministic and stable, so the result equals a stable CPU sort exactly. No shared
 //! memory (slow on lavapipe, DESIGN §7) and no subgroup size is assumed.
 
@@ -139,6 +141,48 @@ pub struct SortBuffers<'a> {
     pub vals: &'a Buffer<u32>,
 }
 
+/// Digit width and run length of the sort kernels; both give identical results.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SortVariant {
+    /// 4-bit digits, 64 keys per thread (`sort_count`/`sort_scatter`): 16 private
+    /// counters, many threads — for GPUs.
+    Digit4,
+    /// 8-bit digits, 256 keys per thread (`sort_count8`/`sort_scatter8`): half the passes
+    /// but 256 private counters per thread. Measured on lavapipe (`gala-train bench sort`,
+    /// best of 5): 8.9 vs 10.2 ms at 100k keys, but 168 vs 148 ms at 1M and 415 vs 278 ms
+    /// at 2M, so it is not the default anywhere; kept, tested, for devices where it wins.
+    Digit8,
+}
+
+impl SortVariant {
+    /// The variant for a device (4-bit everywhere until a device measures otherwise);
+    /// `GALA_SORT_VARIANT=4|8` overrides.
+    pub fn for_device(_info: &gpu::DeviceInfo) -> SortVariant {
+        match std::env::var("GALA_SORT_VARIANT").as_deref() {
+            Ok("8") => SortVariant::Digit8,
+            _ => SortVariant::Digit4,
+        }
+    }
+    fn bits(self) -> u32 {
+        match self {
+            SortVariant::Digit4 => 4,
+            SortVariant::Digit8 => 8,
+        }
+    }
+    fn run(self) -> u32 {
+        match self {
+            SortVariant::Digit4 => RUN,
+            SortVariant::Digit8 => 256,
+        }
+    }
+    fn shaders(self) -> (&'static [u32], &'static [u32]) {
+        match self {
+            SortVariant::Digit4 => (gpu::shaders::SORT_COUNT, gpu::shaders::SORT_SCATTER),
+            SortVariant::Digit8 => (gpu::shaders::SORT_COUNT8, gpu::shaders::SORT_SCATTER8),
+        }
+    }
+}
+
 /// Scratch for sorting up to `capacity` pairs.
 pub struct RadixSort {
     tmp_hi: Buffer<u32>,
@@ -147,14 +191,20 @@ pub struct RadixSort {
     hist: Buffer<u32>,
     scan: Scan,
     capacity: u32,
+    variant: SortVariant,
 }
 
 impl RadixSort {
     /// Scratch for up to `capacity` pairs: 3 temporary words per pair plus 1/4 word of
     /// histogram.
     pub fn new(ctx: &Context, capacity: u32) -> Result<RadixSort> {
+        RadixSort::with_variant(ctx, capacity, SortVariant::for_device(ctx.info()))
+    }
+
+    /// Scratch for a given kernel variant (tests check both on any device).
+    pub fn with_variant(ctx: &Context, capacity: u32, variant: SortVariant) -> Result<RadixSort> {
         let cap = capacity.max(1);
-        let hist_len = 16 * cap.div_ceil(RUN);
+        let hist_len = (1u32 << variant.bits()) * cap.div_ceil(variant.run());
         Ok(RadixSort {
             tmp_hi: ctx.buffer_uninit(cap as usize)?,
             tmp_lo: ctx.buffer_uninit(cap as usize)?,
@@ -162,12 +212,18 @@ impl RadixSort {
             hist: ctx.buffer_uninit(hist_len as usize)?,
             scan: Scan::new(ctx, hist_len)?,
             capacity: cap,
+            variant,
         })
     }
 
     /// Largest `n` this scratch sorts.
     pub fn capacity(&self) -> u32 {
         self.capacity
+    }
+
+    /// The kernel variant in use.
+    pub fn variant(&self) -> SortVariant {
+        self.variant
     }
 
     /// Device bytes of scratch.
@@ -200,15 +256,17 @@ impl RadixSort {
             return Ok(());
         }
         let ctx = rec.ctx();
-        let count = ctx.kernel::<SortParams>(gpu::shaders::SORT_COUNT, "main", 3)?;
-        let scatter = ctx.kernel::<SortParams>(gpu::shaders::SORT_SCATTER, "main", 7)?;
-        let runs = n.div_ceil(RUN);
+        let (count_spv, scatter_spv) = self.variant.shaders();
+        let count = ctx.kernel::<SortParams>(count_spv, "main", 3)?;
+        let scatter = ctx.kernel::<SortParams>(scatter_spv, "main", 7)?;
+        let runs = n.div_ceil(self.variant.run());
+        let bins = 1u32 << self.variant.bits();
         let groups = gpu::groups_for(runs, 64);
         let mut passes = vec![];
-        for s in (0..lo_bits.min(32)).step_by(4) {
+        for s in (0..lo_bits.min(32)).step_by(self.variant.bits() as usize) {
             passes.push((s, 0u32));
         }
-        for s in (0..hi_bits.min(32)).step_by(4) {
+        for s in (0..hi_bits.min(32)).step_by(self.variant.bits() as usize) {
             passes.push((s, 1u32));
         }
         let primary = [bufs.hi, bufs.lo, bufs.vals];
@@ -231,7 +289,7 @@ impl RadixSort {
                 &p,
                 groups,
             )?;
-            self.scan.record(rec, &self.hist, 16 * runs)?;
+            self.scan.record(rec, &self.hist, bins * runs)?;
             rec.dispatch(
                 &scatter,
                 &[
@@ -276,6 +334,25 @@ pub fn sort_pairs_gpu(
     vals: &[u32],
     hi_bits: u32,
 ) -> Result<(Vec<u32>, Vec<u32>, Vec<u32>)> {
+    sort_pairs_gpu_with(
+        ctx,
+        hi,
+        lo,
+        vals,
+        hi_bits,
+        SortVariant::for_device(ctx.info()),
+    )
+}
+
+/// [`sort_pairs_gpu`] with an explicit kernel variant.
+pub fn sort_pairs_gpu_with(
+    ctx: &Context,
+    hi: &[u32],
+    lo: &[u32],
+    vals: &[u32],
+    hi_bits: u32,
+    variant: SortVariant,
+) -> Result<(Vec<u32>, Vec<u32>, Vec<u32>)> {
     let n = hi.len();
     if lo.len() != n || vals.len() != n {
         return Err(crate::Error::invalid(
@@ -283,7 +360,7 @@ pub fn sort_pairs_gpu(
         ));
     }
     let (bh, bl, bv) = (ctx.upload(hi)?, ctx.upload(lo)?, ctx.upload(vals)?);
-    let sort = RadixSort::new(ctx, n as u32)?;
+    let sort = RadixSort::with_variant(ctx, n as u32, variant)?;
     let mut rec = ctx.record()?;
     let bufs = SortBuffers {
         hi: &bh,
