@@ -4,7 +4,9 @@
 //!
 //! - `cv2.fillPoly(mask, [pts], 1)` with the default `LINE_8`, `shift = 0`: every edge is
 //!   drawn with the 8-connected Bresenham `Line` (left to right), then the interior is
-//!   scan-filled in 16.16 fixed point (`FillEdgeCollection`, OpenCV 4.x `drawing.cpp`).
+//!   scan-filled in 16.16 fixed point (`CollectPolyEdges` + `FillEdgeCollection`). The
+//!   fill changed in OpenCV 4.8 ([`FillRule`]); both rules are checked bit for bit against
+//!   the real libraries (`tests/eval_opencv_fixtures.rs`).
 //! - `cv2.filter2D(src, -1, ones(30,30)/900)`: correlation with the anchor at the kernel
 //!   centre `(15, 15)`, `BORDER_REFLECT_101`. OpenCV evaluates this 900-tap kernel by DFT
 //!   in float32; we sum exactly (f64 integral image) and round once, so values agree with
@@ -143,6 +145,26 @@ struct Edge {
 /// `cv2.fillPoly(mask, [pts], color)` for one polygon with integer vertices, `LINE_8`,
 /// `shift = 0` (OpenCV 4.x `CollectPolyEdges` + `FillEdgeCollection`).
 pub fn fill_poly(m: &mut Mask, pts: &[(i32, i32)], color: u8) {
+    fill_poly_with(m, pts, color, FillRule::default())
+}
+
+/// Which OpenCV `fillPoly` rasterisation to reproduce: it changed in OpenCV 4.8 (and
+/// again in 5.x). Both were checked bit for bit against the real libraries.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum FillRule {
+    /// OpenCV ≤ 4.7 (checked against 4.5.5, 4.6.0, 4.7.0): edges from the unclipped
+    /// vertices, spans `[ceil(x_l), floor(x_r)]`. LangSplat's environment (Python 3.7,
+    /// conda-forge `opencv` unpinned) resolves to one of these; the default.
+    #[default]
+    OpenCv47,
+    /// OpenCV 4.8 – 4.x (checked against 4.8.0 and 4.10.0): unclipped edges offset by ½,
+    /// edges leaving the image rebuilt from their clipped endpoints, spans
+    /// `[floor(x_l), floor(x_r)]`.
+    OpenCv48,
+}
+
+/// [`fill_poly`] with an explicit OpenCV version rule.
+pub fn fill_poly_with(m: &mut Mask, pts: &[(i32, i32)], color: u8, rule: FillRule) {
     let n = pts.len();
     if n == 0 {
         return;
@@ -157,8 +179,10 @@ pub fn fill_poly(m: &mut Mask, pts: &[(i32, i32)], color: u8) {
         let mut t0 = ((pt0 + (XY_ONE >> 1)) >> XY_SHIFT, pt0y);
         let mut t1 = ((pt1 + (XY_ONE >> 1)) >> XY_SHIFT, pt1y);
         line8(m, t0, t1, color);
-        let (mut c0y, mut c1y) = (pt0y, pt1y);
-        if !(0..w).contains(&t0.0)
+        let (mut c0x, mut c1x, mut c0y, mut c1y) = (pt0, pt1, pt0y, pt1y);
+        if rule == FillRule::OpenCv47 {
+            // Edges straight from the (unclipped) vertices.
+        } else if !(0..w).contains(&t0.0)
             || !(0..w).contains(&t1.0)
             || !(0..h).contains(&t0.1)
             || !(0..h).contains(&t1.1)
@@ -167,13 +191,18 @@ pub fn fill_poly(m: &mut Mask, pts: &[(i32, i32)], color: u8) {
             clip_line(w, h, &mut t0, &mut t1);
             t0 = (t0.0 as i32 as i64, t0.1 as i32 as i64);
             t1 = (t1.0 as i32 as i64, t1.1 as i32 as i64);
+            // "use clipped endpoints to create a more accurate PolyEdge" (OpenCV ≥ 4.7).
             if t0.1 != t1.1 {
                 c0y = t0.1;
                 c1y = t1.1;
+                c0x = t0.0 << XY_SHIFT;
+                c1x = t1.0 << XY_SHIFT;
             }
+        } else {
+            // Unclipped edges carry x + ½ so the scan fill's floor rounds them.
+            c0x += XY_ONE >> 1;
+            c1x += XY_ONE >> 1;
         }
-        let c0x = t0.0 << XY_SHIFT;
-        let c1x = t1.0 << XY_SHIFT;
         if pt0y != pt1y {
             // C++ integer division truncates toward zero, as Rust's does.
             let dx = if c1y != c0y {
@@ -201,10 +230,16 @@ pub fn fill_poly(m: &mut Mask, pts: &[(i32, i32)], color: u8) {
         pt0 = pt1;
         pt0y = pt1y;
     }
-    fill_edges(m, edges, color);
+    fill_edges(m, edges, color, rule);
 }
 
-fn fill_edges(m: &mut Mask, mut edges: Vec<Edge>, color: u8) {
+fn fill_edges(m: &mut Mask, mut edges: Vec<Edge>, color: u8, rule: FillRule) {
+    // Left ends round up in ≤ 4.7, down (after the ½ offset) from 4.8 on.
+    let delta = if rule == FillRule::OpenCv47 {
+        XY_ONE - 1
+    } else {
+        0
+    };
     let total = edges.len();
     if total < 2 {
         return;
@@ -273,9 +308,9 @@ fn fill_edges(m: &mut Mask, mut edges: Vec<Edge>, color: u8) {
                     let kx = edges[keep_prelast.min(total)].x;
                     let px = edges[prelast].x;
                     let (x1, x2) = if kx > px {
-                        ((px + XY_ONE - 1) >> XY_SHIFT, kx >> XY_SHIFT)
+                        ((px + delta) >> XY_SHIFT, kx >> XY_SHIFT)
                     } else {
-                        ((kx + XY_ONE - 1) >> XY_SHIFT, px >> XY_SHIFT)
+                        ((kx + delta) >> XY_SHIFT, px >> XY_SHIFT)
                     };
                     if x1 < w && x2 >= 0 {
                         let x1 = x1.max(0);

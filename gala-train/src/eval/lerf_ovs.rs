@@ -18,7 +18,7 @@ use std::path::Path;
 
 use serde::Serialize;
 
-use super::cv::{box_filter, fill_poly, smooth_majority, Mask};
+use super::cv::{box_filter, fill_poly_with, smooth_majority, FillRule, Mask};
 use crate::data::lerf::LabelFrame;
 use crate::{Error, Result};
 
@@ -54,8 +54,14 @@ pub struct CategoryGt {
     pub boxes: Vec<[f64; 4]>,
 }
 
-/// Rasterises a label file into per-category GT (LangSplat's `eval_gt_lerfdata`).
+/// Rasterises a label file into per-category GT (LangSplat's `eval_gt_lerfdata`) with the
+/// default [`FillRule`].
 pub fn ground_truth(f: &LabelFrame) -> Vec<CategoryGt> {
+    ground_truth_with(f, FillRule::default())
+}
+
+/// [`ground_truth`] with an explicit OpenCV fill rule.
+pub fn ground_truth_with(f: &LabelFrame, rule: FillRule) -> Vec<CategoryGt> {
     let (w, h) = (f.info.width as usize, f.info.height as usize);
     let mut out: Vec<CategoryGt> = Vec::new();
     for o in &f.objects {
@@ -66,7 +72,7 @@ pub fn ground_truth(f: &LabelFrame) -> Vec<CategoryGt> {
             .map(|p| (p[0] as i32, p[1] as i32))
             .collect();
         let mut m = Mask::new(w, h);
-        fill_poly(&mut m, &pts, 1);
+        fill_poly_with(&mut m, &pts, 1, rule);
         match out.iter_mut().find(|c| c.category == o.category) {
             Some(c) => {
                 for (a, b) in c.mask.data.iter_mut().zip(&m.data) {
@@ -84,8 +90,15 @@ pub fn ground_truth(f: &LabelFrame) -> Vec<CategoryGt> {
     out
 }
 
-/// The script's predicted mask for one level, after smoothing.
+/// The script's predicted mask for one level, after smoothing, and `max(s)`.
 pub fn predicted_mask(raw: &[f32], w: usize, h: usize, thresh: f32) -> (Mask, f32) {
+    let (m, score) = thresholded_mask(raw, w, h, thresh);
+    (smooth_majority(&m), score)
+}
+
+/// The mask before the majority filter: `s = 0.5·(box30 + raw)`, min–max, ×2−1, clip,
+/// `> thresh`; and `max(s)`.
+pub fn thresholded_mask(raw: &[f32], w: usize, h: usize, thresh: f32) -> (Mask, f32) {
     let avg = box_filter(raw, w, h, BOX);
     let s: Vec<f32> = avg.iter().zip(raw).map(|(a, r)| 0.5f32 * (a + r)).collect();
     let score = s.iter().copied().fold(f32::NEG_INFINITY, f32::max);
@@ -98,7 +111,7 @@ pub fn predicted_mask(raw: &[f32], w: usize, h: usize, thresh: f32) -> (Mask, f3
         let t = (v / denom) * 2.0f32 + (-1.0f32);
         *d = (t.clamp(0.0, 1.0) > thresh) as u8;
     }
-    (smooth_majority(&m), score)
+    (m, score)
 }
 
 /// IoU of two masks (`None` when the union is empty).
@@ -219,21 +232,34 @@ pub struct Metrics {
     pub empty_unions: usize,
     /// Mask threshold used.
     pub mask_thresh: f32,
+    /// OpenCV `fillPoly` rule reproduced for the GT (`"4.7"` or `"4.8"`).
+    pub opencv_fill: String,
     /// Per-frame entries.
     pub frames: Vec<FrameResult>,
 }
 
-/// Evaluates labelled frames given a relevancy source `rel(frame_stem, category)`.
+/// Evaluates labelled frames given a relevancy source `rel(frame_stem, category)`, with
+/// the default [`FillRule`].
 pub fn evaluate(
     labels: &[(String, LabelFrame)],
     thresh: f32,
+    rel: impl FnMut(&str, &str) -> Result<Relevancy>,
+) -> Result<Metrics> {
+    evaluate_with(labels, thresh, FillRule::default(), rel)
+}
+
+/// [`evaluate`] with an explicit OpenCV fill rule for the GT polygons.
+pub fn evaluate_with(
+    labels: &[(String, LabelFrame)],
+    thresh: f32,
+    rule: FillRule,
     mut rel: impl FnMut(&str, &str) -> Result<Relevancy>,
 ) -> Result<Metrics> {
     let mut frames = Vec::new();
     let (mut sum, mut n, mut acc, mut empty) = (0.0, 0usize, 0usize, 0usize);
     for (stem, f) in labels {
         let mut qs = Vec::new();
-        for gt in ground_truth(f) {
+        for gt in ground_truth_with(f, rule) {
             let r = rel(stem, &gt.category)?;
             let (q, e) = score_query(&gt, &r, thresh)?;
             sum += q.iou;
@@ -258,6 +284,12 @@ pub fn evaluate(
         num_queries: n,
         empty_unions: empty,
         mask_thresh: thresh,
+        opencv_fill: if rule == FillRule::OpenCv47 {
+            "4.7"
+        } else {
+            "4.8"
+        }
+        .into(),
         frames,
     })
 }
