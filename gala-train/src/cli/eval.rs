@@ -23,6 +23,10 @@ pub enum Command {
         /// Mask threshold.
         #[arg(long, default_value_t = lerf_ovs::MASK_THRESH)]
         mask_thresh: f32,
+        /// OpenCV fillPoly rule for the GT polygons: `4.7` (≤ 4.7, LangSplat's
+        /// environment) or `4.8` (4.8 and later 4.x).
+        #[arg(long, default_value = "4.7")]
+        opencv: String,
     },
     /// LERF-OVS 3D (GALA): per-Gaussian relevancy → kNN smoothing → selection → render.
     #[command(name = "lerf-ovs-3d")]
@@ -107,9 +111,19 @@ pub fn run(cmd: Command) -> Result<()> {
             labels,
             out,
             mask_thresh,
+            opencv,
         } => {
+            let rule = match opencv.as_str() {
+                "4.7" => crate::eval::cv::FillRule::OpenCv47,
+                "4.8" => crate::eval::cv::FillRule::OpenCv48,
+                o => {
+                    return Err(Error::invalid(format!(
+                        "--opencv must be 4.7 or 4.8, not {o}"
+                    )))
+                }
+            };
             let lab = lerf::read_label_dir(&labels)?;
-            let m = lerf_ovs::evaluate(&lab, mask_thresh, |f, c| {
+            let m = lerf_ovs::evaluate_with(&lab, mask_thresh, rule, |f, c| {
                 lerf_ovs::load_relevancy(&relevancy, f, c)
             })?;
             write_json(&out, &m)?;
