@@ -371,3 +371,174 @@ fn backward_matches_cpu_twin() {
     }
     gpu::assert_clean(&ctx);
 }
+
+#[test]
+fn linear_parameterisation_and_given_colours_match_cpu_twin() {
+    // The path decoders such as Scaffold-GS's take: linear scales and opacities, colours
+    // computed elsewhere. Projection and its VJP against `project` / `project_one_vjp`.
+    use gala_train::raster::backward as bw;
+    use gala_train::raster::project::{
+        record_project, record_project_backward, GaussianGradBuffers, COLORS_GIVEN, LINEAR_OPACITY,
+        LINEAR_SCALES,
+    };
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let mut rng = Rng(91);
+    let (w, h, n, d) = (70u32, 50u32, 600usize, 4usize);
+    let cam = camera(w, h, Vec3::new(0.3, 0.1, 2.5));
+    let g = scene(&mut rng, n, 0, d);
+    let cm = CameraModel::<f32>::new(&cam);
+    let scales: Vec<[f32; 3]> = g.log_scales.iter().map(|s| s.map(f32::exp)).collect();
+    let opac: Vec<f32> = g
+        .opacity_logits
+        .iter()
+        .map(|&l| 1.0 / (1.0 + (-l).exp()))
+        .collect();
+    let colors: Vec<f32> = (0..n * 3).map(|_| rng.range(0.0, 1.0)).collect();
+    let splats = r::project(&cm, &g.means, &g.rotations, &scales, &opac);
+    let bins = r::bin(&splats, w, h);
+    let inp = RasterInputs {
+        splats: &splats,
+        colors: &colors,
+        channels: 3,
+        features: &g.features,
+        feature_dim: d,
+        background: &[0.0; 3],
+        width: w,
+        height: h,
+    };
+    let out = r::rasterize(&inp, &bins);
+    let np = (w * h) as usize;
+    let gc: Vec<f32> = (0..np * 3).map(|_| rng.range(-1.0, 1.0)).collect();
+    let gd: Vec<f32> = (0..np).map(|_| rng.range(-1.0, 1.0)).collect();
+    let og = r::OutputGrads {
+        color: &gc,
+        features: &[],
+        depth: &gd,
+        alpha: &[],
+    };
+    let rg = r::rasterize_backward(&inp, &bins, &out, &og, false);
+
+    let flat = |v: &[[f32; 3]]| v.iter().flatten().copied().collect::<Vec<f32>>();
+    let b_means = ctx.upload(&flat(&g.means)).unwrap();
+    let b_quats = ctx.upload(&g.rotations).unwrap();
+    let b_scales = ctx.upload(&flat(&scales)).unwrap();
+    let b_op = ctx.upload(&opac).unwrap();
+    let b_col = ctx.upload(&colors).unwrap();
+    let b_feat = ctx.upload(&pack_features(&g.features, d, false)).unwrap();
+    let m2 = ctx.buffer::<[f32; 2]>(n).unwrap();
+    let radii = ctx.buffer::<[i32; 2]>(n).unwrap();
+    let depths = ctx.buffer::<f32>(n).unwrap();
+    let co = ctx.buffer::<[f32; 4]>(n).unwrap();
+    let untouched = ctx.upload(&vec![7.0f32; n * 3]).unwrap();
+    let flags = LINEAR_SCALES | LINEAR_OPACITY | COLORS_GIVEN;
+    let mut pp = ProjectParams::new(&cam, n as u32, 0, flags, d as u32);
+    let gb = GaussianBuffers {
+        means: &b_means,
+        quats: &b_quats,
+        scales: &b_scales,
+        opacities: &b_op,
+        sh: &b_col,
+        features: &b_feat,
+    };
+    let sb = SplatBuffers {
+        means2d: &m2,
+        radii: &radii,
+        depths: &depths,
+        conic_opacity: &co,
+        colors: &untouched,
+    };
+    // The twin's gradient record, in the GPU layout.
+    let stride = bw::grad_stride(3, d as u32) as usize;
+    let mut record = vec![0f32; n * stride];
+    for i in 0..n {
+        let s = &rg.splats[i];
+        let r = &mut record[i * stride..(i + 1) * stride];
+        r[..7].copy_from_slice(&[
+            s.mean2d[0],
+            s.mean2d[1],
+            s.conic[0],
+            s.conic[1],
+            s.conic[2],
+            s.opacity,
+            s.depth,
+        ]);
+        r[9..12].copy_from_slice(&rg.colors[i * 3..i * 3 + 3]);
+    }
+    let b_rec = ctx.upload(&record).unwrap();
+    let v_means = ctx.buffer::<f32>(n * 3).unwrap();
+    let v_quats = ctx.buffer::<[f32; 4]>(n).unwrap();
+    let v_scales = ctx.buffer::<f32>(n * 3).unwrap();
+    let v_op = ctx.buffer::<f32>(n).unwrap();
+    let v_sh = ctx.buffer::<f32>(1).unwrap();
+    let outg = GaussianGradBuffers {
+        means: &v_means,
+        quats: &v_quats,
+        scales: &v_scales,
+        opacities: &v_op,
+        sh: &v_sh,
+    };
+    pp.grad_stride = stride as u32;
+    let mut rec = ctx.record().unwrap();
+    record_project(&mut rec, &pp, &gb, &sb).unwrap();
+    record_project_backward(&mut rec, &pp, &gb, &radii, &b_rec, &outg).unwrap();
+    rec.submit_wait().unwrap();
+
+    assert!(untouched.read(&ctx).unwrap().iter().all(|&v| v == 7.0));
+    let (gm2, gr, gz, gco) = (
+        m2.read(&ctx).unwrap(),
+        radii.read(&ctx).unwrap(),
+        depths.read(&ctx).unwrap(),
+        co.read(&ctx).unwrap(),
+    );
+    let (mut cm_, mut cq, mut cs, mut cop) = (vec![], vec![], vec![], vec![]);
+    let (mut gsplat, mut csplat) = (vec![], vec![]);
+    for i in 0..n {
+        let s = &splats[i];
+        assert_eq!(gr[i][0] > 0, s.visible(), "Gaussian {i}");
+        let (vm, vq, vs) = if s.visible() {
+            gsplat.extend([
+                gm2[i][0], gm2[i][1], gz[i], gco[i][0], gco[i][1], gco[i][2], gco[i][3],
+            ]);
+            csplat.extend([
+                s.mean2d[0],
+                s.mean2d[1],
+                s.depth,
+                s.conic[0],
+                s.conic[1],
+                s.conic[2],
+                s.opacity,
+            ]);
+            r::project_one_vjp(&cm, g.means[i], g.rotations[i], scales[i], &rg.splats[i])
+        } else {
+            ([0.0; 3], [0.0; 4], [0.0; 3])
+        };
+        cm_.extend(vm);
+        cq.extend(vq);
+        cs.extend(vs);
+        cop.push(if s.visible() {
+            rg.splats[i].opacity
+        } else {
+            0.0
+        });
+    }
+    for (k, (a, b)) in gsplat.iter().zip(&csplat).enumerate() {
+        assert!(
+            (a - b).abs() <= 1e-5 + 1e-3 * b.abs(),
+            "splat value {k}: gpu {a} cpu {b}"
+        );
+    }
+    assert_grads_close("means", &v_means.read(&ctx).unwrap(), &cm_);
+    let gq: Vec<f32> = v_quats
+        .read(&ctx)
+        .unwrap()
+        .iter()
+        .flatten()
+        .copied()
+        .collect();
+    assert_grads_close("quats", &gq, &cq);
+    assert_grads_close("linear scales", &v_scales.read(&ctx).unwrap(), &cs);
+    assert_grads_close("linear opacities", &v_op.read(&ctx).unwrap(), &cop);
+    gpu::assert_clean(&ctx);
+}
