@@ -290,7 +290,8 @@ fn backward_matches_cpu_twin() {
             opacities: &v_op,
             sh: &v_sh,
         };
-        let mut pp = ProjectParams::new(&cam, n as u32, deg, 0, d as u32);
+        let pflags = if f16f { project::FEATURES_F16 } else { 0 };
+        let mut pp = ProjectParams::new(&cam, n as u32, deg, pflags, d as u32);
         pp.grad_stride = stride;
         let mut rec = ctx.record().unwrap();
         record_backward_variant(&mut rec, &rp, &sb, &rb, &ib, &gb, &grads, cas).unwrap();

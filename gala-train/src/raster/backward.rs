@@ -85,6 +85,22 @@ pub fn record_backward_variant<'a>(
     cas: bool,
 ) -> Result<()> {
     p.validate()?;
+    super::forward::check_images(p, inp, fwd)?;
+    let np = p.width as usize * p.height as usize;
+    let need = |flag: u32, len: usize, per: usize| p.flags & flag == 0 || len >= np * per;
+    if !need(HAS_COLOR_GRAD, grads_in.color.len(), p.channels as usize)
+        || !need(
+            HAS_FEATURE_GRAD,
+            grads_in.features.len(),
+            p.feature_dim as usize,
+        )
+        || !need(HAS_DEPTH_GRAD, grads_in.depth.len(), 1)
+        || !need(HAS_ALPHA_GRAD, grads_in.alpha.len(), 1)
+    {
+        return Err(crate::Error::invalid(
+            "rasterizer backward: image gradient buffers shorter than the image",
+        ));
+    }
     let ctx = rec.ctx();
     if !cas && !ctx.info().float_atomic_add {
         return Err(crate::Error::Gpu(

@@ -93,6 +93,37 @@ pub struct ImageBuffers<'a> {
     pub n_contrib: &'a Buffer<u32>,
 }
 
+/// Checks that the per-pixel and per-tile buffers hold what `p` says (kernels do no bounds
+/// checks; per-splat buffers are indexed through the bins and may carry headroom).
+pub(crate) fn check_images(
+    p: &RasterParams,
+    inp: &RasterBuffers<'_>,
+    out: &ImageBuffers<'_>,
+) -> Result<()> {
+    let np = p.width as usize * p.height as usize;
+    let tiles = p.tiles_x as usize * p.height.div_ceil(crate::raster::TILE_SIZE) as usize;
+    let (c, d) = (p.channels as usize, p.feature_dim as usize);
+    let ok = p.tiles_x == p.width.div_ceil(crate::raster::TILE_SIZE)
+        && inp.ranges.len() >= tiles
+        && out.color.len() >= np * c
+        && out.features.len() >= np * d
+        && [
+            out.depth.len(),
+            out.alpha.len(),
+            out.final_t.len(),
+            out.n_contrib.len(),
+        ]
+        .iter()
+        .all(|&l| l >= np);
+    if ok {
+        Ok(())
+    } else {
+        Err(Error::invalid(
+            "rasterizer buffers are shorter than the image or tile grid needs",
+        ))
+    }
+}
+
 /// Records the forward compositing of one image.
 pub fn record_forward<'a>(
     rec: &mut Recorder<'a>,
@@ -102,6 +133,7 @@ pub fn record_forward<'a>(
     out: &ImageBuffers<'a>,
 ) -> Result<()> {
     p.validate()?;
+    check_images(p, inp, out)?;
     let k = rec
         .ctx()
         .kernel::<RasterParams>(forward_spirv(p.feature_dim), "main", 13)?;

@@ -120,6 +120,39 @@ impl<'a> SplatBuffers<'a> {
     }
 }
 
+fn check_gaussians(p: &ProjectParams, g: &GaussianBuffers<'_>) -> Result<()> {
+    let n = p.n as usize;
+    let k = ((p.sh_degree + 1) * (p.sh_degree + 1)) as usize;
+    let sh = if p.flags & COLORS_GIVEN != 0 {
+        3
+    } else {
+        3 * k
+    };
+    let d = p.feature_dim as usize;
+    let fw = if p.flags & FEATURES_F16 != 0 {
+        d.div_ceil(2)
+    } else {
+        d
+    };
+    if p.sh_degree > 3 || p.feature_dim as usize > crate::raster::MAX_FEATURE_DIM {
+        return Err(crate::Error::invalid(
+            "projection: SH degree > 3 or too many features",
+        ));
+    }
+    if g.means.len() < n * 3
+        || g.quats.len() < n
+        || g.scales.len() < n * 3
+        || g.opacities.len() < n
+        || g.sh.len() < n * sh
+        || g.features.len() < n * fw
+    {
+        return Err(crate::Error::invalid(
+            "projection: Gaussian buffers shorter than n",
+        ));
+    }
+    Ok(())
+}
+
 /// Records the projection of `p.n` Gaussians.
 pub fn record_project<'a>(
     rec: &mut Recorder<'a>,
@@ -127,6 +160,18 @@ pub fn record_project<'a>(
     g: &GaussianBuffers<'a>,
     out: &SplatBuffers<'a>,
 ) -> Result<()> {
+    check_gaussians(p, g)?;
+    let n = p.n as usize;
+    if out.means2d.len() < n
+        || out.radii.len() < n
+        || out.depths.len() < n
+        || out.conic_opacity.len() < n
+        || (p.flags & COLORS_GIVEN == 0 && out.colors.len() < n * 3)
+    {
+        return Err(crate::Error::invalid(
+            "projection: output buffers shorter than n",
+        ));
+    }
     let k = rec
         .ctx()
         .kernel::<ProjectParams>(gpu::shaders::PROJECT, "main", 11)?;
@@ -181,6 +226,21 @@ pub fn record_project_backward<'a>(
     if p.grad_stride < 9 + 3 {
         return Err(crate::Error::invalid(
             "project backward: grad_stride not set",
+        ));
+    }
+    check_gaussians(p, g)?;
+    let n = p.n as usize;
+    let k = ((p.sh_degree + 1) * (p.sh_degree + 1)) as usize;
+    if radii.len() < n
+        || raster_grads.len() < n * p.grad_stride as usize
+        || out.means.len() < n * 3
+        || out.quats.len() < n
+        || out.scales.len() < n * 3
+        || out.opacities.len() < n
+        || (p.flags & COLORS_GIVEN == 0 && out.sh.len() < n * 3 * k)
+    {
+        return Err(crate::Error::invalid(
+            "project backward: buffers shorter than n",
         ));
     }
     let k = rec
