@@ -253,6 +253,8 @@ struct Codes<T> {
     v_hat: Vec<T>,
     k_inv: Vec<T>,
     v_inv: Vec<T>,
+    /// The lifting weights transposed, `[in, out]` per layer (the forward's fast layout).
+    lift_t: Vec<Vec<T>>,
 }
 
 fn codes<T: Real>(l: &HeadLayout, p: &[T]) -> Codes<T> {
@@ -265,7 +267,19 @@ fn codes<T: Real>(l: &HeadLayout, p: &[T]) -> Codes<T> {
         v_hat: vec![z; n * d],
         k_inv: vec![z; n],
         v_inv: vec![z; n],
+        lift_t: Vec::new(),
     };
+    for (w, r) in l.widths.windows(2).zip(&l.lift) {
+        let (win, wout) = (w[0], w[1]);
+        let wr = &p[r[0].clone()];
+        let mut t = vec![z; win * wout];
+        for o in 0..wout {
+            for i in 0..win {
+                t[i * wout + o] = wr[o * win + i];
+            }
+        }
+        c.lift_t.push(t);
+    }
     let (ci, cl) = (&p[l.codebook_ins.clone()], &p[l.codebook_lang.clone()]);
     let (kg, kb) = (&p[l.k_norm[0].clone()], &p[l.k_norm[1].clone()]);
     let (vg, vb) = (&p[l.v_norm[0].clone()], &p[l.v_norm[1].clone()]);
@@ -347,16 +361,19 @@ fn forward_one<T: Real>(l: &HeadLayout, p: &[T], c: &Codes<T>, m: &[T]) -> Acts<
     let last = l.lift.len() - 1;
     for (li, (w, r)) in l.widths.windows(2).zip(&l.lift).enumerate() {
         let (win, wout) = (w[0], w[1]);
-        let (wt, b) = (&p[r[0].clone()], &p[r[1].clone()]);
+        let wt = &c.lift_t[li];
         let x = layers.last().unwrap();
-        let mut y = b.to_vec();
-        for o in 0..wout {
-            let row = &wt[o * win..(o + 1) * win];
-            let mut s = z;
-            for i in 0..win {
-                s += row[i] * x[i];
+        let mut y = p[r[1].clone()].to_vec();
+        // y += Σ_i x_i · Wᵀ[i, :]: contiguous rows vectorise, and ReLU zeros are skipped.
+        for i in 0..win {
+            let xi = x[i];
+            if xi == z {
+                continue;
             }
-            y[o] += s;
+            let row = &wt[i * wout..(i + 1) * wout];
+            for o in 0..wout {
+                y[o] += xi * row[o];
+            }
         }
         if li != last {
             for v in &mut y {
