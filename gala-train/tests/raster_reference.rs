@@ -419,6 +419,26 @@ fn splat_level_backward_matches_finite_differences() {
         assert!(g.mean2d_abs[i][0] >= g.splats[i].mean2d[0].abs() - 1e-12);
         assert!(g.mean2d_abs[i][1] >= g.splats[i].mean2d[1].abs() - 1e-12);
     }
+    // With a loss on a single pixel, the abs-sum is exactly |∂L/∂mean2d|.
+    let px = (17 * w + 22) as usize;
+    let one_c: Vec<f64> = (0..np * c)
+        .map(|i| if i / c == px { wc[i] } else { 0.0 })
+        .collect();
+    let og1 = OutputGrads {
+        color: &one_c,
+        features: &[],
+        depth: &[],
+        alpha: &[],
+    };
+    let g1 = rasterize_backward(&inp, &b, &o, &og1, false);
+    let mut touched = 0;
+    for i in 0..n {
+        for a in 0..2 {
+            assert_eq!(g1.mean2d_abs[i][a], g1.splats[i].mean2d[a].abs());
+        }
+        touched += (g1.mean2d_abs[i][0] > 0.0) as usize;
+    }
+    assert!(touched > 0, "the chosen pixel must see some splat");
 }
 
 #[test]
