@@ -2,6 +2,7 @@
 //! dependent colour `max(0, 0.5 + Σ_k sh_k·Y_k(dir))` along camera-centre→mean, and its VJP.
 
 use super::Real;
+use rayon::prelude::*;
 
 /// `Y_0`.
 pub const C0: f64 = 0.282_094_791_773_878_14;
@@ -123,19 +124,23 @@ pub fn view_dir<T: Real>(mean: [T; 3], center: [T; 3]) -> Option<([T; 3], T)> {
 pub fn colors_from_sh<T: Real>(degree: u32, sh: &[T], means: &[[T; 3]], center: [T; 3]) -> Vec<T> {
     let k = num_coeffs(degree);
     let mut out = vec![T::zero(); means.len() * 3];
-    for (n, mean) in means.iter().enumerate() {
-        let dir = view_dir(*mean, center)
-            .map(|d| d.0)
-            .unwrap_or([T::zero(); 3]);
-        let b = basis(degree, dir, None);
-        for ch in 0..3 {
-            let mut acc = T::c(0.5);
-            for (kk, bk) in b.iter().enumerate().take(k) {
-                acc += *bk * sh[(n * k + kk) * 3 + ch];
+    out.par_chunks_mut(3)
+        .zip(means.par_iter())
+        .zip(sh.par_chunks(k * 3))
+        .with_min_len(1024)
+        .for_each(|((o, mean), shn)| {
+            let dir = view_dir(*mean, center)
+                .map(|d| d.0)
+                .unwrap_or([T::zero(); 3]);
+            let b = basis(degree, dir, None);
+            for (ch, oc) in o.iter_mut().enumerate() {
+                let mut acc = T::c(0.5);
+                for (kk, bk) in b.iter().enumerate().take(k) {
+                    acc += *bk * shn[kk * 3 + ch];
+                }
+                *oc = acc.max(T::zero());
             }
-            out[n * 3 + ch] = acc.max(T::zero());
-        }
-    }
+        });
     out
 }
 
@@ -151,36 +156,42 @@ pub fn colors_from_sh_vjp<T: Real>(
     v_means: &mut [[T; 3]],
 ) {
     let k = num_coeffs(degree);
-    for (n, mean) in means.iter().enumerate() {
-        let vd = view_dir(*mean, center);
-        let dir = vd.map(|d| d.0).unwrap_or([T::zero(); 3]);
-        let mut g = [[T::zero(); 3]; 16];
-        let b = basis(degree, dir, Some(&mut g));
-        let mut v_dir = [T::zero(); 3];
-        for ch in 0..3 {
-            let mut acc = T::c(0.5);
-            for (kk, bk) in b.iter().enumerate().take(k) {
-                acc += *bk * sh[(n * k + kk) * 3 + ch];
-            }
-            let vc = v_colors[n * 3 + ch];
-            // Clamped channels pass no gradient; culled Gaussians (vc = 0) may hold NaN.
-            if acc < T::zero() || vc == T::zero() {
-                continue;
-            }
-            for kk in 0..k {
-                v_sh[(n * k + kk) * 3 + ch] += vc * b[kk];
-                let s = vc * sh[(n * k + kk) * 3 + ch];
-                for a in 0..3 {
-                    v_dir[a] += s * g[kk][a];
+    v_sh.par_chunks_mut(k * 3)
+        .zip(v_means.par_iter_mut())
+        .zip(means.par_iter())
+        .zip(sh.par_chunks(k * 3))
+        .zip(v_colors.par_chunks(3))
+        .with_min_len(1024)
+        .for_each(|((((vsh, vmean), mean), shn), vcol)| {
+            let vd = view_dir(*mean, center);
+            let dir = vd.map(|d| d.0).unwrap_or([T::zero(); 3]);
+            let mut g = [[T::zero(); 3]; 16];
+            let b = basis(degree, dir, Some(&mut g));
+            let mut v_dir = [T::zero(); 3];
+            for ch in 0..3 {
+                let mut acc = T::c(0.5);
+                for (kk, bk) in b.iter().enumerate().take(k) {
+                    acc += *bk * shn[kk * 3 + ch];
+                }
+                let vc = vcol[ch];
+                // Clamped channels pass no gradient; culled Gaussians (vc = 0) may hold NaN.
+                if acc < T::zero() || vc == T::zero() {
+                    continue;
+                }
+                for kk in 0..k {
+                    vsh[kk * 3 + ch] += vc * b[kk];
+                    let s = vc * shn[kk * 3 + ch];
+                    for a in 0..3 {
+                        v_dir[a] += s * g[kk][a];
+                    }
                 }
             }
-        }
-        if let (Some((d, len)), true) = (vd, degree > 0) {
-            // d = v/|v| ⇒ ∂L/∂v = (g − d·(d·g))/|v|.
-            let dot = d[0] * v_dir[0] + d[1] * v_dir[1] + d[2] * v_dir[2];
-            for a in 0..3 {
-                v_means[n][a] += (v_dir[a] - d[a] * dot) / len;
+            if let (Some((d, len)), true) = (vd, degree > 0) {
+                // d = v/|v| ⇒ ∂L/∂v = (g − d·(d·g))/|v|.
+                let dot = d[0] * v_dir[0] + d[1] * v_dir[1] + d[2] * v_dir[2];
+                for a in 0..3 {
+                    vmean[a] += (v_dir[a] - d[a] * dot) / len;
+                }
             }
-        }
-    }
+        });
 }
