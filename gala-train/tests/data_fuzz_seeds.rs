@@ -1,6 +1,7 @@
 //! Replays the seed corpora of the data fuzz targets (`fuzz/corpus/{colmap_bin,npy,ply}`)
 //! through the same entry points the targets call, plus every truncation of each seed:
-//! none may panic, and the seeds themselves must decode.
+//! none may panic, and the seeds themselves must decode (except `crash-*`, inputs that
+//! once broke a target, kept as regressions).
 
 use std::path::Path;
 
@@ -51,7 +52,7 @@ fn colmap_bin_seeds() {
             1 => parse_images_bin(&b[1..]).is_ok(),
             _ => parse_points_bin(&b[1..]).is_ok(),
         };
-        assert!(ok, "seed {name} must decode");
+        assert!(ok || name.starts_with("crash-"), "seed {name} must decode");
     }
 }
 
@@ -73,6 +74,6 @@ fn ply_seeds() {
         let p = Path::new(&name);
         let ok = gala_train::data::ply::parse_ply(&b, p).is_ok()
             || gala_train::data::scannet::parse_labelled_ply(&b, p).is_ok();
-        assert!(ok, "seed {name} must decode");
+        assert!(ok || name.starts_with("crash-"), "seed {name} must decode");
     }
 }

@@ -244,6 +244,7 @@ pub fn parse_images_bin(b: &[u8]) -> std::result::Result<BTreeMap<u32, ColmapIma
         let mut points2d = Vec::with_capacity(np);
         for _ in 0..np {
             let xy = [r.f64()?, r.f64()?];
+            finite(&xy, "2D point")?;
             points2d.push((xy, r.i64()?));
         }
         let img = ColmapImage {
@@ -370,10 +371,9 @@ pub fn parse_images_txt(s: &str) -> std::result::Result<BTreeMap<u32, ColmapImag
         let points2d = p
             .chunks_exact(3)
             .map(|c| {
-                Ok((
-                    [num::<f64>(c[0], ln + 1)?, num::<f64>(c[1], ln + 1)?],
-                    num::<i64>(c[2], ln + 1)?,
-                ))
+                let xy = [num::<f64>(c[0], ln + 1)?, num::<f64>(c[1], ln + 1)?];
+                finite(&xy, "2D point")?;
+                Ok((xy, num::<i64>(c[2], ln + 1)?))
             })
             .collect::<std::result::Result<Vec<_>, String>>()?;
         let id: u32 = num(t[0], ln)?;
