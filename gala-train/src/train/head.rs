@@ -446,15 +446,17 @@ where
         dv: vec![z; n * d],
         loss: 0.0,
     };
-    let acc = (0..b)
+    let blocks = b.div_ceil(BLOCK);
+    let acc = (0..blocks)
         .into_par_iter()
-        .fold(new, |mut acc, s| {
-            backward_one(
+        .fold(new, |mut acc, k| {
+            let r = k * BLOCK..((k + 1) * BLOCK).min(b);
+            backward_block(
                 l,
                 p,
                 &c,
-                &ms[s * d..(s + 1) * d],
-                &targets[s * dl..(s + 1) * dl],
+                &ms[r.start * d..r.end * d],
+                &targets[r.start * dl..r.end * dl],
                 inv_b,
                 lam,
                 &mut acc,
@@ -510,69 +512,121 @@ fn split_two<'a, T>(
     (&mut lo[a.clone()], &mut hi[..b.len()])
 }
 
+/// Samples per block of the backward pass: weight-gradient rows are updated once per
+/// block (a small GEMM) instead of once per sample, which keeps them in cache.
+const BLOCK: usize = 32;
+
 #[allow(clippy::too_many_arguments)]
-fn backward_one<T: Real>(
+fn backward_block<T: Real>(
     l: &HeadLayout,
     p: &[T],
     c: &Codes<T>,
-    m: &[T],
-    t: &[T],
+    ms: &[T],
+    ts: &[T],
     inv_b: T,
     lam: T,
     acc: &mut Grads<T>,
 ) where
     f64: From<T>,
 {
-    let (d, n) = (l.d, l.n_c);
+    let (d, dl) = (l.d, l.d_lang());
     let z = T::of(0.0);
-    let a = forward_one(l, p, c, m);
-    let h = a.layers.last().unwrap();
-    let hn = norm(h);
-    let mut cos = z;
-    for i in 0..h.len() {
-        cos += h[i] * t[i];
-    }
-    cos = cos / hn;
-    let mut ent = z;
-    for &pj in &a.probs {
-        if pj > z {
-            ent += -(pj * pj.ln());
-        }
-    }
-    acc.loss += f64::from((T::of(1.0) - cos + lam * ent) * inv_b);
-    // d(1 − cos)/dh = −(t − cos·l)/‖h‖, averaged over the batch.
-    let mut dy: Vec<T> = (0..h.len())
-        .map(|i| -(t[i] - cos * h[i] / hn) / hn * inv_b)
+    let bs = ms.len() / d;
+    let acts: Vec<Acts<T>> = (0..bs)
+        .map(|s| forward_one(l, p, c, &ms[s * d..(s + 1) * d]))
         .collect();
+    let mut dys: Vec<Vec<T>> = Vec::with_capacity(bs);
+    for (s, a) in acts.iter().enumerate() {
+        let t = &ts[s * dl..(s + 1) * dl];
+        let h = a.layers.last().unwrap();
+        let hn = norm(h);
+        let mut cos = z;
+        for i in 0..h.len() {
+            cos += h[i] * t[i];
+        }
+        cos = cos / hn;
+        let mut ent = z;
+        for &pj in &a.probs {
+            if pj > z {
+                ent += -(pj * pj.ln());
+            }
+        }
+        acc.loss += f64::from((T::of(1.0) - cos + lam * ent) * inv_b);
+        // d(1 − cos)/dh = −(t − cos·l)/‖h‖, averaged over the batch.
+        dys.push(
+            (0..h.len())
+                .map(|i| -(t[i] - cos * h[i] / hn) / hn * inv_b)
+                .collect(),
+        );
+    }
     for li in (0..l.lift.len()).rev() {
         let (win, wout) = (l.widths[li], l.widths[li + 1]);
-        let x = &a.layers[li];
         let w = &p[l.lift[li][0].clone()];
         let (wr, br) = (l.lift[li][0].clone(), l.lift[li][1].clone());
-        let mut dx = vec![z; win];
+        let mut dxs = vec![vec![z; win]; bs];
         for o in 0..wout {
-            let g = dy[o];
-            acc.g[br.start + o] += g;
             let row = &w[o * win..(o + 1) * win];
             let grow = &mut acc.g[wr.start + o * win..wr.start + (o + 1) * win];
-            for i in 0..win {
-                grow[i] += g * x[i];
-                dx[i] += g * row[i];
+            let mut gb = z;
+            for s in 0..bs {
+                let g = dys[s][o];
+                if g == z {
+                    continue;
+                }
+                gb += g;
+                let x = &acts[s].layers[li];
+                let dx = &mut dxs[s];
+                for i in 0..win {
+                    grow[i] += g * x[i];
+                    dx[i] += g * row[i];
+                }
             }
+            acc.g[br.start + o] += gb;
         }
         if li > 0 {
             // x is a ReLU output: no gradient where it was clipped.
-            for i in 0..win {
-                if x[i] <= z {
-                    dx[i] = z;
+            for s in 0..bs {
+                let x = &acts[s].layers[li];
+                for i in 0..win {
+                    if x[i] <= z {
+                        dxs[s][i] = z;
+                    }
                 }
             }
         }
-        dy = dx;
+        dys = dxs;
     }
-    // dy is now dL/da, a = P·V + q.
-    let da = dy;
-    let mut dq = da.clone();
+    for (s, a) in acts.iter().enumerate() {
+        attention_backward(
+            l,
+            p,
+            c,
+            a,
+            &ms[s * d..(s + 1) * d],
+            &dys[s],
+            inv_b,
+            lam,
+            acc,
+        );
+    }
+}
+
+/// Backward of `a = P·V + q` and everything before it, for one sample with ∂L/∂a = `da`.
+#[allow(clippy::too_many_arguments)]
+fn attention_backward<T: Real>(
+    l: &HeadLayout,
+    p: &[T],
+    c: &Codes<T>,
+    a: &Acts<T>,
+    m: &[T],
+    da: &[T],
+    inv_b: T,
+    lam: T,
+    acc: &mut Grads<T>,
+) {
+    let (d, n) = (l.d, l.n_c);
+    let z = T::of(0.0);
+    let mut dq = da.to_vec();
     let mut dp = vec![z; n];
     for j in 0..n {
         let mut s = z;
@@ -686,6 +740,25 @@ mod tests {
                 "param {i}: analytic {} numeric {num}",
                 g[i]
             );
+        }
+    }
+
+    /// Blocking does not change the result: a 70-sample batch (three blocks) equals the
+    /// weighted mean of its two halves, to 1e-12 in f64.
+    #[test]
+    fn blocked_batches_agree() {
+        let l = HeadLayout::new(4, 5, &[4, 7, 6]).unwrap();
+        let p: Vec<f64> = l.init(8).iter().map(|&x| x as f64).collect();
+        let mut rng = Rng::new(2);
+        let ms: Vec<f64> = (0..70 * 4).map(|_| rng.normal() as f64).collect();
+        let ts: Vec<f64> = (0..70 * 6).map(|_| rng.normal() as f64).collect();
+        let loss = HeadLoss { lambda_ent: 10.0 };
+        let (la, ga) = head_loss_grad(&l, &p, &ms, &ts, loss);
+        let (l1, g1) = head_loss_grad(&l, &p, &ms[..35 * 4], &ts[..35 * 6], loss);
+        let (l2, g2) = head_loss_grad(&l, &p, &ms[35 * 4..], &ts[35 * 6..], loss);
+        assert!((la - 0.5 * (l1 + l2)).abs() < 1e-12);
+        for i in 0..l.len {
+            assert!((ga[i] - 0.5 * (g1[i] + g2[i])).abs() < 1e-12, "param {i}");
         }
     }
 
