@@ -66,8 +66,9 @@ pub use context::{Context, ContextOptions, DeviceInfo, DeviceKind};
 pub use kernel::Kernel;
 pub use record::{Recorder, Timings};
 
-/// SPIR-V of every `shaders/*.wgsl`, compiled by `build.rs` with naga: one
-/// `pub const <STEM>: &[u32]` per file, and `ALL` listing them.
+/// SPIR-V of every `shaders/*.wgsl` and every variant `build.rs` generates from
+/// `shaders/templates/*.wgsl.in`, compiled with naga: one `pub const <STEM>: &[u32]` per
+/// module, and `ALL` listing them.
 pub mod shaders {
     include!(concat!(env!("OUT_DIR"), "/shaders.rs"));
 }

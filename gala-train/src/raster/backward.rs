@@ -1,5 +1,6 @@
-//! GPU backward compositing (`shaders/rasterize_backward.wgsl`, or its compare-and-swap
-//! twin `rasterize_backward_cas.wgsl` on devices without float atomics); CPU twin
+//! GPU backward compositing (modules `rasterize_backward`, or its compare-and-swap twin
+//! `rasterize_backward_cas` on devices without float atomics, both from
+//! `shaders/templates/rasterize_backward.wgsl.in`); CPU twin
 //! [`super::reference::backward::rasterize_backward`].
 //!
 //! Output: one gradient record per Gaussian, `[N][grad_stride(C, D)]` floats, accumulated
