@@ -7,18 +7,8 @@ use gala_train::raster::pipeline::GpuRasterizer;
 use gala_train::raster::reference;
 use gala_train::{Camera, Gaussians};
 
-struct Rng(u64);
-impl Rng {
-    fn f(&mut self) -> f32 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        ((self.0.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 40) as f32) / (1u64 << 24) as f32
-    }
-    fn r(&mut self, lo: f32, hi: f32) -> f32 {
-        lo + (hi - lo) * self.f()
-    }
-}
+mod common;
+use common::Rng;
 
 fn scene(n: usize, sh_degree: u32, d: u32, seed: u64) -> Gaussians {
     let mut r = Rng(seed);
@@ -30,21 +20,24 @@ fn scene(n: usize, sh_degree: u32, d: u32, seed: u64) -> Gaussians {
     };
     for _ in 0..n {
         g.means
-            .push([r.r(-2.0, 2.0), r.r(-1.5, 1.5), r.r(2.0, 8.0)]);
+            .push([r.range(-2.0, 2.0), r.range(-1.5, 1.5), r.range(2.0, 8.0)]);
         g.rotations.push([
-            r.r(-1.0, 1.0),
-            r.r(-1.0, 1.0),
-            r.r(-1.0, 1.0),
-            r.r(-1.0, 1.0),
+            r.range(-1.0, 1.0),
+            r.range(-1.0, 1.0),
+            r.range(-1.0, 1.0),
+            r.range(-1.0, 1.0),
         ]);
-        g.log_scales
-            .push([r.r(-4.0, -1.5), r.r(-4.0, -1.5), r.r(-4.0, -1.5)]);
-        g.opacity_logits.push(r.r(-3.0, 3.0));
+        g.log_scales.push([
+            r.range(-4.0, -1.5),
+            r.range(-4.0, -1.5),
+            r.range(-4.0, -1.5),
+        ]);
+        g.opacity_logits.push(r.range(-3.0, 3.0));
         for _ in 0..k * 3 {
-            g.sh.push(r.r(-1.0, 1.0));
+            g.sh.push(r.range(-1.0, 1.0));
         }
         for _ in 0..d {
-            g.features.push(r.r(-1.0, 1.0));
+            g.features.push(r.range(-1.0, 1.0));
         }
     }
     g
@@ -200,10 +193,10 @@ fn backward_chain(ctx: gpu::Context) {
         let bg = [0.3, 0.1, 0.7];
         let px = (w * h) as usize;
         let mut r = Rng(77 + i as u64);
-        let dc: Vec<f32> = (0..px * 3).map(|_| r.r(-1.0, 1.0)).collect();
-        let df: Vec<f32> = (0..px * d as usize).map(|_| r.r(-1.0, 1.0)).collect();
-        let dz: Vec<f32> = (0..px).map(|_| r.r(-0.1, 0.1)).collect();
-        let da: Vec<f32> = (0..px).map(|_| r.r(-1.0, 1.0)).collect();
+        let dc: Vec<f32> = (0..px * 3).map(|_| r.range(-1.0, 1.0)).collect();
+        let df: Vec<f32> = (0..px * d as usize).map(|_| r.range(-1.0, 1.0)).collect();
+        let dz: Vec<f32> = (0..px).map(|_| r.range(-0.1, 0.1)).collect();
+        let da: Vec<f32> = (0..px).map(|_| r.range(-1.0, 1.0)).collect();
         let og = reference::OutputGrads {
             color: &dc,
             features: &df,

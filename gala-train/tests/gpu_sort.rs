@@ -6,24 +6,16 @@ use gala_train::raster::sort::{self, RadixSort, Scan, SortBuffers, SortVariant};
 
 const VARIANTS: [SortVariant; 2] = [SortVariant::Digit4, SortVariant::Digit8];
 
-/// xorshift64*: deterministic pseudo-random words.
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> u32 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        (self.0.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 32) as u32
-    }
-}
+mod common;
+use common::Rng;
 
 /// Keys like the rasterizer's: tile ids below `tiles`, positive f32 depths (with ties).
 fn keys(n: usize, tiles: u32, seed: u64) -> (Vec<u32>, Vec<u32>, Vec<u32>) {
     let mut r = Rng(seed);
-    let hi: Vec<u32> = (0..n).map(|_| r.next() % tiles).collect();
+    let hi: Vec<u32> = (0..n).map(|_| r.next_u32() % tiles).collect();
     let lo: Vec<u32> = (0..n)
         .map(|_| {
-            let v = r.next();
+            let v = r.next_u32();
             // 1 in 8 depths drawn from a tiny set, to exercise stability on ties.
             let d = if v & 7 == 0 {
                 (v % 5) as f32
@@ -64,9 +56,9 @@ fn sort_two_million_keys_full_64_bits() {
     };
     let n = 2_000_003usize;
     let mut r = Rng(99);
-    let hi: Vec<u32> = (0..n).map(|_| r.next()).collect();
-    let lo: Vec<u32> = (0..n).map(|_| r.next()).collect();
-    let vals: Vec<u32> = (0..n).map(|_| r.next()).collect();
+    let hi: Vec<u32> = (0..n).map(|_| r.next_u32()).collect();
+    let lo: Vec<u32> = (0..n).map(|_| r.next_u32()).collect();
+    let vals: Vec<u32> = (0..n).map(|_| r.next_u32()).collect();
     let want = sort::sort_pairs_cpu(&hi, &lo, &vals);
     for v in VARIANTS {
         let got = sort::sort_pairs_gpu_with(&ctx, &hi, &lo, &vals, 32, v).unwrap();
@@ -123,7 +115,7 @@ fn scan_matches_cpu_across_levels() {
     let mut r = Rng(5);
     // 1 level, 2 levels and 3 levels (TOP_MAX 1024, BLOCK 256).
     for m in [1usize, 1000, 1025, 200_000, 300_001] {
-        let data: Vec<u32> = (0..m).map(|_| r.next() % 1000).collect();
+        let data: Vec<u32> = (0..m).map(|_| r.next_u32() % 1000).collect();
         let b = ctx.upload(&data).unwrap();
         let scan = Scan::new(&ctx, m as u32).unwrap();
         let mut rec = ctx.record().unwrap();
@@ -169,16 +161,19 @@ fn binning_matches_cpu_twin() {
     let mut depths = vec![];
     for i in 0..n {
         // Centres on and off screen, exact tile borders, culled splats.
-        let x = (r.next() % 500) as f32 - 80.0 + if i % 7 == 0 { 0.0 } else { 0.37 };
-        let y = (r.next() % 400) as f32 - 70.0;
+        let x = (r.next_u32() % 500) as f32 - 80.0 + if i % 7 == 0 { 0.0 } else { 0.37 };
+        let y = (r.next_u32() % 400) as f32 - 70.0;
         let rad = if i % 11 == 0 {
             [0, 0]
         } else {
-            [(r.next() % 40) as i32 + 1, (r.next() % 40) as i32 + 1]
+            [
+                (r.next_u32() % 40) as i32 + 1,
+                (r.next_u32() % 40) as i32 + 1,
+            ]
         };
         means.push([x, y]);
         radii.push(rad);
-        depths.push(0.1 + (r.next() % 1000) as f32 * 0.01);
+        depths.push(0.1 + (r.next_u32() % 1000) as f32 * 0.01);
     }
     let (m, rd, dp) = (
         ctx.upload(&means).unwrap(),

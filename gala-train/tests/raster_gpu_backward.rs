@@ -9,92 +9,11 @@ use gala_train::gpu::{self, Buffer};
 use gala_train::raster::forward::{ImageBuffers, RasterBuffers, RasterParams};
 use gala_train::raster::project::{self, GaussianBuffers, ProjectParams, SplatBuffers};
 use gala_train::raster::reference::{self as r, CameraModel, GaussianParams, RasterInputs};
-use gala_train::{Camera, Gaussians};
-use glam::{Mat4, Vec3};
+use glam::Vec3;
 use half::f16;
 
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> f32 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        ((self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 40) as f32) / (1u64 << 24) as f32
-    }
-    fn range(&mut self, a: f32, b: f32) -> f32 {
-        a + (b - a) * self.next()
-    }
-}
-
-fn camera(w: u32, h: u32, eye: Vec3) -> Camera {
-    let gl = Mat4::look_at_rh(eye, Vec3::ZERO, Vec3::Y);
-    let flip = Mat4::from_diagonal(glam::Vec4::new(1.0, -1.0, -1.0, 1.0));
-    Camera {
-        name: "t".into(),
-        width: w,
-        height: h,
-        fx: 0.8 * w as f32,
-        fy: 0.8 * w as f32,
-        cx: 0.5 * w as f32 + 2.0,
-        cy: 0.5 * h as f32 - 1.0,
-        world_to_camera: flip * gl,
-    }
-}
-
-fn scene(rng: &mut Rng, n: usize, deg: u32, d: usize) -> Gaussians {
-    let k = ((deg + 1) * (deg + 1)) as usize;
-    let mut g = Gaussians {
-        sh_degree: deg,
-        feature_dim: d as u32,
-        ..Default::default()
-    };
-    for _ in 0..n {
-        g.means.push([
-            rng.range(-1.0, 1.0),
-            rng.range(-0.7, 0.7),
-            rng.range(-1.0, 1.0),
-        ]);
-        g.rotations.push([
-            rng.range(-1.0, 1.0),
-            rng.range(-1.0, 1.0),
-            rng.range(-1.0, 1.0),
-            rng.range(-1.0, 1.0),
-        ]);
-        g.log_scales.push([
-            rng.range(-4.0, -2.0),
-            rng.range(-4.0, -2.0),
-            rng.range(-4.0, -2.0),
-        ]);
-        g.opacity_logits.push(rng.range(-2.0, 5.0));
-        for kk in 0..k * 3 {
-            g.sh.push(rng.range(-1.0, 1.0) * if kk < 3 { 1.5 } else { 0.3 });
-        }
-        for _ in 0..d {
-            g.features.push(rng.range(-1.0, 1.0));
-        }
-    }
-    g
-}
-
-fn pack_features(f: &[f32], d: usize, as_f16: bool) -> Vec<u32> {
-    if !as_f16 {
-        return f
-            .iter()
-            .map(|v| v.to_bits())
-            .chain(std::iter::once(0))
-            .collect();
-    }
-    let words = d.div_ceil(2);
-    let n = f.len().checked_div(d).unwrap_or(0);
-    let mut out = vec![0u32; n * words + 1];
-    for i in 0..n {
-        for k in 0..d {
-            let h = f16::from_f32(f[i * d + k]).to_bits() as u32;
-            out[i * words + k / 2] |= h << (16 * (k % 2));
-        }
-    }
-    out
-}
+mod common;
+use common::{camera, pack_features, scene, upload_gaussians, upload_splats, Rng};
 
 /// |gpu − cpu| ≤ 1e-4·max|cpu| + 1e-3·|cpu| per value of a gradient group: atomics sum in
 /// another order than the twin, so the scale of the group sets the absolute part.
@@ -173,23 +92,7 @@ fn backward_matches_cpu_twin() {
 
         // Upload the twin's forward state.
         let o = &fwd.output;
-        let m2 = ctx
-            .upload(&fwd.splats.iter().map(|s| s.mean2d).collect::<Vec<_>>())
-            .unwrap();
-        let radii = ctx
-            .upload(&fwd.splats.iter().map(|s| s.radius).collect::<Vec<_>>())
-            .unwrap();
-        let depths = ctx
-            .upload(&fwd.splats.iter().map(|s| s.depth).collect::<Vec<_>>())
-            .unwrap();
-        let co = ctx
-            .upload(
-                &fwd.splats
-                    .iter()
-                    .map(|s| [s.conic[0], s.conic[1], s.conic[2], s.opacity])
-                    .collect::<Vec<_>>(),
-            )
-            .unwrap();
+        let sp = upload_splats(&ctx, &fwd.splats);
         let colors = ctx.upload(&fwd.colors).unwrap();
         let feats = ctx.upload(&pack_features(&p.features, d, f16f)).unwrap();
         let mut ids = fwd.bins.gaussian_ids.clone();
@@ -218,10 +121,10 @@ fn backward_matches_cpu_twin() {
         let grads: Buffer<f32> = ctx.buffer(n * stride as usize).unwrap();
         let dummy = ctx.buffer::<f32>(1).unwrap();
         let sb = SplatBuffers {
-            means2d: &m2,
-            radii: &radii,
-            depths: &depths,
-            conic_opacity: &co,
+            means2d: &sp.means2d,
+            radii: &sp.radii,
+            depths: &sp.depths,
+            conic_opacity: &sp.conic_opacity,
             colors: &dummy,
         };
         let rb = RasterBuffers {
@@ -263,19 +166,13 @@ fn backward_matches_cpu_twin() {
             background: [bg[0], bg[1], bg[2], 0.0],
         };
         // Projection backward on the GPU from the GPU's record.
-        let means: Vec<f32> = g.means.iter().flatten().copied().collect();
-        let scales: Vec<f32> = g.log_scales.iter().flatten().copied().collect();
-        let b_means = ctx.upload(&means).unwrap();
-        let b_quats = ctx.upload(&g.rotations).unwrap();
-        let b_scales = ctx.upload(&scales).unwrap();
-        let b_op = ctx.upload(&g.opacity_logits).unwrap();
-        let b_sh = ctx.upload(&g.sh).unwrap();
+        let gd = upload_gaussians(&ctx, &g);
         let gbufs = GaussianBuffers {
-            means: &b_means,
-            quats: &b_quats,
-            scales: &b_scales,
-            opacities: &b_op,
-            sh: &b_sh,
+            means: &gd.means,
+            quats: &gd.quats,
+            scales: &gd.scales,
+            opacities: &gd.opacities,
+            sh: &gd.sh,
             features: &feats,
         };
         let v_means = ctx.buffer::<f32>(n * 3).unwrap();
@@ -295,7 +192,7 @@ fn backward_matches_cpu_twin() {
         pp.grad_stride = stride;
         let mut rec = ctx.record().unwrap();
         record_backward_variant(&mut rec, &rp, &sb, &rb, &ib, &gb, &grads, cas).unwrap();
-        record_project_backward(&mut rec, &pp, &gbufs, &radii, &grads, &outg).unwrap();
+        record_project_backward(&mut rec, &pp, &gbufs, &sp.radii, &grads, &outg).unwrap();
         rec.submit_wait().unwrap();
         let rec_g = grads.read(&ctx).unwrap();
         let s = stride as usize;

@@ -9,35 +9,12 @@ use gala_train::raster::reference::{
 use gala_train::Camera;
 use glam::{Mat4, Quat, Vec3};
 
-/// Small deterministic generator (xorshift64*), uniform in [0,1).
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> f64 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        (self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn range(&mut self, a: f64, b: f64) -> f64 {
-        a + (b - a) * self.next()
-    }
-}
+mod common;
+use common::{look_at_camera, Rng};
 
 /// A camera looking at the origin from `eye`, OpenCV axes, `w × h` (not tile multiples).
 fn camera(w: u32, h: u32, eye: Vec3) -> Camera {
-    // OpenCV: x right, y down, z forward. look_at_rh gives OpenGL axes; flip y and z.
-    let gl = Mat4::look_at_rh(eye, Vec3::ZERO, Vec3::Y);
-    let flip = Mat4::from_diagonal(glam::Vec4::new(1.0, -1.0, -1.0, 1.0));
-    Camera {
-        name: "t".into(),
-        width: w,
-        height: h,
-        fx: 0.9 * w as f32,
-        fy: 0.9 * w as f32,
-        cx: 0.5 * w as f32 + 1.3,
-        cy: 0.5 * h as f32 - 0.7,
-        world_to_camera: flip * gl,
-    }
+    look_at_camera(w, h, eye, 0.9, [1.3, -0.7])
 }
 
 fn scene(rng: &mut Rng, n: usize, deg: u32, d: usize, max_logit: f64) -> GaussianParams<f64> {
@@ -49,30 +26,30 @@ fn scene(rng: &mut Rng, n: usize, deg: u32, d: usize, max_logit: f64) -> Gaussia
     };
     for _ in 0..n {
         p.means.push([
-            rng.range(-0.6, 0.6),
-            rng.range(-0.45, 0.45),
-            rng.range(-0.5, 0.5),
+            rng.range_f64(-0.6, 0.6),
+            rng.range_f64(-0.45, 0.45),
+            rng.range_f64(-0.5, 0.5),
         ]);
         p.rotations.push([
-            rng.range(-1.0, 1.0),
-            rng.range(-1.0, 1.0),
-            rng.range(-1.0, 1.0),
-            rng.range(-1.0, 1.0),
+            rng.range_f64(-1.0, 1.0),
+            rng.range_f64(-1.0, 1.0),
+            rng.range_f64(-1.0, 1.0),
+            rng.range_f64(-1.0, 1.0),
         ]);
         p.log_scales.push([
-            rng.range(-3.2, -1.6),
-            rng.range(-3.2, -1.6),
-            rng.range(-3.2, -1.6),
+            rng.range_f64(-3.2, -1.6),
+            rng.range_f64(-3.2, -1.6),
+            rng.range_f64(-3.2, -1.6),
         ]);
-        p.opacity_logits.push(rng.range(-1.0, max_logit));
+        p.opacity_logits.push(rng.range_f64(-1.0, max_logit));
         for kk in 0..k {
             for _ in 0..3 {
                 let amp = if kk == 0 { 1.2 } else { 0.3 };
-                p.sh.push(rng.range(-amp, amp));
+                p.sh.push(rng.range_f64(-amp, amp));
             }
         }
         for _ in 0..d {
-            p.features.push(rng.range(-1.0, 1.0));
+            p.features.push(rng.range_f64(-1.0, 1.0));
         }
     }
     p
@@ -90,7 +67,7 @@ fn weights(rng: &mut Rng, w: u32, h: u32, d: usize, on: [bool; 4]) -> Weights {
     let np = (w * h) as usize;
     let mut v = |len: usize, on: bool| -> Vec<f64> {
         (0..len)
-            .map(|_| if on { rng.range(-1.0, 1.0) } else { 0.0 })
+            .map(|_| if on { rng.range_f64(-1.0, 1.0) } else { 0.0 })
             .collect()
     };
     Weights {
@@ -302,29 +279,29 @@ fn splat_level_backward_matches_finite_differences() {
     let n = 14;
     let mut splats = Vec::new();
     for _ in 0..n {
-        let sx: f64 = rng.range(2.0, 7.0);
-        let sy: f64 = rng.range(2.0, 7.0);
-        let rho = rng.range(-0.6, 0.6);
+        let sx: f64 = rng.range_f64(2.0, 7.0);
+        let sy: f64 = rng.range_f64(2.0, 7.0);
+        let rho = rng.range_f64(-0.6, 0.6);
         let cov = [sx * sx, rho * sx * sy, sy * sy];
         let det = cov[0] * cov[2] - cov[1] * cov[1];
-        let o = rng.range(0.1, 0.95);
+        let o = rng.range_f64(0.1, 0.95);
         let ext = (2.0 * (o * 255.0f64).ln()).sqrt();
         splats.push(Splat {
-            mean2d: [rng.range(0.0, w as f64), rng.range(0.0, h as f64)],
+            mean2d: [rng.range_f64(0.0, w as f64), rng.range_f64(0.0, h as f64)],
             conic: [cov[2] / det, -cov[1] / det, cov[0] / det],
-            depth: rng.range(1.0, 3.0),
+            depth: rng.range_f64(1.0, 3.0),
             opacity: o,
             radius: [(ext * sx).ceil() as i32, (ext * sy).ceil() as i32],
         });
     }
-    let colors: Vec<f64> = (0..n * c).map(|_| rng.range(0.0, 1.0)).collect();
-    let feats: Vec<f64> = (0..n * d).map(|_| rng.range(-1.0, 1.0)).collect();
+    let colors: Vec<f64> = (0..n * c).map(|_| rng.range_f64(0.0, 1.0)).collect();
+    let feats: Vec<f64> = (0..n * d).map(|_| rng.range_f64(-1.0, 1.0)).collect();
     let bg = [0.3, 0.1, 0.7, 0.5];
     let np = (w * h) as usize;
-    let wc: Vec<f64> = (0..np * c).map(|_| rng.range(-1.0, 1.0)).collect();
-    let wf: Vec<f64> = (0..np * d).map(|_| rng.range(-1.0, 1.0)).collect();
-    let wd: Vec<f64> = (0..np).map(|_| rng.range(-1.0, 1.0)).collect();
-    let wa: Vec<f64> = (0..np).map(|_| rng.range(-1.0, 1.0)).collect();
+    let wc: Vec<f64> = (0..np * c).map(|_| rng.range_f64(-1.0, 1.0)).collect();
+    let wf: Vec<f64> = (0..np * d).map(|_| rng.range_f64(-1.0, 1.0)).collect();
+    let wd: Vec<f64> = (0..np).map(|_| rng.range_f64(-1.0, 1.0)).collect();
+    let wa: Vec<f64> = (0..np).map(|_| rng.range_f64(-1.0, 1.0)).collect();
     let run = |splats: &[Splat<f64>], colors: &[f64], feats: &[f64]| -> f64 {
         let inp = RasterInputs {
             splats,
@@ -638,19 +615,19 @@ fn degenerate_scenes_never_produce_nan() {
         };
         let mut broken = vec![false; 12];
         for _ in 0..6 {
-            let i = (rng.next() * 12.0) as usize;
-            let v = bad[(rng.next() * bad.len() as f64) as usize];
-            match (rng.next() * 8.0) as usize {
-                0 => g.means[i][(rng.next() * 3.0) as usize] = v,
+            let i = (rng.next_f64() * 12.0) as usize;
+            let v = bad[(rng.next_f64() * bad.len() as f64) as usize];
+            match (rng.next_f64() * 8.0) as usize {
+                0 => g.means[i][(rng.next_f64() * 3.0) as usize] = v,
                 1 => g.rotations[i] = [0.0; 4],
-                2 => g.rotations[i][(rng.next() * 4.0) as usize] = v,
+                2 => g.rotations[i][(rng.next_f64() * 4.0) as usize] = v,
                 3 => g.log_scales[i] = [v; 3],
                 4 => g.opacity_logits[i] = v,
                 5 => g.means[i] = cam32.center().to_array(), // at the camera centre
                 6 => g.means[i] = (cam32.center() * 2.0).to_array(), // behind the camera
                 _ => {
                     let k = g.sh_coeffs();
-                    g.sh[i * k * 3 + (rng.next() * (k * 3) as f64) as usize] = v;
+                    g.sh[i * k * 3 + (rng.next_f64() * (k * 3) as f64) as usize] = v;
                 }
             }
             broken[i] = true;
