@@ -10,6 +10,7 @@
 //! deterministic and stable, so the result equals a stable CPU sort exactly. No shared
 //! memory (slow on lavapipe, DESIGN §7) and no subgroup size is assumed.
 
+use super::reference::{bin, Splat};
 use crate::gpu::{self, Buffer, Context, Recorder};
 use crate::Result;
 
@@ -512,41 +513,28 @@ pub fn record_bin_emit<'a>(
     )
 }
 
-/// The tile rectangle `[x0, x1, y0, y1)` of one splat, as the binning kernels compute it.
-pub fn tile_rect_cpu(mean2d: [f32; 2], radius: [i32; 2], tiles: (u32, u32)) -> [u32; 4] {
-    if radius[0] <= 0 || radius[1] <= 0 {
-        return [0; 4];
-    }
-    let c = |v: f32, hi: u32| v.clamp(0.0, hi as f32) as u32;
-    let (rx, ry) = (radius[0] as f32, radius[1] as f32);
-    [
-        c(((mean2d[0] - rx) * 0.0625).floor(), tiles.0),
-        c(((mean2d[0] + rx) * 0.0625).ceil(), tiles.0),
-        c(((mean2d[1] - ry) * 0.0625).floor(), tiles.1),
-        c(((mean2d[1] + ry) * 0.0625).ceil(), tiles.1),
-    ]
-}
-
 /// CPU twin of [`record_bin_count`] + [`record_bin_emit`]: `(offsets [n + 1], hi, lo, ids)`.
+/// The kernels bin as the reference rasterizer does, so this is its binning before the
+/// sort ([`bin::tile_counts`], [`bin::isect_pairs`]) on the same splats.
 pub fn bin_cpu(
     means2d: &[[f32; 2]],
     radii: &[[i32; 2]],
     depths: &[f32],
     tiles: (u32, u32),
 ) -> (Vec<u32>, Vec<u32>, Vec<u32>, Vec<u32>) {
-    let mut offsets = Vec::with_capacity(means2d.len() + 1);
-    let (mut hi, mut lo, mut ids) = (vec![], vec![], vec![]);
-    for i in 0..means2d.len() {
-        offsets.push(hi.len() as u32);
-        let r = tile_rect_cpu(means2d[i], radii[i], tiles);
-        for ty in r[2]..r[3] {
-            for tx in r[0]..r[1] {
-                hi.push(ty * tiles.0 + tx);
-                lo.push(depths[i].to_bits());
-                ids.push(i as u32);
-            }
-        }
-    }
-    offsets.push(hi.len() as u32);
+    let splats: Vec<Splat<f32>> = (0..means2d.len())
+        .map(|i| Splat {
+            mean2d: means2d[i],
+            conic: [0.0; 3],
+            depth: depths[i],
+            opacity: 0.0,
+            radius: radii[i],
+        })
+        .collect();
+    let (counts, mut offsets) = bin::tile_counts(&splats, tiles.0, tiles.1);
+    offsets.push(offsets.last().map_or(0, |o| o + counts[counts.len() - 1]));
+    let (keys, ids) = bin::isect_pairs(&splats, tiles.0, tiles.1);
+    let hi = keys.iter().map(|&k| (k >> 32) as u32).collect();
+    let lo = keys.iter().map(|&k| k as u32).collect();
     (offsets, hi, lo, ids)
 }
