@@ -1,5 +1,6 @@
 //! Compiles every `shaders/*.wgsl`, and every variant generated from the templates in
-//! `shaders/templates/*.wgsl.in`, to SPIR-V with naga and embeds the words in
+//! `shaders/templates/*.wgsl.in`, to SPIR-V with naga (after pasting in the shared helpers
+//! named by `#include "NAME"` lines, from `shaders/include/`) and embeds the words in
 //! `$OUT_DIR/shaders.rs` as `pub const NAME: &[u32]` (a `u32` slice is 4-byte aligned, which
 //! `vkCreateShaderModule` requires). Pure Rust: no system shader compiler (docs/gpu.md).
 
@@ -122,9 +123,11 @@ fn main() {
     let manifest = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap());
     let shader_dir = manifest.join("..").join("shaders");
     let template_dir = shader_dir.join("templates");
+    let include_dir = shader_dir.join("include");
     let out_dir = PathBuf::from(std::env::var("OUT_DIR").unwrap());
     println!("cargo:rerun-if-changed={}", shader_dir.display());
     println!("cargo:rerun-if-changed={}", template_dir.display());
+    println!("cargo:rerun-if-changed={}", include_dir.display());
     let mut files: Vec<PathBuf> = std::fs::read_dir(&shader_dir)
         .map(|d| {
             d.filter_map(|e| e.ok().map(|e| e.path()))
@@ -136,19 +139,23 @@ fn main() {
 
     // (stem, doc line, WGSL source, path for messages)
     let mut modules: Vec<(String, String, String, PathBuf)> = Vec::new();
+    let gen_dir = out_dir.join("wgsl");
+    std::fs::create_dir_all(&gen_dir).unwrap();
     for path in &files {
         println!("cargo:rerun-if-changed={}", path.display());
         let stem = path.file_stem().unwrap().to_string_lossy().into_owned();
-        let src = std::fs::read_to_string(path).unwrap();
-        modules.push((
-            stem.clone(),
-            format!("`shaders/{stem}.wgsl`"),
-            src,
-            path.clone(),
-        ));
+        let raw = std::fs::read_to_string(path).unwrap();
+        let src = expand_includes(&raw, &include_dir, path);
+        let path = if src == raw {
+            path.clone()
+        } else {
+            // Expanded: messages must point at the text naga saw.
+            let p = gen_dir.join(format!("{stem}.wgsl"));
+            std::fs::write(&p, &src).unwrap();
+            p
+        };
+        modules.push((stem.clone(), format!("`shaders/{stem}.wgsl`"), src, path));
     }
-    let gen_dir = out_dir.join("wgsl");
-    std::fs::create_dir_all(&gen_dir).unwrap();
     for v in variants() {
         let tpath = template_dir.join(v.template);
         println!("cargo:rerun-if-changed={}", tpath.display());
@@ -158,6 +165,7 @@ fn main() {
             assert!(src.contains(key), "{}: no {key} to substitute", v.template);
             src = src.replace(key, value);
         }
+        let src = expand_includes(&src, &include_dir, &tpath);
         assert!(
             modules.iter().all(|m| m.0 != v.stem),
             "shaders/{}.wgsl is also generated from a template",
@@ -196,6 +204,31 @@ fn main() {
     all.push_str("];\n");
     out.push_str(&all);
     std::fs::write(out_dir.join("shaders.rs"), out).unwrap();
+}
+
+/// Replaces each line `#include "NAME"` with the text of `shaders/include/NAME`: helpers
+/// several kernels share (WGSL itself has no includes). Not recursive.
+fn expand_includes(src: &str, include_dir: &Path, from: &Path) -> String {
+    let mut out = String::with_capacity(src.len());
+    for line in src.split_inclusive('\n') {
+        let Some(name) = line
+            .trim()
+            .strip_prefix("#include \"")
+            .and_then(|r| r.strip_suffix('"'))
+        else {
+            out.push_str(line);
+            continue;
+        };
+        let path = include_dir.join(name);
+        println!("cargo:rerun-if-changed={}", path.display());
+        let text = std::fs::read_to_string(&path)
+            .unwrap_or_else(|e| panic!("{}: #include {}: {e}", from.display(), path.display()));
+        out.push_str(&text);
+        if !text.ends_with('\n') && line.ends_with('\n') {
+            out.push('\n');
+        }
+    }
+    out
 }
 
 fn compile(src: &str, path: &Path) -> Vec<u32> {

@@ -14,24 +14,7 @@ var<immediate> pc: Params;
 @group(0) @binding(1) var<storage, read> radii: array<vec2<i32>>;
 @group(0) @binding(2) var<storage, read_write> counts: array<u32>;
 
-// Tile rectangle [x0, x1) × [y0, y1); the same float ops as the CPU twin (x/16 is exact as
-// x·0.0625), clamped to the grid.
-fn tile_rect(m: vec2<f32>, r: vec2<i32>) -> vec4<u32> {
-    if r.x <= 0 || r.y <= 0 {
-        return vec4<u32>(0u);
-    }
-    let rf = vec2<f32>(r);
-    let lo = floor((m - rf) * 0.0625);
-    let hi = ceil((m + rf) * 0.0625);
-    let gx = f32(pc.tiles_x);
-    let gy = f32(pc.tiles_y);
-    return vec4<u32>(
-        u32(clamp(lo.x, 0.0, gx)),
-        u32(clamp(hi.x, 0.0, gx)),
-        u32(clamp(lo.y, 0.0, gy)),
-        u32(clamp(hi.y, 0.0, gy)),
-    );
-}
+#include "tile_rect.wgsl"
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {

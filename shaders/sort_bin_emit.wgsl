@@ -17,22 +17,7 @@ var<immediate> pc: Params;
 @group(0) @binding(5) var<storage, read_write> keys_lo: array<u32>;
 @group(0) @binding(6) var<storage, read_write> ids: array<u32>;
 
-fn tile_rect(m: vec2<f32>, r: vec2<i32>) -> vec4<u32> {
-    if r.x <= 0 || r.y <= 0 {
-        return vec4<u32>(0u);
-    }
-    let rf = vec2<f32>(r);
-    let lo = floor((m - rf) * 0.0625);
-    let hi = ceil((m + rf) * 0.0625);
-    let gx = f32(pc.tiles_x);
-    let gy = f32(pc.tiles_y);
-    return vec4<u32>(
-        u32(clamp(lo.x, 0.0, gx)),
-        u32(clamp(hi.x, 0.0, gx)),
-        u32(clamp(lo.y, 0.0, gy)),
-        u32(clamp(hi.y, 0.0, gy)),
-    );
-}
+#include "tile_rect.wgsl"
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
