@@ -372,7 +372,10 @@ fn scene_info_json_keys() {
     );
     assert!(v["points"].as_u64().unwrap() > 0);
     assert_eq!(v["language_features"]["found"], 3);
-    assert_eq!(v["labels"]["frames"], serde_json::json!(["frame_00001", "frame_00003"]));
+    assert_eq!(
+        v["labels"]["frames"],
+        serde_json::json!(["frame_00001", "frame_00003"])
+    );
     // The pose printed is the camera's: R·C + t = 0 for its centre.
     let cams = gala_train::data::cameras::load_cameras(&d).unwrap();
     let w = &info.images[0].world_to_camera;
