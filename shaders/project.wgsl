@@ -3,24 +3,7 @@
 // (0 = culled) and, in SH mode, the view-dependent RGB colour.
 // Every float op mirrors the twin; non-finite inputs are culled, never propagated.
 
-struct Params {
-    rot0: vec4<f32>,      // world→camera rows; w = translation
-    rot1: vec4<f32>,
-    rot2: vec4<f32>,
-    center: vec4<f32>,    // camera centre (world), w unused
-    intr: vec4<f32>,      // fx, fy, cx, cy
-    lim: vec4<f32>,       // x/z clamp: −neg, +pos; y/z clamp: −neg, +pos
-    width: u32,
-    height: u32,
-    n: u32,
-    sh_degree: u32,
-    flags: u32,           // 1 linear scales, 2 linear opacity, 4 colours given, 8 f16 features
-    feature_dim: u32,
-    _pad0: u32,
-    _pad1: u32,
-}
-
-var<immediate> pc: Params;
+#include "project_params.wgsl"
 
 @group(0) @binding(0) var<storage, read> means: array<f32>;          // [N][3]
 @group(0) @binding(1) var<storage, read> quats: array<vec4<f32>>;    // [N] wxyz
