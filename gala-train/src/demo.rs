@@ -99,6 +99,15 @@ pub struct DemoReport {
     pub miou_int8: f64,
     /// Localisation accuracy, int8 model.
     pub macc_int8: f64,
+    /// LERF-OVS 2D in codebook mode (`l = code_lang[argmax P]`, no MLP per pixel).
+    pub miou_codebook: f64,
+    /// Localisation accuracy in codebook mode.
+    pub macc_codebook: f64,
+    /// Fraction of held-out pixels whose best-scoring query (among the frame's labelled
+    /// categories) is the same in codebook and exact mode.
+    pub codebook_agreement: f64,
+    /// Codes that win the attention on at least one training pixel.
+    pub codes_used: usize,
     /// File sizes of the f32 and int8 models, bytes.
     pub model_bytes: (usize, usize),
     /// Wall-clock seconds of: synth, instance field, stage 2, export + query + eval.
@@ -254,13 +263,16 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
     let st = head_to_safetensors(&trained.layout, &trained.params)?;
     write_atomic(out.join("head.safetensors"), &st)?;
     let head = crate::model::safetensors_io::import(&st, &out.join("head.safetensors"))?;
-    let spec = ModelSpec {
+    let mut spec = ModelSpec {
         head,
         negatives: embeddings.negative_vectors(),
         vocab: embeddings.vocabulary(),
         scene: format!("synth seed {}", opts.seed),
         source: "gala-train demo".into(),
     };
+    // Codebook mode's per-code table, learned from the training views (see `code_table`).
+    let (table, codes_used) = code_table(&spec, &s2views)?;
+    spec.head.code_lang = Some(table);
     let f32_bytes = spec.encode(Precision::F32)?;
     let int8_bytes = spec.encode(Precision::I8)?;
     write_atomic(out.join("model.gala"), &f32_bytes)?;
@@ -268,10 +280,16 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
 
     // Query the held-out views and score them.
     let mut metrics = Vec::new();
-    for (name, bytes) in [("f32", &f32_bytes), ("int8", &int8_bytes)] {
+    let mut all_maps = Vec::new();
+    let runs = [
+        ("f32", &f32_bytes, Mode::Exact),
+        ("int8", &int8_bytes, Mode::Exact),
+        ("codebook", &f32_bytes, Mode::Codebook),
+    ];
+    for (name, bytes, mode) in runs {
         let model = crate::model::decode(bytes, Path::new(name))?;
         let rel_dir = out.join(format!("relevancy-{name}"));
-        let mut maps: Vec<(String, String, Vec<f32>, u32, u32)> = Vec::new();
+        let mut maps: Maps = Vec::new();
         for v in &held {
             let img = gpu.render(&scene, &v.cam, [0.0; 3])?;
             let map = NpyArray {
@@ -286,7 +304,7 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
             for cat in frame.categories() {
                 let text = embeddings.require(&cat)?;
                 let eo = EvalOptions {
-                    mode: Mode::Exact,
+                    mode,
                     text: Some(text),
                     negatives: None,
                     simd: Simd::detect(),
@@ -327,7 +345,9 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
             }
         }
         metrics.push(m);
+        all_maps.push(maps);
     }
+    let codebook_agreement = top_query_agreement(&all_maps[0], &all_maps[2]);
     lap(3);
     let report = DemoReport {
         device,
@@ -339,6 +359,10 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
         macc: metrics[0].macc,
         miou_int8: metrics[1].miou,
         macc_int8: metrics[1].macc,
+        miou_codebook: metrics[2].miou,
+        macc_codebook: metrics[2].macc,
+        codebook_agreement,
+        codes_used,
         model_bytes: (f32_bytes.len(), int8_bytes.len()),
         seconds,
     };
@@ -349,6 +373,99 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
             .as_bytes(),
     )?;
     Ok(report)
+}
+
+/// The per-code language table of codebook mode, from data: for each code, the
+/// normalised mean of the exact-mode embeddings of the training pixels (with a mask)
+/// whose attention argmax is that code. DESIGN's "lifted `V_k` alone" drops the residual
+/// `q`, which after training carries most of the instance identity (measured: 2% top-query
+/// agreement with exact mode); codes no training pixel picks keep that lifted `V_k`.
+/// Returns the `[N_c, d_lang]` table and the number of codes used.
+fn code_table(spec: &ModelSpec, views: &[Stage2View]) -> Result<(Vec<f32>, usize)> {
+    let bytes = spec.encode(Precision::F32)?;
+    let model = crate::model::decode(&bytes, Path::new("head"))?;
+    let (n, dl) = (spec.head.n_codes, spec.head.d_lang);
+    let mut sum = vec![0f64; n * dl];
+    let mut count = vec![0usize; n];
+    for v in views {
+        let feats = NpyArray {
+            shape: vec![v.mask_ids.len(), D_INS],
+            data: NpyData::F32(v.features.clone()),
+        };
+        let eo = EvalOptions {
+            mode: Mode::Exact,
+            text: None,
+            negatives: None,
+            simd: Simd::detect(),
+        };
+        let r = evaluate(&model, &feats, Path::new("training view"), &eo)?;
+        for (p, &id) in v.mask_ids.iter().enumerate() {
+            if id < 0 {
+                continue;
+            }
+            let k = r.codes[p] as usize;
+            count[k] += 1;
+            for (s, &x) in sum[k * dl..(k + 1) * dl]
+                .iter_mut()
+                .zip(&r.lang[p * dl..(p + 1) * dl])
+            {
+                *s += x as f64;
+            }
+        }
+    }
+    let lifted = crate::model::reference::Reference::new(&spec.head);
+    let mut table = vec![0f32; n * dl];
+    for k in 0..n {
+        let row = &mut table[k * dl..(k + 1) * dl];
+        let norm = sum[k * dl..(k + 1) * dl]
+            .iter()
+            .map(|x| x * x)
+            .sum::<f64>()
+            .sqrt();
+        if count[k] > 0 && norm > 0.0 {
+            for (t, &x) in row.iter_mut().zip(&sum[k * dl..(k + 1) * dl]) {
+                *t = (x / norm) as f32;
+            }
+        } else {
+            row.copy_from_slice(lifted.code_lang(k));
+        }
+    }
+    Ok((table, count.iter().filter(|&&c| c > 0).count()))
+}
+
+/// Relevancy maps of one evaluation run: (frame, category, `[H·W]` map, width, height).
+type Maps = Vec<(String, String, Vec<f32>, u32, u32)>;
+
+/// Per pixel, the category with the highest relevancy among a frame's queries; the
+/// fraction of pixels where runs `a` and `b` pick the same one.
+fn top_query_agreement(a: &Maps, b: &Maps) -> f64 {
+    fn top(m: &Maps) -> std::collections::BTreeMap<&str, (Vec<f32>, Vec<usize>)> {
+        let mut best: std::collections::BTreeMap<&str, (Vec<f32>, Vec<usize>)> = Default::default();
+        for (k, (f, _, r, ..)) in m.iter().enumerate() {
+            let e = best
+                .entry(f.as_str())
+                .or_insert_with(|| (vec![f32::NEG_INFINITY; r.len()], vec![0; r.len()]));
+            for (i, &v) in r.iter().enumerate() {
+                if v > e.0[i] {
+                    e.0[i] = v;
+                    e.1[i] = k;
+                }
+            }
+        }
+        best
+    }
+    let (ta, tb) = (top(a), top(b));
+    let (mut same, mut total) = (0usize, 0usize);
+    for (f, (_, ia)) in &ta {
+        if let Some((_, ib)) = tb.get(f) {
+            for (x, y) in ia.iter().zip(ib) {
+                // Both runs list the same (frame, category) pairs in the same order.
+                same += (a[*x].1 == b[*y].1) as usize;
+                total += 1;
+            }
+        }
+    }
+    same as f64 / total.max(1) as f64
 }
 
 /// Loads every view's level-3 masks; mask ids are offset into one shared CLIP table.

@@ -46,6 +46,13 @@ pub fn run(args: Args) -> crate::Result<()> {
         "LERF-OVS 2D on held-out views: mIoU {:.3}, mAcc {:.3} (f32 model, {} bytes); int8: mIoU {:.3}, mAcc {:.3} ({} bytes)",
         r.miou, r.macc, r.model_bytes.0, r.miou_int8, r.macc_int8, r.model_bytes.1
     );
+    println!(
+        "codebook mode ({} codes used): mIoU {:.3}, mAcc {:.3}; top query agrees with exact mode on {:.1}% of pixels",
+        r.codes_used,
+        r.miou_codebook,
+        r.macc_codebook,
+        100.0 * r.codebook_agreement
+    );
     let t = r.seconds;
     println!(
         "time: synth {:.1} s, instance field {:.1} s, stage 2 {:.1} s, export+query+eval {:.1} s",
