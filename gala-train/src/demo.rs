@@ -106,6 +106,11 @@ pub struct DemoReport {
     /// Fraction of held-out pixels whose best-scoring query (among the frame's labelled
     /// categories) is the same in codebook and exact mode.
     pub codebook_agreement: f64,
+    /// LERF-OVS 3D (per-Gaussian relevancy → kNN smoothing → selection → render) mIoU on
+    /// the held-out labelled views, f32 model.
+    pub miou_3d: f64,
+    /// LERF-OVS 3D Acc@0.25.
+    pub acc25_3d: f64,
     /// Codes that win the attention on at least one training pixel.
     pub codes_used: usize,
     /// File sizes of the f32 and int8 models, bytes.
@@ -348,6 +353,15 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
         all_maps.push(maps);
     }
     let codebook_agreement = top_query_agreement(&all_maps[0], &all_maps[2]);
+    let m3 = evaluate_3d(
+        &mut gpu,
+        &g,
+        &f32_bytes,
+        &embeddings,
+        &pts.cameras,
+        &labels,
+        out,
+    )?;
     lap(3);
     let report = DemoReport {
         device,
@@ -363,6 +377,8 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
         macc_codebook: metrics[2].macc,
         codebook_agreement,
         codes_used,
+        miou_3d: m3.miou,
+        acc25_3d: m3.acc_025,
         model_bytes: (f32_bytes.len(), int8_bytes.len()),
         seconds,
     };
@@ -431,6 +447,81 @@ fn code_table(spec: &ModelSpec, views: &[Stage2View]) -> Result<(Vec<f32>, usize
         }
     }
     Ok((table, count.iter().filter(|&&c| c > 0).count()))
+}
+
+/// 3D queries: the head on every Gaussian's own feature, scored with LERF-OVS 3D (the
+/// selection rendered by the GPU rasterizer); writes the selection of the first labelled
+/// category as a PLY (`renders/selection_<category>.ply`) that 3DGS viewers open.
+fn evaluate_3d(
+    gpu: &mut GpuRasterizer,
+    g: &Gaussians,
+    model_bytes: &[u8],
+    embeddings: &Embeddings,
+    cams: &[Camera],
+    labels: &[(String, crate::data::lerf::LabelFrame)],
+    out: &Path,
+) -> Result<crate::eval::lerf_ovs_3d::Metrics3d> {
+    use crate::eval::lerf_ovs_3d as l3;
+    let model = crate::model::decode(model_bytes, Path::new("model.gala"))?;
+    let feats = NpyArray {
+        shape: vec![g.len(), D_INS],
+        data: NpyData::F32(g.features.clone()),
+    };
+    let scores = |cat: &str| -> Result<Vec<f32>> {
+        let eo = EvalOptions {
+            mode: Mode::Exact,
+            text: Some(embeddings.require(cat)?),
+            negatives: None,
+            simd: Simd::detect(),
+        };
+        evaluate(&model, &feats, Path::new("gaussians"), &eo)?
+            .relevancy
+            .ok_or_else(|| Error::invalid("no relevancy"))
+    };
+    let gpu = std::cell::RefCell::new(gpu);
+    let render = |sub: &Gaussians, cam: &Camera| -> Result<Vec<f32>> {
+        let mut gpu = gpu.borrow_mut();
+        let scene = gpu.upload(sub)?;
+        Ok(gpu.render(&scene, cam, [0.0; 3])?.alpha)
+    };
+    let m = l3::evaluate(g, cams, labels, scores, &render)?;
+    write_atomic(
+        out.join("metrics-3d.json"),
+        serde_json::to_string_pretty(&m)
+            .map_err(|e| Error::invalid(e.to_string()))?
+            .as_bytes(),
+    )?;
+    // The flagship query when the scene has it, else the first labelled category.
+    let cats: Vec<String> = labels.iter().flat_map(|(_, f)| f.categories()).collect();
+    let cat = cats
+        .iter()
+        .find(|c| c.as_str() == "red apple")
+        .or(cats.first());
+    if let (Some(cat), Some((stem, _))) = (cat, labels.first()) {
+        let r = scores(cat)?;
+        let tree = crate::eval::knn::KdTree::new(&g.means);
+        let keep = l3::select(&l3::knn_smooth(&tree, &g.means, &r, l3::K), l3::THRESH);
+        let sel = l3::subset(g, &keep);
+        let name = cat.replace(' ', "_");
+        crate::data::ply::write_ply(
+            out.join("renders").join(format!("selection_{name}.ply")),
+            &sel,
+        )?;
+        if let Some(cam) = cams.iter().find(|c| &c.name == stem) {
+            if !sel.is_empty() {
+                let mut gpu = gpu.borrow_mut();
+                let scene = gpu.upload(&sel)?;
+                let img = gpu.render(&scene, cam, [1.0; 3])?;
+                let png = encode_png(cam.width, cam.height, &img.color)?;
+                write_atomic(
+                    out.join("renders")
+                        .join(format!("{stem}_selection_{name}.png")),
+                    &png,
+                )?;
+            }
+        }
+    }
+    Ok(m)
 }
 
 /// Relevancy maps of one evaluation run: (frame, category, `[H·W]` map, width, height).

@@ -76,12 +76,16 @@ fn demo_pipeline_learns_and_quantizes() {
         "{:?}",
         r.model_bytes
     );
+    // 3D queries (per-Gaussian relevancy, selection rendered by the GPU) also find objects.
+    eprintln!("3D mIoU {:.3} Acc@0.25 {:.3}", r.miou_3d, r.acc25_3d);
+    assert!(r.miou_3d > 0.08, "3D mIoU {}", r.miou_3d);
     for f in [
         "model.gala",
         "model-int8.gala",
         "metrics-f32.json",
         "report.json",
         "head.safetensors",
+        "metrics-3d.json",
     ] {
         assert!(dir.join(f).is_file(), "{f} missing");
     }

@@ -47,6 +47,10 @@ pub fn run(args: Args) -> crate::Result<()> {
         r.miou, r.macc, r.model_bytes.0, r.miou_int8, r.macc_int8, r.model_bytes.1
     );
     println!(
+        "LERF-OVS 3D (Gaussians selected by their own relevancy): mIoU {:.3}, Acc@0.25 {:.3}",
+        r.miou_3d, r.acc25_3d
+    );
+    println!(
         "codebook mode ({} codes used): mIoU {:.3}, mAcc {:.3}; top query agrees with exact mode on {:.1}% of pixels",
         r.codes_used,
         r.miou_codebook,
