@@ -291,12 +291,12 @@ fn fuzz_corpus_roundtrip_replays() {
 #[test]
 #[ignore]
 fn regenerate_fuzz_seeds() {
-    use gala_train::model::synthetic::SplitMix;
+    use gala_train::synth::rng::Rng;
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../fuzz/corpus");
     let (rt, dec) = (root.join("roundtrip"), root.join("decode"));
     std::fs::create_dir_all(&rt).unwrap();
     std::fs::create_dir_all(&dec).unwrap();
-    let mut r = SplitMix(2026);
+    let mut r = Rng::new(2026);
     for i in 0..16 {
         let len = [0usize, 1, 7, 40, 120, 300, 700, 1500][i % 8] + i;
         let bytes: Vec<u8> = (0..len).map(|_| r.next_u64() as u8).collect();

@@ -3,8 +3,8 @@
 
 use gala_formats::{Model, Precision};
 use gala_infer::{Features, Head, Mode, Outputs, Simd};
-use gala_train::model::synthetic::SplitMix;
 use gala_train::model::{safetensors_io, ModelSpec};
+use gala_train::synth::rng::Rng;
 use gala_train::train::head::{head_forward, HeadLayout};
 use gala_train::train::stage2::head_to_safetensors;
 use std::path::Path;
@@ -30,7 +30,7 @@ fn trainer_export_imports_and_evaluates_identically() {
     let (mut ws, mut sc) = (vec![0.0; sizes.workspace], vec![0.0; sizes.scratch]);
     let h = Head::new(&m, &mut ws, &mut sc, Simd::detect()).unwrap();
     let n = 50;
-    let mut r = SplitMix(1);
+    let mut r = Rng::new(1);
     let feats: Vec<f32> = (0..n * d).map(|_| r.normal()).collect();
     let mut lang = vec![0.0; n * 24];
     let mut probs = vec![0.0; n * n_c];

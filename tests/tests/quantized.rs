@@ -12,9 +12,10 @@
 use gala_formats::{Model, Precision};
 use gala_infer::{f16, Features, Head, Mode, Outputs, Simd};
 use gala_train::model::synthetic::{
-    clustered_features, random_head, random_vectors, SplitMix, DEFAULT_WIDTHS,
+    clustered_features, random_head, random_vectors, DEFAULT_WIDTHS,
 };
 use gala_train::model::ModelSpec;
+use gala_train::synth::rng::Rng;
 
 struct Out {
     lang: Vec<f32>,
@@ -102,7 +103,7 @@ fn quantized_heads_agree_with_f32() {
     // Texts near what the scene's objects lift to (so relevancy spans its range), from
     // the f32 exact outputs of a few instances, plus noise.
     let base = evaluate(&spec, Precision::F32, &map, &[], Mode::Exact);
-    let mut rng = SplitMix(9);
+    let mut rng = Rng::new(9);
     let texts: Vec<Vec<f32>> = (0..6)
         .map(|k| {
             let mut t: Vec<f32> = base.lang[k * 97 * 512..][..512]

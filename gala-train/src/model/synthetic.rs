@@ -3,31 +3,7 @@
 //! cluster around the codes with noise, as a trained instance field renders them.
 
 use super::{HeadWeights, LinearF32, NamedVectors};
-
-/// SplitMix64: small, fast, good enough for test data.
-#[derive(Clone, Debug)]
-pub struct SplitMix(pub u64);
-
-impl SplitMix {
-    /// Next 64 random bits.
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    /// Uniform in [0, 1).
-    pub fn uniform(&mut self) -> f32 {
-        (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32
-    }
-    /// Standard normal (Box–Muller).
-    pub fn normal(&mut self) -> f32 {
-        let u = self.uniform().max(1e-7);
-        let v = self.uniform();
-        (-2.0 * u.ln()).sqrt() * (std::f32::consts::TAU * v).cos()
-    }
-}
+use crate::synth::rng::Rng;
 
 /// The default GALA head widths after `d_ins`: 128, 256, 512.
 pub const DEFAULT_WIDTHS: [usize; 3] = [128, 256, 512];
@@ -35,7 +11,7 @@ pub const DEFAULT_WIDTHS: [usize; 3] = [128, 256, 512];
 /// A random head: `W_q ≈ I`, LayerNorm gains ≈ 2 (a trained head with the entropy loss
 /// attends sharply), codebooks N(0, 1), MLP uniform ±sqrt(6/fan_in) (He).
 pub fn random_head(seed: u64, d: usize, n_codes: usize, widths: &[usize]) -> HeadWeights {
-    let mut r = SplitMix(seed);
+    let mut r = Rng::new(seed);
     let mut vec = |n: usize, mean: f32, sd: f32| -> Vec<f32> {
         (0..n).map(|_| mean + sd * r.normal()).collect()
     };
@@ -54,7 +30,7 @@ pub fn random_head(seed: u64, d: usize, n_codes: usize, widths: &[usize]) -> Hea
     for &w in widths {
         let bound = (6.0 / w_in as f32).sqrt();
         let weight = (0..w * w_in)
-            .map(|_| (r.uniform() * 2.0 - 1.0) * bound)
+            .map(|_| (r.f32() * 2.0 - 1.0) * bound)
             .collect();
         let bias = (0..w).map(|_| 0.02 * r.normal()).collect();
         lift.push(LinearF32 {
@@ -84,7 +60,7 @@ pub fn random_head(seed: u64, d: usize, n_codes: usize, widths: &[usize]) -> Hea
 /// `n_items` features `[n_items, d]`: each a random code's instance centre
 /// (`codebook_ins` row) plus N(0, noise²) per component.
 pub fn clustered_features(seed: u64, head: &HeadWeights, n_items: usize, noise: f32) -> Vec<f32> {
-    let mut r = SplitMix(seed);
+    let mut r = Rng::new(seed);
     let d = head.d_ins;
     let mut out = Vec::with_capacity(n_items * d);
     for _ in 0..n_items {
@@ -98,7 +74,7 @@ pub fn clustered_features(seed: u64, head: &HeadWeights, n_items: usize, noise: 
 
 /// Random unit vectors with the given names.
 pub fn random_vectors(seed: u64, names: &[&str], dim: usize) -> NamedVectors {
-    let mut r = SplitMix(seed);
+    let mut r = Rng::new(seed);
     let mut vectors = Vec::with_capacity(names.len() * dim);
     for _ in names {
         let v: Vec<f32> = (0..dim).map(|_| r.normal()).collect();
