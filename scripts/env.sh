@@ -3,7 +3,7 @@
 set -euo pipefail
 if ! ldconfig -p 2>/dev/null | grep -q libvulkan.so.1 || ! ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1 \
    || ! command -v spirv-val >/dev/null; then
-  "$(dirname "${BASH_SOURCE[0]}")/../.ci/install-deps"
+  "$(dirname "${BASH_SOURCE[0]}")/install-deps"
 fi
 if [ -z "${GALA_VK_ANY_DRIVER:-}" ] && [ -z "${VK_DRIVER_FILES:-}" ] && ! ls /usr/share/vulkan/icd.d/nvidia* /etc/vulkan/icd.d/nvidia* >/dev/null 2>&1; then
   lvp=$(ls /usr/share/vulkan/icd.d/lvp_icd*.json | head -1)
