@@ -2,4 +2,5 @@
 
 pub mod head;
 pub mod instance;
+pub mod stage1;
 pub mod stage2;
