@@ -187,6 +187,9 @@ pub struct GpuScene {
     pub feature_dim: u32,
     /// Features stored as f16 pairs.
     pub features_f16: bool,
+    /// Parameterisation bits of the projection ([`project::LINEAR_SCALES`],
+    /// [`project::LINEAR_OPACITY`], [`project::COLORS_GIVEN`]); 0 = the 3DGS one.
+    pub param_flags: u32,
     means: Buffer<f32>,
     quats: Buffer<[f32; 4]>,
     log_scales: Buffer<f32>,
@@ -206,6 +209,26 @@ impl GpuScene {
             sh: &self.sh,
             features: &self.features,
         }
+    }
+
+    /// Device buffers for `n` decoded Gaussians that a trainer's kernels write each step:
+    /// linear scales `[N][3]`, raw quaternions, linear opacities `[N]`, colours `[N][3]`
+    /// (no SH), `feature_dim` f32 features (Scaffold-GS's neural Gaussians).
+    pub fn decoded(ctx: &Context, n: u32, feature_dim: u32) -> Result<GpuScene> {
+        let m = n.max(1) as usize;
+        Ok(GpuScene {
+            n,
+            sh_degree: 0,
+            feature_dim,
+            features_f16: false,
+            param_flags: project::LINEAR_SCALES | project::LINEAR_OPACITY | project::COLORS_GIVEN,
+            means: ctx.buffer(m * 3)?,
+            quats: ctx.buffer(m)?,
+            log_scales: ctx.buffer(m * 3)?,
+            opacity_logits: ctx.buffer(m)?,
+            sh: ctx.buffer(m * 3)?,
+            features: ctx.buffer(m * feature_dim.max(1) as usize)?,
+        })
     }
 
     /// Device bytes held.
@@ -427,6 +450,7 @@ impl GpuRasterizer {
             sh_degree: g.sh_degree,
             feature_dim: g.feature_dim,
             features_f16,
+            param_flags: 0,
             means: ctx.upload(bytemuck::cast_slice::<[f32; 3], f32>(&g.means))?,
             quats: ctx.upload(&g.rotations)?,
             log_scales: ctx.upload(bytemuck::cast_slice::<[f32; 3], f32>(&g.log_scales))?,
@@ -461,7 +485,13 @@ impl GpuRasterizer {
         } else {
             0
         };
-        let pp = ProjectParams::new(cam, scene.n, scene.sh_degree, flags, scene.feature_dim);
+        let pp = ProjectParams::new(
+            cam,
+            scene.n,
+            scene.sh_degree,
+            flags | scene.param_flags,
+            scene.feature_dim,
+        );
 
         // Grow everything first: the recorder borrows the buffers immutably.
         ws.means2d.get(ctx, n)?;
@@ -668,6 +698,47 @@ impl GpuRasterizer {
         grads: &OutputGrads<'_, f32>,
         detach_feature_geometry: bool,
     ) -> Result<()> {
+        self.backward_with(scene, grads, detach_feature_geometry, false)
+    }
+
+    /// The buffer ∂L/∂colour `[H][W][3]` is read from when
+    /// [`GpuRasterizer::backward_with`] is told the colour gradient is on the device (a
+    /// loss kernel writes it there); sized for the last forward's image.
+    pub fn color_grad_buffer(&mut self) -> Result<&Buffer<f32>> {
+        let last = self
+            .last
+            .ok_or_else(|| Error::invalid("color_grad_buffer before forward"))?;
+        self.ws
+            .d_color
+            .get(&self.ctx, (last.width * last.height) as usize * 3)
+    }
+
+    /// The rendered colour `[H][W][3]` of the last forward, on the device.
+    pub fn color_image(&self) -> Result<&Buffer<f32>> {
+        match (&self.last, &self.ws.img_color.buf) {
+            (Some(_), Some(b)) => Ok(b),
+            _ => Err(Error::invalid("color_image before forward")),
+        }
+    }
+
+    /// Screen extents `[N][2]` of the last forward (0 = culled), on the device.
+    pub fn radii(&self) -> Result<&Buffer<[i32; 2]>> {
+        match (&self.last, &self.ws.radii.buf) {
+            (Some(_), Some(b)) => Ok(b),
+            _ => Err(Error::invalid("radii before forward")),
+        }
+    }
+
+    /// [`GpuRasterizer::backward_on_device`]; with `color_on_device`, ∂L/∂colour is not
+    /// uploaded from `grads.color` (which must be empty) but read from
+    /// [`GpuRasterizer::color_grad_buffer`] as a kernel left it.
+    pub fn backward_with(
+        &mut self,
+        scene: &GpuScene,
+        grads: &OutputGrads<'_, f32>,
+        detach_feature_geometry: bool,
+        color_on_device: bool,
+    ) -> Result<()> {
         let last = self
             .last
             .filter(|l| l.n == scene.n)
@@ -710,6 +781,15 @@ impl GpuRasterizer {
             ),
         ] {
             let b = buf.get(ctx, len)?;
+            if bit == backward::HAS_COLOR_GRAD && color_on_device {
+                if !data.is_empty() {
+                    return Err(Error::invalid(
+                        "colour gradient given both on the host and on the device",
+                    ));
+                }
+                flags |= bit;
+                continue;
+            }
             if data.is_empty() || len == 0 {
                 continue;
             }

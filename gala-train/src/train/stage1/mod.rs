@@ -8,5 +8,7 @@
 //! * [`reference`]: CPU twin of the decoding glue kernels (generic over f32/f64).
 //! * [`decode`]: the GPU kernels' wrappers.
 
+pub mod anchors;
 pub mod decode;
+pub mod densify;
 pub mod reference;

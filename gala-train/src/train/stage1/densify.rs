@@ -1,0 +1,166 @@
+//! Scaffold-GS anchor growing and pruning, decided on the host from the statistics the
+//! GPU accumulated (`decode::record_stats`) over a window of views.
+//!
+//! Growing, per level `i` of `update_depth`: neural Gaussians whose mean NDC gradient is at
+//! least `threshold · (hierarchy/2)^i` and that were drawn often enough become candidates
+//! (each kept with probability `1 − 0.5^(i+1)`); their positions are snapped to a grid of
+//! cell `voxel · init_factor / hierarchy^i`, and every cell that holds no anchor yet gets
+//! a new one (features copied from the candidate's anchor). Pruning: anchors seen in more
+//! than `interval · success` views whose mean summed opacity is below `min_opacity`.
+
+use super::anchors::{voxel_of, Anchors};
+use crate::synth::rng::Rng;
+use std::collections::{HashMap, HashSet};
+
+/// Growing and pruning thresholds (Scaffold-GS's defaults).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DensifyParams {
+    /// Base gradient threshold (NDC units).
+    pub grad_threshold: f32,
+    /// Pruning threshold on the mean summed opacity per view.
+    pub min_opacity: f32,
+    /// Fraction of the window's views a Gaussian/anchor must be seen in.
+    pub success_threshold: f32,
+    /// Levels of growing.
+    pub update_depth: u32,
+    /// Cell size of the coarsest level, in voxels.
+    pub update_init_factor: u32,
+    /// Ratio of cell sizes between levels.
+    pub update_hierarchy_factor: u32,
+}
+
+impl Default for DensifyParams {
+    fn default() -> Self {
+        DensifyParams {
+            grad_threshold: 0.0002,
+            min_opacity: 0.005,
+            success_threshold: 0.8,
+            update_depth: 3,
+            update_init_factor: 16,
+            update_hierarchy_factor: 4,
+        }
+    }
+}
+
+/// Host copy of one window's statistics.
+#[derive(Clone, Debug, Default)]
+pub struct WindowStats {
+    /// Σ ‖∂L/∂mean2d‖ per neural Gaussian `[N·K]`.
+    pub grad_accum: Vec<f32>,
+    /// Views drawn per neural Gaussian `[N·K]`.
+    pub grad_count: Vec<f32>,
+    /// Σ positive opacity per anchor `[N]`.
+    pub opacity_accum: Vec<f32>,
+    /// Views in the frustum per anchor `[N]`.
+    pub anchor_count: Vec<f32>,
+}
+
+/// What one refinement did.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct RefineReport {
+    /// Anchors added.
+    pub grown: usize,
+    /// Anchors removed.
+    pub pruned: usize,
+    /// Anchors after.
+    pub anchors: usize,
+}
+
+/// Grows and prunes `anchors` from `stats` gathered over `interval` views. Returns the new
+/// anchors and, per new row, the old row it continues (`None` for a grown anchor), so the
+/// optimiser state can follow.
+pub fn refine(
+    anchors: &Anchors,
+    stats: &WindowStats,
+    voxel: f32,
+    interval: u32,
+    p: &DensifyParams,
+    rng: &mut Rng,
+) -> (Anchors, Vec<Option<usize>>, RefineReport) {
+    let n = anchors.len();
+    let k = anchors.k;
+    let min_views = interval as f32 * p.success_threshold;
+    // Neural Gaussians' positions (anchor + offset · e^{ls}).
+    let gpos = |g: usize| -> [f32; 3] {
+        let a = g / k;
+        let mut q = [0.0; 3];
+        for c in 0..3 {
+            q[c] = anchors.positions[a * 3 + c]
+                + anchors.offsets[g * 3 + c] * anchors.log_scaling[a * 6 + c].exp();
+        }
+        q
+    };
+    let mut new_pos: Vec<[f32; 3]> = Vec::new();
+    let mut new_src: Vec<usize> = Vec::new();
+    let mut sizes: Vec<f32> = Vec::new();
+    for level in 0..p.update_depth {
+        let threshold =
+            p.grad_threshold * ((p.update_hierarchy_factor / 2).max(1) as f32).powi(level as i32);
+        let size = voxel * p.update_init_factor as f32
+            / (p.update_hierarchy_factor as f32).powi(level as i32);
+        let size = size.max(voxel * 1e-3);
+        let keep_p = 1.0 - 0.5f32.powi(level as i32 + 1);
+        let mut occupied: HashSet<[i64; 3]> = (0..n)
+            .map(|a| {
+                voxel_of(
+                    [
+                        anchors.positions[a * 3],
+                        anchors.positions[a * 3 + 1],
+                        anchors.positions[a * 3 + 2],
+                    ],
+                    size,
+                )
+            })
+            .collect();
+        for q in &new_pos {
+            occupied.insert(voxel_of(*q, size));
+        }
+        let mut cells: HashMap<[i64; 3], usize> = HashMap::new();
+        let mut order: Vec<[i64; 3]> = Vec::new();
+        for g in 0..n * k {
+            let count = stats.grad_count[g];
+            if count <= min_views * 0.5 {
+                continue;
+            }
+            let grad = stats.grad_accum[g] / count;
+            if !(grad >= threshold) || !rng.chance(keep_p) {
+                continue;
+            }
+            let q = gpos(g);
+            if !q.iter().all(|v| v.is_finite()) {
+                continue;
+            }
+            let c = voxel_of(q, size);
+            if occupied.contains(&c) || cells.contains_key(&c) {
+                continue;
+            }
+            cells.insert(c, g / k);
+            order.push(c);
+        }
+        for c in order {
+            new_pos.push([c[0] as f32 * size, c[1] as f32 * size, c[2] as f32 * size]);
+            new_src.push(cells[&c]);
+            sizes.push(size);
+        }
+    }
+    // Prune (only anchors that existed before this refinement).
+    let keep: Vec<usize> = (0..n)
+        .filter(|&a| {
+            let seen = stats.anchor_count[a];
+            !(seen > min_views && stats.opacity_accum[a] < p.min_opacity * seen)
+        })
+        .collect();
+    let pruned = n - keep.len();
+    let mut out = anchors.select(&keep);
+    let mut origin: Vec<Option<usize>> = keep.iter().map(|&a| Some(a)).collect();
+    for ((q, &s), &size) in new_pos.iter().zip(&new_src).zip(&sizes) {
+        out.append(&[*q], &[s], size);
+        origin.push(None);
+    }
+    let report = RefineReport {
+        grown: new_pos.len(),
+        pruned,
+        anchors: out.len(),
+    };
+    (out, origin, report)
+}
