@@ -1,0 +1,39 @@
+// One Adam step over params[offset..offset+len] (train/ops/adam.rs; CPU twin
+// train::ops::reference::adam_step), PyTorch's formulation:
+//   m = β1·m + (1−β1)·g;  v = β2·v + (1−β2)·g²;
+//   p -= step_size · m / (sqrt(v)·inv_sqrt_bc2 + eps),  step_size = lr / (1 − β1^t),
+//   inv_sqrt_bc2 = 1 / sqrt(1 − β2^t)  (host computes both in f64).
+// m, v, grads share the layout of params. One invocation per element, 2-D grid.
+
+struct Params {
+    offset: u32,
+    len: u32,
+    step_size: f32,
+    inv_sqrt_bc2: f32,
+    beta1: f32,
+    beta2: f32,
+    eps: f32,
+    pad: u32,
+}
+
+var<immediate> pc: Params;
+
+@group(0) @binding(0) var<storage, read_write> params: array<f32>;
+@group(0) @binding(1) var<storage, read> grads: array<f32>;
+@group(0) @binding(2) var<storage, read_write> m: array<f32>;
+@group(0) @binding(3) var<storage, read_write> v: array<f32>;
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = gid.x + gid.y * nwg.x * 64u;
+    if i >= pc.len {
+        return;
+    }
+    let k = pc.offset + i;
+    let g = grads[k];
+    let mk = pc.beta1 * m[k] + (1.0 - pc.beta1) * g;
+    let vk = pc.beta2 * v[k] + (1.0 - pc.beta2) * (g * g);
+    m[k] = mk;
+    v[k] = vk;
+    params[k] = params[k] - pc.step_size * (mk / (sqrt(vk) * pc.inv_sqrt_bc2 + pc.eps));
+}
