@@ -1,6 +1,9 @@
-//! Training: stage 2's attention head (CPU twin and demo trainer); stage 1 grows here.
+//! Training: the GPU ops of the engine (`ops`, `loss`), stage 1 (Scaffold-GS + instance
+//! field, `stage1`), stage 2's attention head (`head`, `stage2`) and the instance loss.
 
 pub mod head;
 pub mod instance;
+pub mod loss;
+pub mod ops;
 pub mod stage1;
 pub mod stage2;
