@@ -2,4 +2,5 @@
 
 pub mod head;
 pub mod instance;
+pub mod loss;
 pub mod stage2;

@@ -1,0 +1,412 @@
+//! The photometric loss of 3DGS / Scaffold-GS, fused forward + backward on the GPU.
+//!
+//! # Shapes
+//! `rendered`, `target`: `[H][W][3]` f32, row-major interleaved (the rasterizer's colour
+//! layout), values ~[0, 1]; `mask` (optional): `[H][W]` f32 in {0, 1}. Outputs:
+//! `∂L/∂rendered` `[H][W][3]` f32 and the terms `[L1, SSIM, total]` ([`TERMS_LEN`] f32),
+//! both left on the device (no host round trip; [`read_terms`] reads the terms back).
+//!
+//! # Formulas (as 3DGS's `utils/loss_utils.py`)
+//! `L = (1 − λ)·L1 + λ·(1 − SSIM)`, λ = [`DEFAULT_LAMBDA`] = 0.2 unless given.
+//! `L1 = mean |x − y|` over the `n = 3·H·W` elements. SSIM per channel with the 11×11
+//! window `G = g gᵀ`, `g` the normalised 1-D Gaussian of σ = 1.5 ([`WINDOW`]), zero padding
+//! 5 ("same" size): `μ = G*x`, `σx² = G*(x²) − μx²`, `σxy = G*(xy) − μxμy`, `C1 = 0.01²`,
+//! `C2 = 0.03²`, `S = (2μxμy + C1)(2σxy + C2) / ((μx² + μy² + C1)(σx² + σy² + C2))`,
+//! `SSIM = mean S` over all pixels and channels. `G*` runs as a horizontal then a vertical
+//! 11-tap pass (separable; equal to the 2-D window up to rounding).
+//!
+//! # Gradient
+//! With `A1 = 2μxμy + C1`, `A2 = 2σxy + C2`, `B1 = μx² + μy² + C1`, `B2 = σx² + σy² + C2`,
+//! `D = B1·B2`, and S a function of `μx`, `Exx = G*(x²)`, `Exy = G*(xy)`:
+//! `∂S/∂μx = 2μy(A2 − A1)/D − 2μx·S·(1/B1 − 1/B2)`, `∂S/∂Exx = −S/B2`, `∂S/∂Exy = 2A1/D`.
+//! The adjoint of a zero-padded "same" convolution with a symmetric kernel is the same
+//! convolution, so `∂L/∂x = k1·sign(x − y) + k2·(G*∂S/∂μx + 2x·G*∂S/∂Exx + y·G*∂S/∂Exy)`
+//! with `k1 = (1 − λ)/n`, `k2 = −λ/n` (sign(0) = 0, as torch).
+//!
+//! # Mask
+//! Both images are multiplied by the mask before the loss, so a masked pixel contributes
+//! zero L1 error and an SSIM computed on zeros; the means still divide by `n = 3·H·W`
+//! (the loss of an image with holes is the loss of the image with the holes black in both).
+//! The gradient is `mask · ∂L/∂x'` (zero at masked pixels).
+//!
+//! # Kernels (workgroups of 256, one lane per element, `gpu::groups_for` grids)
+//! 1. `photometric_blur5`: horizontal blur of x, y, x², y², xy → 5 scratch maps.
+//! 2. `photometric_ssim`: vertical blur → μx, μy, Exx, Eyy, Exy; S and the three partials
+//!    (3 scratch maps); per-workgroup tree sums of S and |x − y|.
+//! 3. `photometric_blur3`: horizontal blur of the partials (into scratch maps 0..3).
+//! 4. `photometric_grad`: vertical blur and the gradient.
+//! 5. `photometric_reduce`: one workgroup sums the partials in a fixed order → terms.
+//!
+//! All sums are in a fixed order (no float atomics): results are bit-reproducible on a
+//! device. Scratch: 8 maps of `n` f32 plus `2·groups` f32, grow-only ([`PhotometricLoss::prepare`]).
+//!
+//! # Tolerances (tests/train_loss.rs)
+//! GPU vs the f32 twin ([`super::reference`]): terms `|Δ| ≤ 1e-5·max(1, |t|)`; gradient
+//! `|Δ| ≤ 1e-6·max|g| + 1e-4·max|g|`-scaled, see the test. The f64 twin vs central finite
+//! differences: `|Δ| ≤ 1e-6·max|g|` with step 1e-6.
+
+use super::reference::check_shapes;
+use crate::gpu::{self, Buffer, Context, Recorder};
+use crate::{Error, Result};
+
+/// 3DGS's SSIM weight λ.
+pub const DEFAULT_LAMBDA: f32 = 0.2;
+
+/// Length of the terms buffer: `[L1, SSIM, total]`.
+pub const TERMS_LEN: usize = 3;
+
+/// The kernels' 11-tap window (σ = 1.5, normalised in f64, rounded to f32); equal to
+/// `reference::window::<f32>()` (checked by a test).
+pub const WINDOW: [f32; 11] = [
+    0.0010283801,
+    0.007598758,
+    0.036000773,
+    0.10936069,
+    0.21300554,
+    0.26601171,
+    0.21300554,
+    0.10936069,
+    0.036000773,
+    0.007598758,
+    0.0010283801,
+];
+
+const WG: u32 = 256;
+
+/// Push constants of every photometric kernel (`Params` in
+/// `shaders/include/photometric_common.wgsl`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    width: u32,
+    height: u32,
+    n: u32,
+    flags: u32,
+    k1: f32,
+    k2: f32,
+    lambda: f32,
+    m: u32,
+}
+
+/// The photometric loss with its device scratch (grow-only, reused across frames).
+///
+/// Use: [`PhotometricLoss::prepare`] for the frame size (allocates when it grows), then
+/// [`PhotometricLoss::record`] into a recorder; after `submit_wait` the gradient and the
+/// terms are in the caller's buffers.
+pub struct PhotometricLoss {
+    /// Scratch maps, `n` f32 each: pass 1's five blurs, then pass 3's three.
+    maps_a: [Buffer<f32>; 5],
+    /// Scratch maps, `n` f32 each: pass 2's three SSIM partials.
+    maps_b: [Buffer<f32>; 3],
+    /// Workgroup partial sums `[groups][2]`.
+    partials: Buffer<f32>,
+    /// A one-element stand-in bound where no mask is given.
+    dummy_mask: Buffer<f32>,
+    /// Elements the scratch maps hold.
+    capacity: usize,
+}
+
+fn grid(n: usize) -> [u32; 3] {
+    gpu::groups_for(n as u32, WG)
+}
+
+fn group_count(n: usize) -> usize {
+    let g = grid(n);
+    g[0] as usize * g[1] as usize
+}
+
+impl PhotometricLoss {
+    /// Empty scratch (one element each); [`Self::prepare`] sizes it.
+    pub fn new(ctx: &Context) -> Result<Self> {
+        Ok(PhotometricLoss {
+            maps_a: [
+                ctx.buffer(1)?,
+                ctx.buffer(1)?,
+                ctx.buffer(1)?,
+                ctx.buffer(1)?,
+                ctx.buffer(1)?,
+            ],
+            maps_b: [ctx.buffer(1)?, ctx.buffer(1)?, ctx.buffer(1)?],
+            partials: ctx.buffer(2)?,
+            dummy_mask: ctx.buffer(1)?,
+            capacity: 1,
+        })
+    }
+
+    /// Grows the scratch to hold a `width × height` frame (by 1.5× when it grows, so a
+    /// sequence of slightly larger frames reallocates rarely). Call before recording.
+    pub fn prepare(&mut self, ctx: &Context, width: u32, height: u32) -> Result<()> {
+        let n = check_shapes(usize::MAX, usize::MAX, None, width as usize, height as usize)?;
+        if n <= self.capacity {
+            return Ok(());
+        }
+        let cap = n.max(self.capacity + self.capacity / 2);
+        let alloc = |len: usize| ctx.buffer_uninit::<f32>(len);
+        self.maps_a = [alloc(cap)?, alloc(cap)?, alloc(cap)?, alloc(cap)?, alloc(cap)?];
+        self.maps_b = [alloc(cap)?, alloc(cap)?, alloc(cap)?];
+        // + 256: a grid for fewer elements can round up to a few more workgroups.
+        self.partials = alloc(2 * (group_count(cap) + 256))?;
+        self.capacity = cap;
+        Ok(())
+    }
+
+    /// Elements (`3·W·H`) the scratch currently holds.
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    /// Records the loss of `rendered` against `target` (`[height][width][3]` f32 each,
+    /// optional `mask` `[height][width]` in {0, 1}) with SSIM weight `lambda`: writes
+    /// `∂L/∂rendered` `[height][width][3]` into `grad_out` and `[L1, SSIM, total]` into
+    /// `terms_out[0..3]`. Five dispatches; nothing is read back. Errors (one line) when a
+    /// buffer is too short, the frame exceeds what [`Self::prepare`] sized, or `lambda` is
+    /// not finite.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record<'a>(
+        &'a self,
+        rec: &mut Recorder<'a>,
+        rendered: &'a Buffer<f32>,
+        target: &'a Buffer<f32>,
+        mask: Option<&'a Buffer<f32>>,
+        width: u32,
+        height: u32,
+        lambda: f32,
+        grad_out: &'a Buffer<f32>,
+        terms_out: &'a Buffer<f32>,
+    ) -> Result<()> {
+        let n = check_shapes(
+            rendered.len(),
+            target.len(),
+            mask.map(|m| m.len()),
+            width as usize,
+            height as usize,
+        )?;
+        if !lambda.is_finite() {
+            return Err(Error::invalid("photometric loss: lambda is not finite"));
+        }
+        if grad_out.len() < n || terms_out.len() < TERMS_LEN {
+            return Err(Error::invalid(format!(
+                "photometric loss: gradient needs {n} values (got {}), terms {TERMS_LEN} (got {})",
+                grad_out.len(),
+                terms_out.len()
+            )));
+        }
+        let m = group_count(n);
+        if n > self.capacity || self.partials.len() < 2 * m {
+            return Err(Error::invalid(format!(
+                "photometric loss: scratch holds {} values, frame needs {n} (call prepare)",
+                self.capacity
+            )));
+        }
+        let groups = grid(n);
+        let nf = n as f32;
+        let p = Params {
+            width,
+            height,
+            n: n as u32,
+            flags: mask.is_some() as u32,
+            k1: (1.0 - lambda) / nf,
+            k2: -lambda / nf,
+            lambda,
+            m: m as u32,
+        };
+        let mk = mask.unwrap_or(&self.dummy_mask);
+        let [a0, a1, a2, a3, a4] = &self.maps_a;
+        let [b0, b1, b2] = &self.maps_b;
+        let ctx = rec.ctx();
+
+        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_BLUR5, "main", 8)?;
+        rec.dispatch(
+            &k,
+            &[
+                rendered.bind(),
+                target.bind(),
+                mk.bind(),
+                a0.bind(),
+                a1.bind(),
+                a2.bind(),
+                a3.bind(),
+                a4.bind(),
+            ],
+            &p,
+            groups,
+        )?;
+        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_SSIM, "main", 12)?;
+        rec.dispatch(
+            &k,
+            &[
+                a0.bind(),
+                a1.bind(),
+                a2.bind(),
+                a3.bind(),
+                a4.bind(),
+                rendered.bind(),
+                target.bind(),
+                mk.bind(),
+                b0.bind(),
+                b1.bind(),
+                b2.bind(),
+                self.partials.bind(),
+            ],
+            &p,
+            groups,
+        )?;
+        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_BLUR3, "main", 6)?;
+        rec.dispatch(
+            &k,
+            &[
+                b0.bind(),
+                b1.bind(),
+                b2.bind(),
+                a0.bind(),
+                a1.bind(),
+                a2.bind(),
+            ],
+            &p,
+            groups,
+        )?;
+        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_GRAD, "main", 7)?;
+        rec.dispatch(
+            &k,
+            &[
+                a0.bind(),
+                a1.bind(),
+                a2.bind(),
+                rendered.bind(),
+                target.bind(),
+                mk.bind(),
+                grad_out.bind(),
+            ],
+            &p,
+            groups,
+        )?;
+        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_REDUCE, "main", 2)?;
+        rec.dispatch(
+            &k,
+            &[self.partials.bind(), terms_out.bind()],
+            &p,
+            [1, 1, 1],
+        )
+    }
+
+    /// One-shot helper: uploads the images (and mask), runs [`Self::record`], and returns
+    /// the terms and `∂L/∂rendered` on the host (tests, tools; the trainer records instead).
+    pub fn compute(
+        &mut self,
+        ctx: &Context,
+        rendered: &[f32],
+        target: &[f32],
+        mask: Option<&[f32]>,
+        width: u32,
+        height: u32,
+        lambda: f32,
+    ) -> Result<(super::LossTerms<f32>, Vec<f32>)> {
+        let n = check_shapes(
+            rendered.len(),
+            target.len(),
+            mask.map(|m| m.len()),
+            width as usize,
+            height as usize,
+        )?;
+        self.prepare(ctx, width, height)?;
+        let rb = ctx.upload(&rendered[..n])?;
+        let tb = ctx.upload(&target[..n])?;
+        let mb = match mask {
+            Some(m) => Some(ctx.upload(&m[..n / 3])?),
+            None => None,
+        };
+        let grad = ctx.buffer_uninit::<f32>(n)?;
+        let terms = ctx.buffer_uninit::<f32>(TERMS_LEN)?;
+        let mut rec = ctx.record()?;
+        self.record(
+            &mut rec,
+            &rb,
+            &tb,
+            mb.as_ref(),
+            width,
+            height,
+            lambda,
+            &grad,
+            &terms,
+        )?;
+        rec.submit_wait()?;
+        Ok((read_terms(ctx, &terms)?, grad.read(ctx)?))
+    }
+}
+
+/// Reads `[L1, SSIM, total]` back from a terms buffer written by [`PhotometricLoss::record`]
+/// (after the recording was submitted).
+pub fn read_terms(ctx: &Context, terms: &Buffer<f32>) -> Result<super::LossTerms<f32>> {
+    if terms.len() < TERMS_LEN {
+        return Err(Error::invalid("photometric loss: terms buffer shorter than 3"));
+    }
+    let t = terms.read_range(ctx, 0, TERMS_LEN)?;
+    Ok(super::LossTerms {
+        l1: t[0],
+        ssim: t[1],
+        total: t[2],
+    })
+}
+
+/// Timings of [`bench`], milliseconds.
+#[derive(Clone, Copy, Debug)]
+pub struct BenchResult {
+    /// Best wall time of one recorded + submitted forward + backward on the device
+    /// (record, submit, wait; images already resident).
+    pub gpu_ms: f64,
+    /// Best wall time of the f32 CPU twin ([`super::reference::photometric_loss`], one thread).
+    pub cpu_ms: f64,
+}
+
+/// Times forward + backward on a `width × height` pair of synthetic images, best of
+/// `iters` (≥ 1), on the device and with the CPU twin.
+pub fn bench(ctx: &Context, width: u32, height: u32, iters: usize) -> Result<BenchResult> {
+    let n = check_shapes(usize::MAX, usize::MAX, None, width as usize, height as usize)?;
+    let x: Vec<f32> = (0..n)
+        .map(|i| 0.5 + 0.4 * ((i as f32) * 0.37).sin())
+        .collect();
+    let y: Vec<f32> = (0..n)
+        .map(|i| 0.5 + 0.4 * ((i as f32) * 0.37 + 0.3).sin())
+        .collect();
+    let mut loss = PhotometricLoss::new(ctx)?;
+    loss.prepare(ctx, width, height)?;
+    let rb = ctx.upload(&x)?;
+    let tb = ctx.upload(&y)?;
+    let grad = ctx.buffer_uninit::<f32>(n)?;
+    let terms = ctx.buffer_uninit::<f32>(TERMS_LEN)?;
+    let (mut gpu_ms, mut cpu_ms) = (f64::INFINITY, f64::INFINITY);
+    // One warm-up submission (pipeline creation, JIT).
+    for it in 0..iters.max(1) + 1 {
+        let t0 = std::time::Instant::now();
+        let mut rec = ctx.record()?;
+        loss.record(
+            &mut rec,
+            &rb,
+            &tb,
+            None,
+            width,
+            height,
+            DEFAULT_LAMBDA,
+            &grad,
+            &terms,
+        )?;
+        rec.submit_wait()?;
+        if it > 0 {
+            gpu_ms = gpu_ms.min(t0.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    for _ in 0..iters.max(1) {
+        let t0 = std::time::Instant::now();
+        let r = super::reference::photometric_loss(
+            &x,
+            &y,
+            None,
+            width as usize,
+            height as usize,
+            DEFAULT_LAMBDA,
+        )?;
+        std::hint::black_box(r);
+        cpu_ms = cpu_ms.min(t0.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok(BenchResult { gpu_ms, cpu_ms })
+}
