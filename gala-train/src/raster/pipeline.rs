@@ -701,16 +701,25 @@ impl GpuRasterizer {
         self.backward_with(scene, grads, detach_feature_geometry, false)
     }
 
-    /// The buffer ∂L/∂colour `[H][W][3]` is read from when
+    /// Sizes the buffer ∂L/∂colour `[H][W][3]` is read from when
     /// [`GpuRasterizer::backward_with`] is told the colour gradient is on the device (a
     /// loss kernel writes it there); sized for the last forward's image.
-    pub fn color_grad_buffer(&mut self) -> Result<&Buffer<f32>> {
+    pub fn color_grad_buffer(&mut self) -> Result<()> {
         let last = self
             .last
             .ok_or_else(|| Error::invalid("color_grad_buffer before forward"))?;
         self.ws
             .d_color
-            .get(&self.ctx, (last.width * last.height) as usize * 3)
+            .get(&self.ctx, (last.width * last.height) as usize * 3)?;
+        Ok(())
+    }
+
+    /// The buffer sized by [`GpuRasterizer::color_grad_buffer`].
+    pub fn color_grad(&self) -> Result<&Buffer<f32>> {
+        match (&self.last, &self.ws.d_color.buf) {
+            (Some(l), Some(b)) if b.len() >= (l.width * l.height) as usize * 3 => Ok(b),
+            _ => Err(Error::invalid("color_grad before color_grad_buffer")),
+        }
     }
 
     /// The rendered colour `[H][W][3]` of the last forward, on the device.

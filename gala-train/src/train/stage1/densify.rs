@@ -14,6 +14,7 @@ use std::collections::{HashMap, HashSet};
 
 /// Growing and pruning thresholds (Scaffold-GS's defaults).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct DensifyParams {
     /// Base gradient threshold (NDC units).
     pub grad_threshold: f32,

@@ -1,0 +1,216 @@
+//! Stage-1 configuration: one struct that is the CLI flags (`clap::Args`), the saved
+//! `RUN/config.json` (serde) and the trainer's input. Defaults are Scaffold-GS's (30k
+//! iterations) with GALA's choices (K = 3, 16-d features, λ_ins = 0.001).
+
+use super::densify::DensifyParams;
+
+/// Stage-1 (Scaffold-GS + instance field) settings.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize, clap::Args)]
+#[serde(default)]
+pub struct Stage1Config {
+    /// Stage-1 iterations (one training view each).
+    #[arg(long = "stage1-iters", default_value_t = 30_000)]
+    pub iterations: u32,
+    /// Voxel size of the anchor grid (default: median nearest-neighbour distance of the points).
+    #[arg(long)]
+    pub voxel: Option<f32>,
+    /// Neural Gaussians per anchor K.
+    #[arg(long = "offsets", default_value_t = 3)]
+    pub k: usize,
+    /// Geometry feature width F.
+    #[arg(skip = 16usize)]
+    pub feat_dim: usize,
+    /// Segmentation feature width S (input of the instance decoder).
+    #[arg(skip = 16usize)]
+    pub seg_dim: usize,
+    /// Instance feature width D (rendered; DESIGN §1: d_ins = 16).
+    #[arg(skip = 16usize)]
+    pub ins_dim: usize,
+    /// Hidden width of the decoder MLPs.
+    #[arg(skip = 16usize)]
+    pub hidden: usize,
+    /// SSIM weight λ in (1 − λ)·L1 + λ·(1 − SSIM).
+    #[arg(skip = 0.2f32)]
+    pub lambda_dssim: f32,
+    /// Weight of the volume regulariser mean(Π scale).
+    #[arg(skip = 0.01f32)]
+    pub lambda_scale: f32,
+    /// Weight of the instance loss.
+    #[arg(long, default_value_t = 0.001)]
+    pub lambda_ins: f32,
+    /// Pixels sampled per step for the instance loss.
+    #[arg(skip = 8192u32)]
+    pub instance_pixels: u32,
+    /// Learning rates (Scaffold-GS; offsets scaled by the scene extent).
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub lr: LearningRates,
+    /// Densification timing in iterations of a 30k run; scaled by `iterations / 30000`.
+    #[arg(skip = 500u32)]
+    pub start_stat: u32,
+    /// First growing step (30k-run units).
+    #[arg(skip = 1500u32)]
+    pub update_from: u32,
+    /// Steps between growing (30k-run units).
+    #[arg(skip = 100u32)]
+    pub update_interval: u32,
+    /// Last growing step (30k-run units).
+    #[arg(skip = 15_000u32)]
+    pub update_until: u32,
+    /// Growing/pruning thresholds.
+    #[arg(skip)]
+    pub densify: DensifyParams,
+    /// Steps between checkpoints (0 = only at the end).
+    #[arg(long, default_value_t = 1000)]
+    pub checkpoint_every: u32,
+    /// Steps between log lines / held-out evaluations.
+    #[arg(long, default_value_t = 500)]
+    pub eval_every: u32,
+}
+
+/// Learning rates: `*_init → *_final` exponentially over the run (3DGS's schedule).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize, clap::Args)]
+#[serde(default)]
+pub struct LearningRates {
+    /// Offsets, start (× scene extent).
+    #[arg(skip = 0.01f32)]
+    pub offset_init: f32,
+    /// Offsets, end.
+    #[arg(skip = 0.0001f32)]
+    pub offset_final: f32,
+    /// Geometry features.
+    #[arg(skip = 0.0075f32)]
+    pub feature: f32,
+    /// Log-scaling.
+    #[arg(skip = 0.007f32)]
+    pub scaling: f32,
+    /// Opacity MLP, start.
+    #[arg(skip = 0.002f32)]
+    pub mlp_opacity_init: f32,
+    /// Opacity MLP, end.
+    #[arg(skip = 0.00002f32)]
+    pub mlp_opacity_final: f32,
+    /// Covariance MLP (constant in Scaffold-GS).
+    #[arg(skip = 0.004f32)]
+    pub mlp_cov: f32,
+    /// Colour MLP, start.
+    #[arg(skip = 0.008f32)]
+    pub mlp_color_init: f32,
+    /// Colour MLP, end.
+    #[arg(skip = 0.00005f32)]
+    pub mlp_color_final: f32,
+    /// Instance decoder MLP (GALA: 5e-4).
+    #[arg(long = "lr-ins-mlp", default_value_t = 5e-4)]
+    pub mlp_ins: f32,
+    /// Segmentation features f_s (GALA: 5e-5).
+    #[arg(long = "lr-seg", default_value_t = 5e-5)]
+    pub seg: f32,
+}
+
+impl Default for LearningRates {
+    fn default() -> Self {
+        LearningRates {
+            offset_init: 0.01,
+            offset_final: 0.0001,
+            feature: 0.0075,
+            scaling: 0.007,
+            mlp_opacity_init: 0.002,
+            mlp_opacity_final: 0.00002,
+            mlp_cov: 0.004,
+            mlp_color_init: 0.008,
+            mlp_color_final: 0.00005,
+            mlp_ins: 5e-4,
+            seg: 5e-5,
+        }
+    }
+}
+
+impl Default for Stage1Config {
+    fn default() -> Self {
+        Stage1Config {
+            iterations: 30_000,
+            voxel: None,
+            k: 3,
+            feat_dim: 16,
+            seg_dim: 16,
+            ins_dim: 16,
+            hidden: 16,
+            lambda_dssim: 0.2,
+            lambda_scale: 0.01,
+            lambda_ins: 0.001,
+            instance_pixels: 8192,
+            lr: LearningRates::default(),
+            start_stat: 500,
+            update_from: 1500,
+            update_interval: 100,
+            update_until: 15_000,
+            densify: DensifyParams::default(),
+            checkpoint_every: 1000,
+            eval_every: 500,
+        }
+    }
+}
+
+/// The densification timing of a run, in its own iterations.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+pub struct Schedule {
+    /// Statistics accumulate from this step.
+    pub start_stat: u32,
+    /// First refinement.
+    pub update_from: u32,
+    /// Steps between refinements (the statistics window).
+    pub interval: u32,
+    /// No refinement after this step.
+    pub update_until: u32,
+}
+
+impl Stage1Config {
+    /// Densification timing scaled from the 30k-iteration defaults to this run's length
+    /// (all four numbers times `iterations / 30000`, the interval at least 10 steps so a
+    /// window sees enough views).
+    pub fn schedule(&self) -> Schedule {
+        let f = self.iterations as f64 / 30_000.0;
+        let s = |v: u32| (v as f64 * f).round() as u32;
+        Schedule {
+            start_stat: s(self.start_stat),
+            update_from: s(self.update_from),
+            interval: s(self.update_interval).max(10),
+            update_until: s(self.update_until),
+        }
+    }
+
+    /// Checks ranges (one-line errors).
+    pub fn validate(&self) -> crate::Result<()> {
+        let bad = |m: String| Err(crate::Error::invalid(m));
+        if self.iterations == 0 {
+            return bad("--stage1-iters must be at least 1".into());
+        }
+        if self.k == 0 || self.k > 64 {
+            return bad(format!("--offsets must be in 1..=64, got {}", self.k));
+        }
+        if let Some(v) = self.voxel {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(format!("--voxel must be positive and finite, got {v}"));
+            }
+        }
+        if self.ins_dim > crate::raster::MAX_FEATURE_DIM {
+            return bad(format!(
+                "instance width {} exceeds {}",
+                self.ins_dim,
+                crate::raster::MAX_FEATURE_DIM
+            ));
+        }
+        for (name, v) in [
+            ("lambda_ins", self.lambda_ins),
+            ("lambda_dssim", self.lambda_dssim),
+            ("lambda_scale", self.lambda_scale),
+            ("lr-ins-mlp", self.lr.mlp_ins),
+            ("lr-seg", self.lr.seg),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(format!("{name} must be finite and ≥ 0, got {v}"));
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,709 @@
+//! The stage-1 training step on the GPU: decode anchors → rasterize → L1 + D-SSIM (GPU) and
+//! the instance loss (host, on 8192 sampled pixels) → rasterizer backward → decoder
+//! backward → Adam, with the densification statistics accumulated on the device.
+//!
+//! Parameters, optimiser state and the training images stay on the device. Per step the
+//! host reads the intersection count (inside the rasterizer), the three loss terms and,
+//! when the instance loss is on, the rendered instance map (`H·W·D` floats) and writes its
+//! gradient back; every `interval` steps of the densification window the statistics and
+//! anchors are read, refined on the host and uploaded again.
+
+use super::anchors::Anchors;
+use super::config::{Schedule, Stage1Config};
+use super::decode::{self as dec, DecodeParams};
+use super::densify::{self, RefineReport, WindowStats};
+use super::reference::DecodeDims;
+use crate::gpu::{Buffer, Context};
+use crate::raster::backward::grad_stride;
+use crate::raster::pipeline::{GpuRasterizer, GpuScene};
+use crate::raster::reference::OutputGrads;
+use crate::synth::rng::Rng;
+use crate::train::instance::instance_image_grad;
+use crate::train::loss::{read_terms, PhotometricLoss, TERMS_LEN};
+use crate::train::ops::{expon_lr, Activation, AdamConfig, AdamState, Mlp, MlpWorkspace};
+use crate::{Camera, Error, Result};
+
+/// One training view as the trainer reads it.
+#[derive(Clone, Copy)]
+pub struct TrainView<'a> {
+    /// Camera (its size is the image's).
+    pub camera: &'a Camera,
+    /// Photo `[H][W][3]`, linear 0..1.
+    pub rgb: &'a [f32],
+    /// Pixels with a source after undistortion `[H][W]` (1/0), or all.
+    pub valid: Option<&'a [f32]>,
+    /// SAM mask ids `[H][W]` (−1 none) for the instance loss, or none.
+    pub sam: Option<&'a [i32]>,
+}
+
+/// The four decoder MLPs, laid out in one flat parameter buffer.
+#[derive(Clone, Debug)]
+pub struct Decoders {
+    /// `[f_g, dir, dist] → K` opacities (ReLU, Tanh).
+    pub opacity: Mlp,
+    /// `[f_g, dir, dist] → 7K` scale logits + quaternions (ReLU, identity).
+    pub cov: Mlp,
+    /// `[f_g, dir, dist] → 3K` colours (ReLU, Sigmoid).
+    pub color: Mlp,
+    /// `f_s → D·K` instance features (ReLU, identity).
+    pub ins: Mlp,
+}
+
+impl Decoders {
+    /// The decoders of `cfg`.
+    pub fn new(cfg: &Stage1Config) -> Result<Decoders> {
+        let (f, h, k) = (cfg.feat_dim as u32 + 4, cfg.hidden as u32, cfg.k as u32);
+        use Activation::*;
+        let opacity = Mlp::new(&[f, h, k], &[Relu, Tanh], 0)?;
+        let cov = Mlp::new(&[f, h, 7 * k], &[Relu, Identity], opacity.end())?;
+        let color = Mlp::new(&[f, h, 3 * k], &[Relu, Sigmoid], cov.end())?;
+        let ins = Mlp::new(
+            &[cfg.seg_dim as u32, h, cfg.ins_dim as u32 * k],
+            &[Relu, Identity],
+            color.end(),
+        )?;
+        Ok(Decoders {
+            opacity,
+            cov,
+            color,
+            ins,
+        })
+    }
+    /// Floats of all four.
+    pub fn param_count(&self) -> usize {
+        self.ins.end() as usize
+    }
+    /// Deterministic PyTorch-style initialisation.
+    pub fn init(&self, seed: u64) -> Result<Vec<f32>> {
+        let mut p = vec![0.0; self.param_count()];
+        for (i, m) in [&self.opacity, &self.cov, &self.color, &self.ins]
+            .into_iter()
+            .enumerate()
+        {
+            m.init(&mut p, seed.wrapping_add(i as u64 * 7919))?;
+        }
+        Ok(p)
+    }
+}
+
+/// A per-anchor parameter on the device with its gradient and Adam state.
+struct Group {
+    value: Buffer<f32>,
+    grad: Buffer<f32>,
+    adam: AdamState,
+    width: usize,
+}
+
+impl Group {
+    fn new(ctx: &Context, data: &[f32], width: usize) -> Result<Group> {
+        let len = data.len().max(1);
+        let value = ctx.buffer::<f32>(len)?;
+        value.write(ctx, data)?;
+        Ok(Group {
+            value,
+            grad: ctx.buffer(len)?,
+            adam: AdamState::new(ctx, len)?,
+            width,
+        })
+    }
+    /// New values, with the Adam state following rows (`origin[r]` = old row of new row r).
+    fn replace(&mut self, ctx: &Context, data: &[f32], origin: &[Option<usize>]) -> Result<()> {
+        let keep: Vec<u32> = origin
+            .iter()
+            .map(|o| o.map_or(u32::MAX, |i| i as u32))
+            .collect();
+        let len = data.len().max(1);
+        if !data.is_empty() {
+            self.adam.remap_rows(ctx, &keep, self.width as u32)?;
+        } else {
+            self.adam = AdamState::new(ctx, 1)?;
+        }
+        self.value = ctx.buffer(len)?;
+        self.value.write(ctx, data)?;
+        self.grad = ctx.buffer(len)?;
+        Ok(())
+    }
+}
+
+/// Device buffers sized by the anchor count.
+struct Work {
+    inputs: Buffer<f32>,
+    d_inputs: [Buffer<f32>; 3],
+    d_cov: Buffer<f32>,
+    d_color: Buffer<f32>,
+    d_ins: Buffer<f32>,
+    stats: [Buffer<f32>; 4],
+    ws: [MlpWorkspace; 4],
+    scene: GpuScene,
+}
+
+/// Loss terms and counts of one step.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct StepReport {
+    /// Step index (0-based).
+    pub step: u32,
+    /// Mean |rendered − photo|.
+    pub l1: f32,
+    /// Mean SSIM.
+    pub ssim: f32,
+    /// (1 − λ)·L1 + λ·(1 − SSIM).
+    pub photometric: f32,
+    /// Instance loss (unweighted), 0 when off.
+    pub instance: f32,
+    /// PSNR of this training view (dB, from the rendered image over valid pixels).
+    pub psnr: Option<f32>,
+    /// Anchors.
+    pub anchors: usize,
+    /// Neural Gaussians decoded (N·K).
+    pub gaussians: usize,
+    /// Tile–Gaussian intersections.
+    pub intersections: u32,
+    /// A refinement that ran after this step.
+    pub refine: Option<RefineReport>,
+}
+
+/// The stage-1 trainer: model and optimiser state on the device.
+pub struct Stage1Trainer {
+    cfg: Stage1Config,
+    schedule: Schedule,
+    raster: GpuRasterizer,
+    decoders: Decoders,
+    mlp_params: Buffer<f32>,
+    mlp_grads: Buffer<f32>,
+    mlp_adam: AdamState,
+    positions: Buffer<f32>,
+    offsets: Group,
+    feats: Group,
+    seg: Group,
+    scaling: Group,
+    host: Anchors,
+    work: Work,
+    loss: PhotometricLoss,
+    terms: Buffer<f32>,
+    targets: Vec<Buffer<f32>>,
+    masks: Vec<Option<Buffer<f32>>>,
+    voxel: f32,
+    extent: f32,
+    step: u32,
+    seed: u64,
+    adam: AdamConfig,
+}
+
+fn work(ctx: &Context, d: &Decoders, dims: &DecodeDims) -> Result<Work> {
+    let n = dims.n.max(1);
+    let m = dims.gaussians().max(1);
+    let b = |len: usize| ctx.buffer::<f32>(len.max(1));
+    let batch = n as u32;
+    Ok(Work {
+        inputs: b(n * dims.input_dim())?,
+        d_inputs: [
+            b(n * dims.input_dim())?,
+            b(n * dims.input_dim())?,
+            b(n * dims.input_dim())?,
+        ],
+        d_cov: b(m * 7)?,
+        d_color: b(m * 3)?,
+        d_ins: b(m * dims.ins_dim)?,
+        stats: [b(m)?, b(m)?, b(n)?, b(n)?],
+        ws: [
+            MlpWorkspace::new(ctx, &d.opacity, batch)?,
+            MlpWorkspace::new(ctx, &d.cov, batch)?,
+            MlpWorkspace::new(ctx, &d.color, batch)?,
+            MlpWorkspace::new(ctx, &d.ins, batch)?,
+        ],
+        scene: GpuScene::decoded(ctx, dims.gaussians() as u32, dims.ins_dim as u32)?,
+    })
+}
+
+impl Stage1Trainer {
+    /// A trainer for `anchors` (from [`super::anchors::init_anchors`] or a checkpoint) over
+    /// `views` (uploaded once). `extent` is the scene radius (offsets' learning rate scale),
+    /// `voxel` the anchor grid cell.
+    pub fn new(
+        ctx: Context,
+        cfg: &Stage1Config,
+        anchors: Anchors,
+        views: &[TrainView<'_>],
+        voxel: f32,
+        extent: f32,
+        seed: u64,
+    ) -> Result<Stage1Trainer> {
+        cfg.validate()?;
+        if views.is_empty() {
+            return Err(Error::invalid("no training views"));
+        }
+        let decoders = Decoders::new(cfg)?;
+        let init = decoders.init(seed)?;
+        let mlp_params = ctx.upload(&init)?;
+        let mlp_grads = ctx.buffer::<f32>(init.len())?;
+        let mlp_adam = AdamState::new(&ctx, init.len())?;
+        let mut targets = Vec::with_capacity(views.len());
+        let mut masks = Vec::with_capacity(views.len());
+        for v in views {
+            let px = (v.camera.width * v.camera.height) as usize;
+            if v.rgb.len() != px * 3 {
+                return Err(Error::invalid(format!(
+                    "view {}: image has {} values, the camera {}x{} needs {}",
+                    v.camera.name,
+                    v.rgb.len(),
+                    v.camera.width,
+                    v.camera.height,
+                    px * 3
+                )));
+            }
+            targets.push(ctx.upload(v.rgb)?);
+            masks.push(match v.valid {
+                Some(m) if m.len() == px => Some(ctx.upload(m)?),
+                Some(_) => return Err(Error::invalid("validity mask size differs from image")),
+                None => None,
+            });
+        }
+        let dims = dims_of(cfg, &anchors);
+        let work = work(&ctx, &decoders, &dims)?;
+        let group = |data: &[f32], w: usize| Group::new(&ctx, data, w);
+        let t = Stage1Trainer {
+            schedule: cfg.schedule(),
+            positions: ctx.upload(&pad1(&anchors.positions))?,
+            offsets: group(&anchors.offsets, cfg.k * 3)?,
+            feats: group(&anchors.feats, cfg.feat_dim)?,
+            seg: group(&anchors.seg_feats, cfg.seg_dim)?,
+            scaling: group(&anchors.log_scaling, 6)?,
+            loss: PhotometricLoss::new(&ctx)?,
+            terms: ctx.buffer(TERMS_LEN)?,
+            raster: GpuRasterizer::new(ctx),
+            cfg: cfg.clone(),
+            decoders,
+            mlp_params,
+            mlp_grads,
+            mlp_adam,
+            host: anchors,
+            work,
+            targets,
+            masks,
+            voxel,
+            extent,
+            step: 0,
+            seed,
+            adam: AdamConfig::default(),
+        };
+        Ok(t)
+    }
+
+    /// The device context.
+    pub fn ctx(&self) -> &Context {
+        self.raster.ctx()
+    }
+    /// Steps taken.
+    pub fn step(&self) -> u32 {
+        self.step
+    }
+    /// Number of anchors.
+    pub fn anchors(&self) -> usize {
+        self.host.len()
+    }
+    /// The configuration.
+    pub fn config(&self) -> &Stage1Config {
+        &self.cfg
+    }
+    /// The anchor grid cell.
+    pub fn voxel(&self) -> f32 {
+        self.voxel
+    }
+    /// The scene radius used to scale the offsets' learning rate.
+    pub fn extent(&self) -> f32 {
+        self.extent
+    }
+    /// The decoder layout.
+    pub fn decoders(&self) -> &Decoders {
+        &self.decoders
+    }
+
+    fn dims(&self) -> DecodeDims {
+        dims_of(&self.cfg, &self.host)
+    }
+
+    /// Index of the view trained at `step`: a fresh permutation of the views per epoch,
+    /// determined by the seed and the epoch (so a resumed run sees the same order).
+    pub fn view_at(&self, step: u32) -> usize {
+        let n = self.targets.len();
+        let epoch = step as usize / n;
+        let mut order: Vec<usize> = (0..n).collect();
+        let mut rng = Rng::fork(self.seed, 0x7a11 ^ epoch as u64);
+        for i in (1..n).rev() {
+            order.swap(i, rng.below(i + 1));
+        }
+        order[step as usize % n]
+    }
+
+    /// Records the decoding for `cam` into the scene buffers (and leaves the MLP
+    /// activations for the backward).
+    fn decode(&mut self, cam: &Camera) -> Result<()> {
+        let dims = self.dims();
+        let ctx = self.raster.ctx();
+        let p = DecodeParams::new(&dims, cam, 0, 0.0);
+        let n = dims.n as u32;
+        let w = &self.work;
+        let sb = w.scene.buffers();
+        let mut rec = ctx.record()?;
+        dec::record_inputs(&mut rec, &p, &self.positions, &self.feats.value, &w.inputs)?;
+        let d = &self.decoders;
+        d.opacity
+            .record_forward(&mut rec, &self.mlp_params, &w.inputs, &w.ws[0], n)?;
+        d.cov
+            .record_forward(&mut rec, &self.mlp_params, &w.inputs, &w.ws[1], n)?;
+        d.color
+            .record_forward(&mut rec, &self.mlp_params, &w.inputs, &w.ws[2], n)?;
+        d.ins
+            .record_forward(&mut rec, &self.mlp_params, &self.seg.value, &w.ws[3], n)?;
+        let m = dims.gaussians();
+        if m > 0 {
+            rec.copy_range(w.ws[0].output(), 0, sb.opacities, 0, m)?;
+            rec.copy_range(w.ws[2].output(), 0, sb.sh, 0, m * 3)?;
+        }
+        dec::record_assemble(
+            &mut rec,
+            &p,
+            &self.positions,
+            &self.offsets.value,
+            &self.scaling.value,
+            w.ws[1].output(),
+            w.ws[3].output(),
+            sb.means,
+            sb.scales,
+            sb.quats,
+            sb.features,
+        )?;
+        rec.submit_wait()?;
+        Ok(())
+    }
+
+    /// Renders `cam` with the current model: colour `[H][W][3]` and instance features
+    /// `[H][W][D]` (read back).
+    pub fn render(
+        &mut self,
+        cam: &Camera,
+        background: [f32; 3],
+    ) -> Result<crate::raster::reference::RenderOutput<f32>> {
+        self.decode(cam)?;
+        let d = self.cfg.ins_dim as u32;
+        let _ = d;
+        self.raster.render(&self.work.scene, cam, background)
+    }
+
+    /// One training step on view `view` (an index into the views given to
+    /// [`Stage1Trainer::new`]; [`Stage1Trainer::view_at`] gives the default order).
+    pub fn train_step(
+        &mut self,
+        views: &[TrainView<'_>],
+        view: usize,
+        background: [f32; 3],
+    ) -> Result<StepReport> {
+        let v = views
+            .get(view)
+            .ok_or_else(|| Error::invalid("view index out of range"))?;
+        let cam = v.camera;
+        let (w, h) = (cam.width, cam.height);
+        let dims = self.dims();
+        self.decode(cam)?;
+        let stats = self.raster.forward(&self.work.scene, cam, background)?;
+        // Photometric loss on the device, its gradient straight into the rasterizer's input.
+        self.loss.prepare(self.raster.ctx(), w, h)?;
+        self.raster.color_grad_buffer()?;
+        {
+            let ctx = self.raster.ctx();
+            let mut rec = ctx.record()?;
+            self.loss.record(
+                &mut rec,
+                self.raster.color_image()?,
+                &self.targets[view],
+                self.masks[view].as_ref(),
+                w,
+                h,
+                self.cfg.lambda_dssim,
+                self.raster.color_grad()?,
+                &self.terms,
+            )?;
+            rec.submit_wait()?;
+        }
+        let terms = read_terms(self.raster.ctx(), &self.terms)?;
+        if !terms.total.is_finite() {
+            return Err(Error::invalid(format!(
+                "stage 1: non-finite loss at step {} (view {})",
+                self.step, cam.name
+            )));
+        }
+        // Instance loss on the host, on detached geometry.
+        let d = self.cfg.ins_dim;
+        let mut ins_loss = 0.0;
+        let mut feat_grad = Vec::new();
+        if let (Some(sam), true) = (v.sam, self.cfg.lambda_ins > 0.0 && d > 0) {
+            let img = self.raster.read_output(w, h, d as u32)?;
+            let mut rng = Rng::fork(self.seed, 0x1a5 ^ self.step as u64);
+            let (loss, mut g) = instance_image_grad(
+                &img.features,
+                sam,
+                d,
+                self.cfg.instance_pixels as usize,
+                &mut rng,
+            );
+            ins_loss = loss;
+            for x in &mut g {
+                *x *= self.cfg.lambda_ins;
+            }
+            feat_grad = g;
+        }
+        let og = OutputGrads {
+            color: &[],
+            features: &feat_grad,
+            depth: &[],
+            alpha: &[],
+        };
+        self.raster
+            .backward_with(&self.work.scene, &og, true, true)?;
+        let in_window = self.step >= self.schedule.start_stat && self.step < self.schedule.update_until;
+        self.backward_and_update(cam, &dims, in_window)?;
+        self.step += 1;
+        let psnr = None;
+        let mut report = StepReport {
+            step: self.step - 1,
+            l1: terms.l1,
+            ssim: terms.ssim,
+            photometric: terms.total,
+            instance: ins_loss,
+            psnr,
+            anchors: dims.n,
+            gaussians: dims.gaussians(),
+            intersections: stats.intersections,
+            refine: None,
+        };
+        let s = self.schedule;
+        if self.step > s.update_from
+            && self.step <= s.update_until
+            && (self.step - s.update_from) % s.interval == 0
+        {
+            report.refine = Some(self.refine()?);
+        }
+        Ok(report)
+    }
+
+    fn backward_and_update(&mut self, cam: &Camera, dims: &DecodeDims, stats: bool) -> Result<()> {
+        let ctx = self.raster.ctx();
+        let stride = grad_stride(3, dims.ins_dim as u32);
+        let reg = self.cfg.lambda_scale / dims.gaussians().max(1) as f32;
+        let p = DecodeParams::new(dims, cam, stride, reg);
+        let n = dims.n as u32;
+        let (record, g) = self
+            .raster
+            .device_grads()
+            .ok_or_else(|| Error::invalid("no gradients after backward"))?;
+        let w = &self.work;
+        let sb = w.scene.buffers();
+        let d = &self.decoders;
+        let mut rec = ctx.record()?;
+        dec::record_assemble_backward(
+            &mut rec,
+            &p,
+            &dec::AssembleBackwardInputs {
+                offsets: &self.offsets.value,
+                log_scaling: &self.scaling.value,
+                cov: w.ws[1].output(),
+                opacity: sb.opacities,
+                g_means: g.means,
+                g_scales: g.scales,
+                g_quats: g.quats,
+                record,
+            },
+            &dec::AssembleBackwardOutputs {
+                offsets: &self.offsets.grad,
+                log_scaling: &self.scaling.grad,
+                cov: &w.d_cov,
+                color: &w.d_color,
+                ins: &w.d_ins,
+            },
+        )?;
+        let (pp, gr) = (&self.mlp_params, &self.mlp_grads);
+        d.opacity.record_backward(
+            &mut rec,
+            pp,
+            &w.inputs,
+            g.opacities,
+            Some(&w.d_inputs[0]),
+            gr,
+            &w.ws[0],
+            n,
+            false,
+        )?;
+        d.cov.record_backward(
+            &mut rec,
+            pp,
+            &w.inputs,
+            &w.d_cov,
+            Some(&w.d_inputs[1]),
+            gr,
+            &w.ws[1],
+            n,
+            false,
+        )?;
+        d.color.record_backward(
+            &mut rec,
+            pp,
+            &w.inputs,
+            &w.d_color,
+            Some(&w.d_inputs[2]),
+            gr,
+            &w.ws[2],
+            n,
+            false,
+        )?;
+        d.ins.record_backward(
+            &mut rec,
+            pp,
+            &self.seg.value,
+            &w.d_ins,
+            Some(&self.seg.grad),
+            gr,
+            &w.ws[3],
+            n,
+            false,
+        )?;
+        dec::record_inputs_backward(
+            &mut rec,
+            &p,
+            [&w.d_inputs[0], &w.d_inputs[1], &w.d_inputs[2]],
+            &self.feats.grad,
+        )?;
+        if stats {
+            dec::record_stats(
+                &mut rec,
+                &p,
+                &self.positions,
+                self.raster.radii()?,
+                sb.opacities,
+                record,
+                &dec::StatsBuffers {
+                    grad_accum: &w.stats[0],
+                    grad_count: &w.stats[1],
+                    opacity_accum: &w.stats[2],
+                    anchor_count: &w.stats[3],
+                },
+            )?;
+        }
+        // Adam, one dispatch per parameter group, learning rates on Scaffold-GS's schedules.
+        let t = self.step + 1;
+        let it = self.cfg.iterations as u64;
+        let lr = &self.cfg.lr;
+        let sched = |a: f32, b: f32| expon_lr(self.step as u64, a as f64, b as f64, 1.0, 0, it) as f32;
+        let cfg = self.adam;
+        for (m, rate) in [
+            (&d.opacity, sched(lr.mlp_opacity_init, lr.mlp_opacity_final)),
+            (&d.cov, lr.mlp_cov),
+            (&d.color, sched(lr.mlp_color_init, lr.mlp_color_final)),
+            (&d.ins, lr.mlp_ins),
+        ] {
+            self.mlp_adam.record_step(
+                &mut rec,
+                pp,
+                gr,
+                m.offset(),
+                m.param_count() as u32,
+                rate,
+                t,
+                &cfg,
+            )?;
+        }
+        let offset_lr = sched(lr.offset_init, lr.offset_final) * self.extent;
+        for (grp, rate) in [
+            (&self.offsets, offset_lr),
+            (&self.feats, lr.feature),
+            (&self.seg, lr.seg),
+            (&self.scaling, lr.scaling),
+        ] {
+            let len = (dims.n * grp.width) as u32;
+            grp.adam
+                .record_step(&mut rec, &grp.value, &grp.grad, 0, len, rate, t, &cfg)?;
+        }
+        rec.submit_wait()?;
+        Ok(())
+    }
+
+    /// Reads the anchors' parameters back to the host.
+    pub fn read_anchors(&mut self) -> Result<Anchors> {
+        let ctx = self.raster.ctx();
+        let n = self.host.len();
+        let rd = |b: &Buffer<f32>, w: usize| b.read_range(ctx, 0, n * w);
+        let mut a = self.host.clone();
+        a.offsets = rd(&self.offsets.value, self.cfg.k * 3)?;
+        a.feats = rd(&self.feats.value, self.cfg.feat_dim)?;
+        a.seg_feats = rd(&self.seg.value, self.cfg.seg_dim)?;
+        a.log_scaling = rd(&self.scaling.value, 6)?;
+        self.host = a.clone();
+        Ok(a)
+    }
+
+    /// The decoders' flat parameters.
+    pub fn read_decoders(&self) -> Result<Vec<f32>> {
+        self.mlp_params.read(self.raster.ctx())
+    }
+
+    fn refine(&mut self) -> Result<RefineReport> {
+        let anchors = self.read_anchors()?;
+        let ctx = self.raster.ctx();
+        let dims = self.dims();
+        let (m, n) = (dims.gaussians(), dims.n);
+        let st = &self.work.stats;
+        let stats = WindowStats {
+            grad_accum: st[0].read_range(ctx, 0, m)?,
+            grad_count: st[1].read_range(ctx, 0, m)?,
+            opacity_accum: st[2].read_range(ctx, 0, n)?,
+            anchor_count: st[3].read_range(ctx, 0, n)?,
+        };
+        let mut rng = Rng::fork(self.seed, 0xde75 ^ self.step as u64);
+        let (next, origin, report) = densify::refine(
+            &anchors,
+            &stats,
+            self.voxel,
+            self.schedule.interval,
+            &self.cfg.densify,
+            &mut rng,
+        );
+        if next.is_empty() {
+            return Err(Error::invalid(
+                "stage 1: pruning removed every anchor (the scene is empty in every view)",
+            ));
+        }
+        self.set_anchors(next, &origin)?;
+        Ok(report)
+    }
+
+    /// Replaces the anchors (Adam state follows `origin`: old row per new row, `None` = new).
+    pub fn set_anchors(&mut self, next: Anchors, origin: &[Option<usize>]) -> Result<()> {
+        let ctx = self.raster.ctx();
+        self.positions = ctx.upload(&pad1(&next.positions))?;
+        self.offsets.replace(ctx, &next.offsets, origin)?;
+        self.feats.replace(ctx, &next.feats, origin)?;
+        self.seg.replace(ctx, &next.seg_feats, origin)?;
+        self.scaling.replace(ctx, &next.log_scaling, origin)?;
+        let dims = dims_of(&self.cfg, &next);
+        self.host = next;
+        self.work = work(ctx, &self.decoders, &dims)?;
+        Ok(())
+    }
+}
+
+fn dims_of(cfg: &Stage1Config, a: &Anchors) -> DecodeDims {
+    DecodeDims {
+        n: a.len(),
+        k: cfg.k,
+        feat_dim: cfg.feat_dim,
+        ins_dim: cfg.ins_dim,
+    }
+}
+
+/// At least one element (device buffers cannot be empty).
+fn pad1(v: &[f32]) -> Vec<f32> {
+    if v.is_empty() {
+        vec![0.0]
+    } else {
+        v.to_vec()
+    }
+}
