@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 
 use glam::{DMat3, DQuat, Mat4};
 
+use super::undistort::Distortion;
 use crate::{Camera, Error, Result};
 
 /// COLMAP camera models and their parameter counts (ids as in COLMAP).
@@ -595,8 +596,31 @@ impl ColmapModel {
     }
 
     /// Converts to pinhole [`Camera`]s, one per image, sorted by image name, named by the
-    /// image's file stem. Distorted models are rejected.
+    /// image's file stem. Distorted models with non-zero coefficients are rejected (see
+    /// [`ColmapModel::to_cameras_with_distortion`], which `fit` uses to undistort on load).
     pub fn to_cameras(&self) -> Result<Vec<Camera>> {
+        let cams = self.to_cameras_with_distortion()?;
+        let mut out = Vec::with_capacity(cams.len());
+        for (c, d) in cams {
+            if !d.is_identity() {
+                let img = self.images.values().find(|i| image_stem(&i.name) == c.name);
+                let cam = img.and_then(|i| self.cameras.get(&i.camera_id));
+                return Err(Error::invalid(format!(
+                    "camera {} uses the {} model with non-zero distortion; only `fit` \
+                     undistorts on load: undistort the images first (`colmap image_undistorter`)",
+                    cam.map_or(0, |c| c.id),
+                    cam.map_or("?", |c| c.model.as_str())
+                )));
+            }
+            out.push(c);
+        }
+        Ok(out)
+    }
+
+    /// Like [`ColmapModel::to_cameras`], but also accepts SIMPLE_RADIAL, RADIAL and OPENCV
+    /// cameras: each comes back as its pinhole part (`fx fy cx cy`) with its distortion
+    /// coefficients. Other models are rejected.
+    pub fn to_cameras_with_distortion(&self) -> Result<Vec<(Camera, Distortion)>> {
         let mut out = Vec::with_capacity(self.images.len());
         for img in self.images.values() {
             let c = self.cameras.get(&img.camera_id).ok_or_else(|| {
@@ -605,13 +629,34 @@ impl ColmapModel {
                     img.name, img.camera_id
                 ))
             })?;
-            let (fx, fy, cx, cy) = match (c.model.as_str(), c.params.as_slice()) {
-                ("PINHOLE", &[fx, fy, cx, cy]) => (fx, fy, cx, cy),
-                ("SIMPLE_PINHOLE", &[f, cx, cy]) => (f, f, cx, cy),
+            let none = Distortion::default();
+            let (fx, fy, cx, cy, dist) = match (c.model.as_str(), c.params.as_slice()) {
+                ("PINHOLE", &[fx, fy, cx, cy]) => (fx, fy, cx, cy, none),
+                ("SIMPLE_PINHOLE", &[f, cx, cy]) => (f, f, cx, cy, none),
+                ("SIMPLE_RADIAL", &[f, cx, cy, k1]) => {
+                    (f, f, cx, cy, Distortion { k1, ..none })
+                }
+                ("RADIAL", &[f, cx, cy, k1, k2]) => {
+                    (f, f, cx, cy, Distortion { k1, k2, ..none })
+                }
+                ("OPENCV", &[fx, fy, cx, cy, k1, k2, p1, p2]) => (
+                    fx,
+                    fy,
+                    cx,
+                    cy,
+                    Distortion {
+                        k1,
+                        k2,
+                        p1,
+                        p2,
+                        ..none
+                    },
+                ),
                 (m, _) => {
                     return Err(Error::invalid(format!(
-                        "camera {} uses the {m} model; only PINHOLE and SIMPLE_PINHOLE are \
-                         supported: undistort the images first (`colmap image_undistorter`)",
+                        "camera {} uses the {m} model; only PINHOLE, SIMPLE_PINHOLE, \
+                         SIMPLE_RADIAL, RADIAL and OPENCV are supported: undistort the images \
+                         first (`colmap image_undistorter`)",
                         c.id
                     )))
                 }
@@ -626,24 +671,33 @@ impl ColmapModel {
                 .ok_or_else(|| {
                     Error::invalid(format!("camera {}: bad height {}", c.id, c.height))
                 })?;
-            if !(fx > 0.0 && fy > 0.0) {
+            if !(fx > 0.0 && fy > 0.0 && fx.is_finite() && fy.is_finite()) {
                 return Err(Error::invalid(format!(
                     "camera {}: focal lengths must be positive",
                     c.id
                 )));
             }
-            out.push(Camera {
-                name: image_stem(&img.name),
-                width,
-                height,
-                fx: fx as f32,
-                fy: fy as f32,
-                cx: cx as f32,
-                cy: cy as f32,
-                world_to_camera: img.world_to_camera(),
-            });
+            if !(cx.is_finite() && cy.is_finite() && dist.is_finite()) {
+                return Err(Error::invalid(format!(
+                    "camera {}: non-finite parameters",
+                    c.id
+                )));
+            }
+            out.push((
+                Camera {
+                    name: image_stem(&img.name),
+                    width,
+                    height,
+                    fx: fx as f32,
+                    fy: fy as f32,
+                    cx: cx as f32,
+                    cy: cy as f32,
+                    world_to_camera: img.world_to_camera(),
+                },
+                dist,
+            ));
         }
-        out.sort_by(|a, b| a.name.cmp(&b.name));
+        out.sort_by(|a, b| a.0.name.cmp(&b.0.name));
         Ok(out)
     }
 }
@@ -838,5 +892,14 @@ mod tests {
         m.cameras.get_mut(&1).unwrap().params = vec![1.0; 8];
         let e = m.to_cameras().unwrap_err().to_string();
         assert!(e.contains("image_undistorter"), "{e}");
+        let d = m.to_cameras_with_distortion().unwrap();
+        let b = d.iter().find(|(c, _)| c.name == "b").unwrap();
+        assert_eq!((b.1.k1, b.1.p2), (1.0, 1.0));
+        // Zero coefficients are a plain pinhole for every command.
+        m.cameras.get_mut(&1).unwrap().params = vec![50.0, 50.0, 32.0, 24.0, 0.0, 0.0, 0.0, 0.0];
+        assert_eq!(m.to_cameras().unwrap().len(), 2);
+        m.cameras.get_mut(&1).unwrap().model = "FULL_OPENCV".into();
+        m.cameras.get_mut(&1).unwrap().params = vec![1.0; 12];
+        assert!(m.to_cameras_with_distortion().is_err());
     }
 }

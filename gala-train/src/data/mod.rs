@@ -2,6 +2,7 @@
 
 pub mod cameras;
 pub mod colmap;
+pub mod dataset;
 pub mod embeddings;
 #[doc(hidden)]
 pub mod fuzzing;
@@ -13,3 +14,4 @@ pub mod ply;
 pub mod scannet;
 pub mod scene;
 pub mod transforms;
+pub mod undistort;

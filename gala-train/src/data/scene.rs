@@ -39,6 +39,25 @@ pub fn scene_root(src: &CameraSource) -> PathBuf {
     }
 }
 
+/// The image file of a `transforms.json` frame at a downscale factor: the file itself
+/// for 1; for 2, 4, 8 nerfstudio's layout, `<root>/images/x.png` → `<root>/images_N/x.png`
+/// (any extension). `None` when that file does not exist.
+pub fn transforms_image(root: &Path, image_path: &Path, images_scale: u32) -> Option<PathBuf> {
+    if images_scale <= 1 {
+        return image_path.is_file().then(|| image_path.to_path_buf());
+    }
+    let r = image_path.strip_prefix(root).ok()?;
+    let mut comps = r.components();
+    let first = comps.next()?;
+    let rest: PathBuf = comps.collect();
+    if rest.as_os_str().is_empty() {
+        return None;
+    }
+    let first = first.as_os_str().to_string_lossy();
+    let d = root.join(format!("{first}_{images_scale}"));
+    find_image(&d, &rest.to_string_lossy())
+}
+
 /// Loads cameras and locates their images. `images_scale` 1 uses `images/`; 2, 4, 8 use
 /// `images_N/`, and each camera is rescaled to the size of its image file (read from the
 /// file's header), so intrinsics always match the pixels. With `require_images`, a
@@ -74,24 +93,7 @@ pub fn load_views(
         CameraSource::Transforms(f) => super::transforms::read_transforms(f)?
             .into_iter()
             .map(|fr| {
-                let img = if images_scale == 1 {
-                    fr.image_path.is_file().then_some(fr.image_path.clone())
-                } else {
-                    // `images/x.png` → `images_N/x.png` (nerfstudio's layout).
-                    let rel = fr
-                        .image_path
-                        .strip_prefix(&root)
-                        .ok()
-                        .map(Path::to_path_buf);
-                    rel.and_then(|r| {
-                        let mut comps = r.components();
-                        let first = comps.next()?;
-                        let rest: PathBuf = comps.collect();
-                        let first = first.as_os_str().to_string_lossy();
-                        let d = root.join(format!("{first}_{images_scale}"));
-                        find_image(&d, &rest.to_string_lossy())
-                    })
-                };
+                let img = transforms_image(&root, &fr.image_path, images_scale);
                 (fr.camera, img)
             })
             .collect(),

@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use glam::{DMat4, DVec4};
 use serde_json::Value;
 
+use super::undistort::Distortion;
 use crate::{Camera, Error, Result};
 
 /// One frame of a `transforms.json`.
@@ -16,6 +17,9 @@ pub struct TransformsFrame {
     pub camera: Camera,
     /// The image file (resolved against the JSON's folder; may not exist).
     pub image_path: PathBuf,
+    /// Lens distortion (`k1 k2 k3 k4 p1 p2`); always zero from [`parse_transforms`], which
+    /// rejects distorted frames. See [`read_transforms_with_distortion`].
+    pub distortion: Distortion,
 }
 
 fn get_f64(v: &Value, key: &str) -> Option<f64> {
@@ -28,6 +32,21 @@ const DISTORTION: &[&str] = &["k1", "k2", "k3", "k4", "p1", "p2"];
 /// anchors the frames' `file_path`s. Image sizes missing from the JSON are read from the
 /// image files' headers.
 pub fn parse_transforms(text: &str, path: &Path) -> Result<Vec<TransformsFrame>> {
+    Ok(parse(text, path, false)?.0)
+}
+
+/// Reads a `transforms.json` keeping distorted frames (their coefficients in
+/// `distortion`, to be undistorted on load) and skipping frames whose image file is
+/// missing when the JSON gives no `w`/`h`. Returns the frames and how many were skipped.
+pub fn read_transforms_with_distortion(
+    path: impl AsRef<Path>,
+) -> Result<(Vec<TransformsFrame>, usize)> {
+    let path = path.as_ref();
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    parse(&text, path, true)
+}
+
+fn parse(text: &str, path: &Path, lenient: bool) -> Result<(Vec<TransformsFrame>, usize)> {
     let root: Value =
         serde_json::from_str(text).map_err(|e| Error::format(path, format!("bad JSON: {e}")))?;
     let base = path.parent().unwrap_or(Path::new("."));
@@ -44,12 +63,25 @@ pub fn parse_transforms(text: &str, path: &Path) -> Result<Vec<TransformsFrame>>
         }
     }
     let mut out = Vec::with_capacity(frames.len());
+    let mut skipped = 0;
     for (i, fr) in frames.iter().enumerate() {
         let err = |m: String| Error::format(path, format!("frame {i}: {m}"));
         // Per-frame keys override the shared ones.
         let val = |k: &str| get_f64(fr, k).or_else(|| get_f64(&root, k));
+        let coef = |k: &str| val(k).unwrap_or(0.0);
+        let distortion = Distortion {
+            k1: coef("k1"),
+            k2: coef("k2"),
+            k3: coef("k3"),
+            k4: coef("k4"),
+            p1: coef("p1"),
+            p2: coef("p2"),
+        };
+        if !distortion.is_finite() {
+            return Err(err("non-finite distortion coefficient".into()));
+        }
         for k in DISTORTION {
-            if val(k).is_some_and(|d| d != 0.0) {
+            if !lenient && val(k).is_some_and(|d| d != 0.0) {
                 return Err(err(format!(
                     "distortion `{k}` is non-zero: undistort the images first"
                 )));
@@ -66,6 +98,10 @@ pub fn parse_transforms(text: &str, path: &Path) -> Result<Vec<TransformsFrame>>
         }
         let (w, h) = match (val("w"), val("h")) {
             (Some(w), Some(h)) => (w, h),
+            _ if lenient && !image_path.is_file() => {
+                skipped += 1;
+                continue;
+            }
             _ => {
                 let (w, h) = super::images::image_size(&image_path)
                     .map_err(|e| err(format!("no `w`/`h` and the image is unreadable: {e}")))?;
@@ -139,9 +175,10 @@ pub fn parse_transforms(text: &str, path: &Path) -> Result<Vec<TransformsFrame>>
                 world_to_camera: w2c,
             },
             image_path,
+            distortion,
         });
     }
-    Ok(out)
+    Ok((out, skipped))
 }
 
 /// Reads a `transforms.json` file.
