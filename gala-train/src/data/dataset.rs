@@ -38,7 +38,8 @@
 //!   trainer then calls [`random_points_in_camera_bounds`]. Non-finite points are dropped.
 //! - **Problems that leave a usable scene** become one line each in
 //!   [`Dataset::warnings`]: missing image files (the frames are skipped and counted),
-//!   missing language features, dropped points, unknown holdout names. Everything else is
+//!   missing language features (when `language_features/` exists but lacks some views;
+//!   without the folder every `sam` is `None` silently), dropped points, unknown holdout names. Everything else is
 //!   a one-line [`Error`]: no views, no image found at all, an image whose size does not
 //!   match its camera, unreadable files.
 //! - **Memory**: every view is held as f32 (12 bytes per pixel for RGB, +4 for `valid`
@@ -348,7 +349,7 @@ pub fn load_dataset(path: &Path, opts: &DatasetOptions) -> Result<Dataset> {
         .par_iter()
         .map(|f| Ok((load_view(f, opts, &features_dir)?, f.test)))
         .collect::<Result<_>>()?;
-    if opts.load_sam {
+    if opts.load_sam && features_dir.is_dir() {
         let without = views.iter().filter(|(v, _)| v.sam.is_none()).count();
         if without > 0 {
             warnings.push(format!(
