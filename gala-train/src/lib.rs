@@ -10,6 +10,7 @@ pub mod cli;
 pub mod data;
 pub mod demo;
 pub mod error;
+pub mod fit;
 pub mod eval;
 pub mod gaussians;
 pub mod gpu;

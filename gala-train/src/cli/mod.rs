@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 pub mod bench;
 pub mod demo;
 pub mod eval;
+pub mod fit;
 pub mod model;
 pub mod render;
 pub mod scene;
@@ -27,6 +28,8 @@ pub enum Command {
     /// Inspect a scene directory.
     #[command(subcommand)]
     Scene(scene::Command),
+    /// Train a scene: stage 1 (Scaffold-GS + instance field) into a run directory.
+    Fit(fit::Args),
     /// Render a 3DGS PLY (or a trained run) for a set of cameras.
     Render(render::Args),
     /// Model files: info, import, quantize, eval, export-weights, bench.
@@ -47,6 +50,7 @@ pub fn run(cli: Cli) -> crate::Result<()> {
     match cli.command {
         Command::Synth(a) => synth::run(a),
         Command::Scene(c) => scene::run(c),
+        Command::Fit(a) => fit::run(a),
         Command::Render(a) => render::run(a),
         Command::Model(c) => model::run(c),
         Command::Eval(c) => eval::run(c),

@@ -9,6 +9,8 @@
 //! * [`decode`]: the GPU kernels' wrappers.
 
 pub mod anchors;
+pub mod bake;
+pub mod checkpoint;
 pub mod config;
 pub mod decode;
 pub mod densify;

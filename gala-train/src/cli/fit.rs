@@ -1,0 +1,90 @@
+//! `gala-train fit`: train a scene into a run directory (see `crate::fit`).
+
+use crate::fit::{fit, FitConfig, Observer};
+use crate::train::stage1::trainer::StepReport;
+use crate::{Error, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::PathBuf;
+
+/// Flags of `gala-train fit`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// The configuration (every field is a flag; `--config` replaces the defaults).
+    #[command(flatten)]
+    pub cfg: FitConfig,
+    /// A JSON configuration (a `RUN/config.json`) to start from; `--scene` and `--out` from
+    /// the command line still apply.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Continue the run in `--out` from its last checkpoint with its saved configuration.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+struct Bar {
+    bar: ProgressBar,
+    l1: f32,
+}
+
+impl Observer for Bar {
+    fn step(&mut self, r: &StepReport, total: u32) {
+        if self.bar.length() != Some(total as u64) {
+            self.bar.set_length(total as u64);
+        }
+        self.l1 = if r.step == 0 { r.l1 } else { 0.95 * self.l1 + 0.05 * r.l1 };
+        // PSNR of the running L1 would mislead; show the photometric terms and the size.
+        self.bar.set_message(format!(
+            "L1 {:.4}  SSIM {:.3}  ins {:.3}  {} Gaussians",
+            self.l1, r.ssim, r.instance, r.gaussians
+        ));
+        self.bar.set_position(r.step as u64 + 1);
+    }
+    fn note(&mut self, line: &str) {
+        self.bar.suspend(|| eprintln!("{line}"));
+    }
+}
+
+/// Runs `gala-train fit`.
+pub fn run(args: Args) -> Result<()> {
+    let mut cfg = args.cfg;
+    if args.resume {
+        let path = cfg.out.join("config.json");
+        let text = std::fs::read_to_string(&path).map_err(|_| {
+            Error::invalid(format!(
+                "--resume: {} is not a run (no config.json)",
+                cfg.out.display()
+            ))
+        })?;
+        let mut saved: FitConfig = serde_json::from_str(&text)
+            .map_err(|e| Error::format(&path, format!("not a fit configuration: {e}")))?;
+        saved.out = cfg.out.clone();
+        cfg = saved;
+    } else if let Some(path) = &args.config {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let mut from: FitConfig = serde_json::from_str(&text)
+            .map_err(|e| Error::format(path, format!("not a fit configuration: {e}")))?;
+        from.scene = cfg.scene.clone();
+        from.out = cfg.out.clone();
+        cfg = from;
+    }
+    let ctx = crate::gpu::Context::new()?;
+    let bar = ProgressBar::new(cfg.stage1.iterations as u64);
+    bar.set_style(
+        ProgressStyle::with_template("stage 1 {bar:30} {pos}/{len} {per_sec} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let mut obs = Bar { bar, l1: 0.0 };
+    let m = fit(&cfg, args.resume, ctx, &mut obs)?;
+    obs.bar.finish_and_clear();
+    println!(
+        "{} ({} views): PSNR {:.2} dB, SSIM {:.4}; {} anchors; {:.0} s; run in {}",
+        m.protocol,
+        m.views.len(),
+        m.psnr,
+        m.ssim,
+        m.anchors,
+        m.train_seconds,
+        cfg.out.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,391 @@
+//! `gala-train fit`: a scene directory → a run directory (DESIGN §5).
+//!
+//! `RUN/config.json` (the resolved [`FitConfig`], written before step 0),
+//! `RUN/checkpoints/stage1.safetensors` (atomic), `RUN/log.jsonl` (one line per logged
+//! step), `RUN/metrics.json` (held-out PSNR/SSIM per view and mean), `RUN/renders/`
+//! (held-out renders beside their photos) and `RUN/point_cloud.ply` (the neural Gaussians
+//! baked to the standard 3DGS layout, `ins_0..` after `rot_3`).
+
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use crate::data::dataset::{self, Dataset, DatasetOptions, Holdout, View};
+use crate::error::write_atomic;
+use crate::gpu::Context;
+use crate::train::stage1::anchors::{init_anchors, median_nn_distance};
+use crate::train::stage1::checkpoint;
+use crate::train::stage1::config::Stage1Config;
+use crate::train::stage1::trainer::{Stage1Trainer, StepReport, TrainView};
+use crate::{Error, Result};
+
+/// Everything `fit` reads: one struct = the CLI flags = `RUN/config.json`.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize, clap::Args)]
+pub struct FitConfig {
+    /// Scene directory (COLMAP, transforms.json or the Blender layout).
+    #[arg(long)]
+    pub scene: PathBuf,
+    /// Run directory to write.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Train stage 1 only.
+    #[arg(long)]
+    #[serde(default)]
+    pub stage1_only: bool,
+    /// Hold out views `i % N == 0` of the sorted image names (3DGS's llffhold).
+    #[arg(long, conflicts_with = "holdout")]
+    #[serde(default)]
+    pub holdout_every: Option<u32>,
+    /// Hold out the image names listed in FILE (one per line).
+    #[arg(long)]
+    #[serde(default)]
+    pub holdout: Option<PathBuf>,
+    /// Downscale factor of the images: 1, 2, 4 or 8.
+    #[arg(long, default_value_t = 1)]
+    #[serde(default = "one")]
+    pub images_scale: u32,
+    /// Background colour R,G,B in [0, 1] (RGBA images are composited over it; the renderer
+    /// fills empty pixels with it).
+    #[arg(long, value_parser = parse_rgb, default_value = "0,0,0")]
+    #[serde(default)]
+    pub background: [f32; 3],
+    /// Seed of every random choice.
+    #[arg(long, default_value_t = 0)]
+    #[serde(default)]
+    pub seed: u64,
+    /// Stage-1 settings.
+    #[command(flatten)]
+    #[serde(default)]
+    pub stage1: Stage1Config,
+}
+
+fn one() -> u32 {
+    1
+}
+
+/// Parses `R,G,B` (three finite numbers).
+pub fn parse_rgb(s: &str) -> std::result::Result<[f32; 3], String> {
+    let v: Vec<f32> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f32>().map_err(|e| format!("{x:?}: {e}")))
+        .collect::<std::result::Result<_, _>>()?;
+    match v[..] {
+        [r, g, b] if v.iter().all(|x| x.is_finite()) => Ok([r, g, b]),
+        _ => Err("expected three finite numbers R,G,B".into()),
+    }
+}
+
+impl FitConfig {
+    /// The dataset options these flags ask for.
+    pub fn dataset_options(&self) -> Result<DatasetOptions> {
+        let holdout = match (&self.holdout, self.holdout_every) {
+            (Some(f), _) => Holdout::from_file(f)?,
+            (None, Some(0)) => return Err(Error::invalid("--holdout-every must be at least 1")),
+            (None, Some(n)) => Holdout::Every(n),
+            (None, None) => Holdout::None,
+        };
+        Ok(DatasetOptions {
+            images_scale: self.images_scale,
+            holdout,
+            background: self.background,
+            load_sam: true,
+        })
+    }
+}
+
+/// Held-out image quality of one view.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct ViewMetrics {
+    /// Image stem.
+    pub view: String,
+    /// PSNR over valid pixels, dB.
+    pub psnr: f64,
+    /// SSIM (3DGS's 11×11 Gaussian window).
+    pub ssim: f64,
+}
+
+/// `RUN/metrics.json`.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct FitMetrics {
+    /// What the numbers are.
+    pub protocol: &'static str,
+    /// Stage-1 iterations run.
+    pub iterations: u32,
+    /// Anchors at the end.
+    pub anchors: usize,
+    /// Neural Gaussians decoded per view (N·K).
+    pub gaussians: usize,
+    /// Per held-out view.
+    pub views: Vec<ViewMetrics>,
+    /// Mean PSNR, dB.
+    pub psnr: f64,
+    /// Mean SSIM.
+    pub ssim: f64,
+    /// Seconds of stage-1 training.
+    pub train_seconds: f64,
+}
+
+fn train_views(d: &Dataset) -> Vec<TrainView<'_>> {
+    d.train.iter().map(train_view).collect()
+}
+
+fn train_view(v: &View) -> TrainView<'_> {
+    TrainView {
+        camera: &v.camera,
+        rgb: &v.rgb,
+        valid: v.valid.as_deref(),
+        sam: v.sam.as_deref(),
+    }
+}
+
+/// Radius of the cameras' centres around their mean, × 1.1 (3DGS's `cameras_extent`).
+pub fn camera_extent(d: &Dataset) -> f32 {
+    let c: Vec<glam::Vec3> = d.cameras().map(|c| c.center()).collect();
+    let mean = c.iter().copied().sum::<glam::Vec3>() / c.len().max(1) as f32;
+    let r = c.iter().map(|p| (*p - mean).length()).fold(0.0f32, f32::max);
+    (r * 1.1).max(1e-3)
+}
+
+/// PSNR and SSIM of `rendered` against `photo` (`[H][W][3]`) over `valid` pixels.
+pub fn image_quality(
+    rendered: &[f32],
+    photo: &[f32],
+    valid: Option<&[f32]>,
+    w: u32,
+    h: u32,
+) -> Result<(f64, f64)> {
+    let clamp: Vec<f64> = rendered.iter().map(|v| v.clamp(0.0, 1.0) as f64).collect();
+    let photo64: Vec<f64> = photo.iter().map(|&v| v as f64).collect();
+    let mut se = 0.0;
+    let mut n = 0.0;
+    for p in 0..(w * h) as usize {
+        let m = valid.map_or(1.0, |v| v[p] as f64);
+        for c in 0..3 {
+            let d = clamp[p * 3 + c] - photo64[p * 3 + c];
+            se += m * d * d;
+            n += m;
+        }
+    }
+    let mse = se / n.max(1.0);
+    let psnr = -10.0 * mse.max(1e-20).log10();
+    let mask64: Option<Vec<f64>> = valid.map(|v| v.iter().map(|&x| x as f64).collect());
+    let (terms, _) = crate::train::loss::reference::photometric_loss(
+        &clamp,
+        &photo64,
+        mask64.as_deref(),
+        w as usize,
+        h as usize,
+        1.0,
+    )?;
+    Ok((psnr, terms.ssim))
+}
+
+/// What `fit` reports as it goes (the CLI draws bars from it).
+pub trait Observer {
+    /// After every step.
+    fn step(&mut self, _r: &StepReport, _total: u32) {}
+    /// A line worth showing (warnings, refinements).
+    fn note(&mut self, _line: &str) {}
+}
+
+/// An observer that shows nothing.
+pub struct Quiet;
+impl Observer for Quiet {}
+
+/// The run directory's paths.
+pub struct RunDir {
+    /// `RUN/`.
+    pub root: PathBuf,
+}
+
+impl RunDir {
+    /// `RUN/config.json`.
+    pub fn config(&self) -> PathBuf {
+        self.root.join("config.json")
+    }
+    /// `RUN/checkpoints/stage1.safetensors`.
+    pub fn checkpoint(&self) -> PathBuf {
+        self.root.join("checkpoints").join("stage1.safetensors")
+    }
+    /// `RUN/log.jsonl`.
+    pub fn log(&self) -> PathBuf {
+        self.root.join("log.jsonl")
+    }
+    /// `RUN/metrics.json`.
+    pub fn metrics(&self) -> PathBuf {
+        self.root.join("metrics.json")
+    }
+    /// `RUN/renders/`.
+    pub fn renders(&self) -> PathBuf {
+        self.root.join("renders")
+    }
+    /// `RUN/point_cloud.ply`.
+    pub fn ply(&self) -> PathBuf {
+        self.root.join("point_cloud.ply")
+    }
+}
+
+/// Writes `value` as pretty JSON, atomically.
+pub fn write_json_atomic(path: &Path, value: &impl serde::Serialize) -> Result<()> {
+    let text = serde_json::to_string_pretty(value)
+        .map_err(|e| Error::invalid(format!("JSON: {e}")))?;
+    write_atomic(path, text.as_bytes())
+}
+
+/// Runs stage 1 on `cfg.scene` into `cfg.out`; `resume` continues from the run's
+/// checkpoint. Returns the held-out metrics.
+pub fn fit(
+    cfg: &FitConfig,
+    resume: bool,
+    ctx: Context,
+    obs: &mut dyn Observer,
+) -> Result<FitMetrics> {
+    cfg.stage1.validate()?;
+    let run = RunDir {
+        root: cfg.out.clone(),
+    };
+    if run.root.exists() && !run.root.is_dir() {
+        return Err(Error::invalid(format!(
+            "{} exists and is not a directory",
+            run.root.display()
+        )));
+    }
+    let have_run = run.config().is_file();
+    if have_run && !resume {
+        return Err(Error::invalid(format!(
+            "{} already holds a run (config.json); pass --resume to continue it or choose another --out",
+            run.root.display()
+        )));
+    }
+    let data = dataset::load_dataset(&cfg.scene, &cfg.dataset_options()?)?;
+    for w in &data.warnings {
+        obs.note(&format!("warning: {w}"));
+    }
+    let views = train_views(&data);
+    let extent = camera_extent(&data);
+
+    let (mut trainer, start) = if resume && run.checkpoint().is_file() {
+        let ck = checkpoint::read(&run.checkpoint())?;
+        let t = checkpoint::restore(ctx, &cfg.stage1, ck, &views, cfg.seed)?;
+        let s = t.step();
+        (t, s)
+    } else {
+        let points = if data.points.is_empty() {
+            obs.note("the scene has no points: anchors start from random points in the cameras' bounds");
+            let cams: Vec<crate::Camera> = data.cameras().cloned().collect();
+            dataset::random_points_in_camera_bounds(&cams, 100_000, cfg.seed)
+        } else {
+            data.points.clone()
+        };
+        let voxel = match cfg.stage1.voxel {
+            Some(v) => v,
+            None => median_nn_distance(&points)?,
+        };
+        let s = &cfg.stage1;
+        let anchors = init_anchors(&points, voxel, s.k, s.feat_dim, s.seg_dim, cfg.seed)?;
+        obs.note(&format!(
+            "{} training / {} held-out views, {} points → {} anchors (voxel {voxel:.4}), extent {extent:.3}",
+            data.train.len(),
+            data.test.len(),
+            points.len(),
+            anchors.len()
+        ));
+        let t = Stage1Trainer::new(ctx, s, anchors, &views, voxel, extent, cfg.seed)?;
+        (t, 0)
+    };
+    std::fs::create_dir_all(&run.root).map_err(|e| Error::io(&run.root, e))?;
+    if !have_run {
+        write_json_atomic(&run.config(), cfg)?;
+    }
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(run.log())
+        .map_err(|e| Error::io(run.log(), e))?;
+    let total = cfg.stage1.iterations;
+    let t0 = Instant::now();
+    let mut ms_window = Instant::now();
+    let every = cfg.stage1.eval_every.max(1);
+    let ck_every = cfg.stage1.checkpoint_every;
+    for step in start..total {
+        let v = trainer.view_at(step);
+        let r = trainer.train_step(&views, v, cfg.background)?;
+        if let Some(rf) = &r.refine {
+            obs.note(&format!(
+                "step {}: +{} anchors, −{} pruned → {}",
+                step + 1,
+                rf.grown,
+                rf.pruned,
+                rf.anchors
+            ));
+        }
+        obs.step(&r, total);
+        let done = step + 1;
+        if done % every == 0 || done == total {
+            let ms = ms_window.elapsed().as_secs_f64() * 1e3 / every as f64;
+            ms_window = Instant::now();
+            let line = serde_json::json!({
+                "step": done, "l1": r.l1, "ssim": r.ssim, "loss": r.photometric,
+                "instance": r.instance, "anchors": r.anchors, "gaussians": r.gaussians,
+                "ms_per_step": ms,
+            });
+            writeln!(log, "{line}").map_err(|e| Error::io(run.log(), e))?;
+        }
+        if ck_every > 0 && done % ck_every == 0 && done < total {
+            checkpoint::write(&run.checkpoint(), &mut trainer)?;
+        }
+    }
+    let train_seconds = t0.elapsed().as_secs_f64();
+    checkpoint::write(&run.checkpoint(), &mut trainer)?;
+    let metrics = evaluate_views(&mut trainer, &data, &run, cfg.background, train_seconds)?;
+    write_json_atomic(&run.metrics(), &metrics)?;
+    let ply = crate::train::stage1::bake::bake(&mut trainer, &views, cfg.background)?;
+    crate::data::ply::write_ply(run.ply(), &ply)?;
+    Ok(metrics)
+}
+
+/// Renders the held-out views (or, without any, the training views) into `RUN/renders/`
+/// as `<stem>.png` beside `<stem>_photo.png`, and scores them.
+fn evaluate_views(
+    trainer: &mut Stage1Trainer,
+    data: &Dataset,
+    run: &RunDir,
+    background: [f32; 3],
+    train_seconds: f64,
+) -> Result<FitMetrics> {
+    let (list, protocol) = if data.test.is_empty() {
+        (&data.train, "training views (no held-out views)")
+    } else {
+        (&data.test, "held-out views")
+    };
+    let mut views = Vec::new();
+    for v in list {
+        let out = trainer.render(&v.camera, background)?;
+        let (w, h) = (v.camera.width, v.camera.height);
+        let (psnr, ssim) = image_quality(&out.color, &v.rgb, v.valid.as_deref(), w, h)?;
+        let dir = run.renders();
+        crate::data::images::write_png_rgb(dir.join(format!("{}.png", v.name)), w, h, &out.color)?;
+        crate::data::images::write_png_rgb(
+            dir.join(format!("{}_photo.png", v.name)),
+            w,
+            h,
+            &v.rgb,
+        )?;
+        views.push(ViewMetrics {
+            view: v.name.clone(),
+            psnr,
+            ssim,
+        });
+    }
+    let n = views.len().max(1) as f64;
+    Ok(FitMetrics {
+        protocol,
+        iterations: trainer.step(),
+        anchors: trainer.anchors(),
+        gaussians: trainer.anchors() * trainer.config().k,
+        psnr: views.iter().map(|v| v.psnr).sum::<f64>() / n,
+        ssim: views.iter().map(|v| v.ssim).sum::<f64>() / n,
+        views,
+        train_seconds,
+    })
+}
