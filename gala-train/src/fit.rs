@@ -142,7 +142,10 @@ fn train_view(v: &View) -> TrainView<'_> {
 pub fn camera_extent(d: &Dataset) -> f32 {
     let c: Vec<glam::Vec3> = d.cameras().map(|c| c.center()).collect();
     let mean = c.iter().copied().sum::<glam::Vec3>() / c.len().max(1) as f32;
-    let r = c.iter().map(|p| (*p - mean).length()).fold(0.0f32, f32::max);
+    let r = c
+        .iter()
+        .map(|p| (*p - mean).length())
+        .fold(0.0f32, f32::max);
     (r * 1.1).max(1e-3)
 }
 
@@ -227,8 +230,8 @@ impl RunDir {
 
 /// Writes `value` as pretty JSON, atomically.
 pub fn write_json_atomic(path: &Path, value: &impl serde::Serialize) -> Result<()> {
-    let text = serde_json::to_string_pretty(value)
-        .map_err(|e| Error::invalid(format!("JSON: {e}")))?;
+    let text =
+        serde_json::to_string_pretty(value).map_err(|e| Error::invalid(format!("JSON: {e}")))?;
     write_atomic(path, text.as_bytes())
 }
 
@@ -271,7 +274,9 @@ pub fn fit(
         (t, s)
     } else {
         let points = if data.points.is_empty() {
-            obs.note("the scene has no points: anchors start from random points in the cameras' bounds");
+            obs.note(
+                "the scene has no points: anchors start from random points in the cameras' bounds",
+            );
             let cams: Vec<crate::Camera> = data.cameras().cloned().collect();
             dataset::random_points_in_camera_bounds(&cams, 100_000, cfg.seed)
         } else {

@@ -69,7 +69,10 @@ fn colmap_split_points_and_sam() {
     let m = colmap::read_model(d.join("sparse/0")).unwrap();
     assert_eq!(ds.points.len(), m.points.len());
     assert!(!ds.points.is_empty());
-    assert_eq!(ds.point_colors[0], m.points[0].rgb.map(|c| c as f32 / 255.0));
+    assert_eq!(
+        ds.point_colors[0],
+        m.points[0].rgb.map(|c| c as f32 / 255.0)
+    );
     let v = &ds.train[0];
     assert_eq!((v.width(), v.height()), (32, 24));
     assert_eq!(v.rgb.len(), 32 * 24 * 3);
@@ -81,7 +84,11 @@ fn colmap_split_points_and_sam() {
     assert!(ds.feature_files(v).1.is_file());
 
     // Names, with and without extension; an unknown name is one warning.
-    let h = Holdout::Names(vec!["frame_00002.png".into(), "frame_00005".into(), "nope".into()]);
+    let h = Holdout::Names(vec![
+        "frame_00002.png".into(),
+        "frame_00005".into(),
+        "nope".into(),
+    ]);
     let ds = load_dataset(&d, &opts(1, h)).unwrap();
     assert_eq!(names(&ds.test), ["frame_00002", "frame_00005"]);
     assert_eq!(ds.train.len(), 4);
@@ -148,7 +155,10 @@ fn images_scale_resize_and_images_n() {
     assert_eq!(v.rgb[..3], [10.0 / 255.0, 200.0 / 255.0, 30.0 / 255.0]);
     // The others fall back to averaging images/.
     assert!(ds.train[1].image_path.ends_with("images/frame_00002.png"));
-    assert_eq!((ds.train[1].camera.width, ds.train[1].camera.height), (8, 6));
+    assert_eq!(
+        (ds.train[1].camera.width, ds.train[1].camera.height),
+        (8, 6)
+    );
     // An images_N file of the wrong size is an error naming it.
     write_png(&p, 5, 5, 3, &[0; 75]);
     let e = load_dataset(&d, &opts(4, Holdout::None))
@@ -340,11 +350,21 @@ fn random_points_cover_what_the_cameras_see() {
     let p = random_points_in_camera_bounds(&cams, 5000, 7);
     assert_eq!(p.len(), 5000);
     assert_eq!(p, random_points_in_camera_bounds(&cams, 5000, 7));
-    let lo = p.iter().fold([f32::MAX; 3], |m, q| [0, 1, 2].map(|k| m[k].min(q[k])));
-    let hi = p.iter().fold([f32::MIN; 3], |m, q| [0, 1, 2].map(|k| m[k].max(q[k])));
+    let lo = p
+        .iter()
+        .fold([f32::MAX; 3], |m, q| [0, 1, 2].map(|k| m[k].min(q[k])));
+    let hi = p
+        .iter()
+        .fold([f32::MIN; 3], |m, q| [0, 1, 2].map(|k| m[k].max(q[k])));
     // x, y span the ring; z reaches down to the look-at centre (0) and up to 1.
-    assert!(lo[0] < -3.8 && hi[0] > 3.8 && lo[1] < -3.5 && hi[1] > 3.5, "{lo:?} {hi:?}");
-    assert!(lo[2] < 0.05 && lo[2] > -0.01 && hi[2] > 0.95 && hi[2] <= 1.0, "{lo:?} {hi:?}");
+    assert!(
+        lo[0] < -3.8 && hi[0] > 3.8 && lo[1] < -3.5 && hi[1] > 3.5,
+        "{lo:?} {hi:?}"
+    );
+    assert!(
+        lo[2] < 0.05 && lo[2] > -0.01 && hi[2] > 0.95 && hi[2] <= 1.0,
+        "{lo:?} {hi:?}"
+    );
     // Forward-facing cameras (parallel axes): one scene size ahead.
     let fwd: Vec<Camera> = (0..3)
         .map(|i| {
@@ -502,12 +522,7 @@ fn colmap_distorted_cameras_undistorted_on_load() {
     };
     let png = distorted_checker(&cam, &d);
     let dir = tmp("opencv");
-    let (fx, fy, cx, cy) = (
-        cam.fx as f64,
-        cam.fy as f64,
-        cam.cx as f64,
-        cam.cy as f64,
-    );
+    let (fx, fy, cx, cy) = (cam.fx as f64, cam.fy as f64, cam.cx as f64, cam.cy as f64);
     one_camera_scene(
         &dir,
         "OPENCV",
@@ -545,12 +560,29 @@ fn colmap_distorted_cameras_undistorted_on_load() {
 
     // SIMPLE_RADIAL with k = 0 is exactly the file.
     let dir = tmp("radial0");
-    one_camera_scene(&dir, "SIMPLE_RADIAL", vec![60.0, 40.0, 32.0, 0.0], 80, 64, &png);
+    one_camera_scene(
+        &dir,
+        "SIMPLE_RADIAL",
+        vec![60.0, 40.0, 32.0, 0.0],
+        80,
+        64,
+        &png,
+    );
     let ds = load_dataset(&dir, &opts(1, Holdout::None)).unwrap();
     assert!(ds.train[0].valid.is_none());
-    assert_eq!(ds.train[0].rgb, read_image(dir.join("images/u.png")).unwrap().rgb);
+    assert_eq!(
+        ds.train[0].rgb,
+        read_image(dir.join("images/u.png")).unwrap().rgb
+    );
     // RADIAL loads; FULL_OPENCV is refused.
-    one_camera_scene(&dir, "RADIAL", vec![60.0, 40.0, 32.0, 0.01, 0.0], 80, 64, &png);
+    one_camera_scene(
+        &dir,
+        "RADIAL",
+        vec![60.0, 40.0, 32.0, 0.01, 0.0],
+        80,
+        64,
+        &png,
+    );
     let ds = load_dataset(&dir, &opts(1, Holdout::None)).unwrap();
     assert_eq!(ds.train[0].distortion.k1, 0.01);
     one_camera_scene(&dir, "FULL_OPENCV", vec![1.0; 12], 80, 64, &png);

@@ -31,7 +31,11 @@ impl Observer for Bar {
         if self.bar.length() != Some(total as u64) {
             self.bar.set_length(total as u64);
         }
-        self.l1 = if r.step == 0 { r.l1 } else { 0.95 * self.l1 + 0.05 * r.l1 };
+        self.l1 = if r.step == 0 {
+            r.l1
+        } else {
+            0.95 * self.l1 + 0.05 * r.l1
+        };
         // PSNR of the running L1 would mislead; show the photometric terms and the size.
         self.bar.set_message(format!(
             "L1 {:.4}  SSIM {:.3}  ins {:.3}  {} Gaussians",

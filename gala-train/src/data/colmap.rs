@@ -633,12 +633,8 @@ impl ColmapModel {
             let (fx, fy, cx, cy, dist) = match (c.model.as_str(), c.params.as_slice()) {
                 ("PINHOLE", &[fx, fy, cx, cy]) => (fx, fy, cx, cy, none),
                 ("SIMPLE_PINHOLE", &[f, cx, cy]) => (f, f, cx, cy, none),
-                ("SIMPLE_RADIAL", &[f, cx, cy, k1]) => {
-                    (f, f, cx, cy, Distortion { k1, ..none })
-                }
-                ("RADIAL", &[f, cx, cy, k1, k2]) => {
-                    (f, f, cx, cy, Distortion { k1, k2, ..none })
-                }
+                ("SIMPLE_RADIAL", &[f, cx, cy, k1]) => (f, f, cx, cy, Distortion { k1, ..none }),
+                ("RADIAL", &[f, cx, cy, k1, k2]) => (f, f, cx, cy, Distortion { k1, k2, ..none }),
                 ("OPENCV", &[fx, fy, cx, cy, k1, k2, p1, p2]) => (
                     fx,
                     fy,

@@ -394,8 +394,8 @@ pub fn load_dataset(path: &Path, opts: &DatasetOptions) -> Result<Dataset> {
 /// JSON's folder); none when the key is absent.
 fn read_ply_points(json: &Path) -> Result<Vec<([f32; 3], [f32; 3])>> {
     let text = std::fs::read_to_string(json).map_err(|e| Error::io(json, e))?;
-    let v: serde_json::Value = serde_json::from_str(&text)
-        .map_err(|e| Error::format(json, format!("bad JSON: {e}")))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| Error::format(json, format!("bad JSON: {e}")))?;
     let Some(rel) = v.get("ply_file_path").and_then(serde_json::Value::as_str) else {
         return Ok(Vec::new());
     };
@@ -449,7 +449,13 @@ fn load_view(f: &Frame, opts: &DatasetOptions, features_dir: &Path) -> Result<Vi
             return Err(size_error(
                 p,
                 (w, h),
-                format!("about {}×{} (1/{s} of {}×{})", c.width / s, c.height / s, c.width, c.height),
+                format!(
+                    "about {}×{} (1/{s} of {}×{})",
+                    c.width / s,
+                    c.height / s,
+                    c.width,
+                    c.height
+                ),
             ));
         }
         let (sx, sy) = (w as f32 / c.width as f32, h as f32 / c.height as f32);
@@ -591,9 +597,8 @@ pub fn resize_nearest(src: &[i32], sw: usize, sh: usize, dw: usize, dh: usize) -
     if sw == 0 || sh == 0 || src.len() != sw * sh {
         return vec![-1; dw * dh];
     }
-    let pick = |o: usize, n_out: usize, n_src: usize| {
-        (((2 * o + 1) * n_src) / (2 * n_out)).min(n_src - 1)
-    };
+    let pick =
+        |o: usize, n_out: usize, n_src: usize| (((2 * o + 1) * n_src) / (2 * n_out)).min(n_src - 1);
     let xs: Vec<usize> = (0..dw).map(|x| pick(x, dw, sw)).collect();
     let mut out = Vec::with_capacity(dw * dh);
     for y in 0..dh {

@@ -231,6 +231,16 @@ impl GpuScene {
         })
     }
 
+    /// The colours the compositor reads: the scene's own with [`project::COLORS_GIVEN`]
+    /// (the projection leaves its colour output untouched then), else the projection's.
+    fn colors_or<'a>(&'a self, projected: &'a Buffer<f32>) -> &'a Buffer<f32> {
+        if self.param_flags & project::COLORS_GIVEN != 0 {
+            &self.sh
+        } else {
+            projected
+        }
+    }
+
     /// Device bytes held.
     pub fn device_bytes(&self) -> u64 {
         self.means.device_bytes()
@@ -600,7 +610,7 @@ impl GpuRasterizer {
         let inp = RasterBuffers {
             ranges,
             ids: isect.vals,
-            colors: splats.colors,
+            colors: scene.colors_or(splats.colors),
             features: &scene.features,
         };
         let out = ImageBuffers {
@@ -822,12 +832,12 @@ impl GpuRasterizer {
             radii: ws.radii.buf.as_ref().unwrap(),
             depths: b(&ws.depths),
             conic_opacity: ws.conic_opacity.buf.as_ref().unwrap(),
-            colors: b(&ws.colors),
+            colors: scene.colors_or(b(&ws.colors)),
         };
         let inp = RasterBuffers {
             ranges: ws.ranges.buf.as_ref().unwrap(),
             ids: ws.isect_ids.buf.as_ref().unwrap(),
-            colors: b(&ws.colors),
+            colors: scene.colors_or(b(&ws.colors)),
             features: &scene.features,
         };
         let fwd = ImageBuffers {

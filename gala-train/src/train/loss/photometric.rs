@@ -136,13 +136,25 @@ impl PhotometricLoss {
     /// Grows the scratch to hold a `width × height` frame (by 1.5× when it grows, so a
     /// sequence of slightly larger frames reallocates rarely). Call before recording.
     pub fn prepare(&mut self, ctx: &Context, width: u32, height: u32) -> Result<()> {
-        let n = check_shapes(usize::MAX, usize::MAX, None, width as usize, height as usize)?;
+        let n = check_shapes(
+            usize::MAX,
+            usize::MAX,
+            None,
+            width as usize,
+            height as usize,
+        )?;
         if n <= self.capacity {
             return Ok(());
         }
         let cap = n.max(self.capacity + self.capacity / 2);
         let alloc = |len: usize| ctx.buffer_uninit::<f32>(len);
-        self.maps_a = [alloc(cap)?, alloc(cap)?, alloc(cap)?, alloc(cap)?, alloc(cap)?];
+        self.maps_a = [
+            alloc(cap)?,
+            alloc(cap)?,
+            alloc(cap)?,
+            alloc(cap)?,
+            alloc(cap)?,
+        ];
         self.maps_b = [alloc(cap)?, alloc(cap)?, alloc(cap)?];
         // + 256: a grid for fewer elements can round up to a few more workgroups.
         self.partials = alloc(2 * (group_count(cap) + 256))?;
@@ -281,12 +293,7 @@ impl PhotometricLoss {
             groups,
         )?;
         let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_REDUCE, "main", 2)?;
-        rec.dispatch(
-            &k,
-            &[self.partials.bind(), terms_out.bind()],
-            &p,
-            [1, 1, 1],
-        )
+        rec.dispatch(&k, &[self.partials.bind(), terms_out.bind()], &p, [1, 1, 1])
     }
 
     /// One-shot helper: uploads the images (and mask), runs [`Self::record`], and returns
@@ -338,7 +345,9 @@ impl PhotometricLoss {
 /// (after the recording was submitted).
 pub fn read_terms(ctx: &Context, terms: &Buffer<f32>) -> Result<super::LossTerms<f32>> {
     if terms.len() < TERMS_LEN {
-        return Err(Error::invalid("photometric loss: terms buffer shorter than 3"));
+        return Err(Error::invalid(
+            "photometric loss: terms buffer shorter than 3",
+        ));
     }
     let t = terms.read_range(ctx, 0, TERMS_LEN)?;
     Ok(super::LossTerms {
@@ -361,7 +370,13 @@ pub struct BenchResult {
 /// Times forward + backward on a `width × height` pair of synthetic images, best of
 /// `iters` (≥ 1), on the device and with the CPU twin.
 pub fn bench(ctx: &Context, width: u32, height: u32, iters: usize) -> Result<BenchResult> {
-    let n = check_shapes(usize::MAX, usize::MAX, None, width as usize, height as usize)?;
+    let n = check_shapes(
+        usize::MAX,
+        usize::MAX,
+        None,
+        width as usize,
+        height as usize,
+    )?;
     let x: Vec<f32> = (0..n)
         .map(|i| 0.5 + 0.4 * ((i as f32) * 0.37).sin())
         .collect();

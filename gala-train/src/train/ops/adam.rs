@@ -130,7 +130,9 @@ impl AdamState {
             eps: cfg.eps,
             pad: 0,
         };
-        let k = rec.ctx().kernel::<AdamParams>(gpu::shaders::ADAM, "main", 4)?;
+        let k = rec
+            .ctx()
+            .kernel::<AdamParams>(gpu::shaders::ADAM, "main", 4)?;
         rec.dispatch(
             &k,
             &[params.bind(), grads.bind(), self.m.bind(), self.v.bind()],

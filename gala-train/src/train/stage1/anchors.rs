@@ -45,7 +45,9 @@ impl Anchors {
     /// Keeps the anchors at `keep` (old indices, in order).
     pub fn select(&self, keep: &[usize]) -> Anchors {
         let rows = |v: &[f32], w: usize| -> Vec<f32> {
-            keep.iter().flat_map(|&i| v[i * w..i * w + w].iter().copied()).collect()
+            keep.iter()
+                .flat_map(|&i| v[i * w..i * w + w].iter().copied())
+                .collect()
         };
         Anchors {
             k: self.k,
@@ -148,7 +150,11 @@ pub fn init_anchors(
         }
         let c = voxel_of(p, voxel);
         if seen.insert(c) {
-            pos.push([c[0] as f32 * voxel, c[1] as f32 * voxel, c[2] as f32 * voxel]);
+            pos.push([
+                c[0] as f32 * voxel,
+                c[1] as f32 * voxel,
+                c[2] as f32 * voxel,
+            ]);
         }
     }
     if pos.is_empty() {

@@ -44,7 +44,11 @@ pub fn bake(t: &mut Stage1Trainer, views: &[TrainView<'_>], _bg: [f32; 3]) -> Re
             for j in 0..3 {
                 sum_sc[g * 3 + j] += sc[g * 3 + j] as f64;
             }
-            let qn = (0..4).map(|j| q[g * 4 + j] * q[g * 4 + j]).sum::<f32>().sqrt().max(1e-12);
+            let qn = (0..4)
+                .map(|j| q[g * 4 + j] * q[g * 4 + j])
+                .sum::<f32>()
+                .sqrt()
+                .max(1e-12);
             let dot: f32 = (0..4).map(|j| q[g * 4 + j] * first_q[g * 4 + j]).sum();
             let s = if dot < 0.0 { -1.0 } else { 1.0 } / qn;
             for j in 0..4 {
@@ -52,8 +56,14 @@ pub fn bake(t: &mut Stage1Trainer, views: &[TrainView<'_>], _bg: [f32; 3]) -> Re
             }
             // 3DGS's SH basis on the direction camera → Gaussian.
             let dir = [mu[g * 3] - c.x, mu[g * 3 + 1] - c.y, mu[g * 3 + 2] - c.z];
-            let len = (dir[0] * dir[0] + dir[1] * dir[1] + dir[2] * dir[2]).sqrt().max(1e-12);
-            let (x, y, z) = ((dir[0] / len) as f64, (dir[1] / len) as f64, (dir[2] / len) as f64);
+            let len = (dir[0] * dir[0] + dir[1] * dir[1] + dir[2] * dir[2])
+                .sqrt()
+                .max(1e-12);
+            let (x, y, z) = (
+                (dir[0] / len) as f64,
+                (dir[1] / len) as f64,
+                (dir[2] / len) as f64,
+            );
             let basis = [
                 crate::gaussians::SH_C0 as f64,
                 -SH_C1 * y,
@@ -81,7 +91,8 @@ pub fn bake(t: &mut Stage1Trainer, views: &[TrainView<'_>], _bg: [f32; 3]) -> Re
         if o < 1.0 / 255.0 {
             continue;
         }
-        out.means.push([means[g * 3], means[g * 3 + 1], means[g * 3 + 2]]);
+        out.means
+            .push([means[g * 3], means[g * 3 + 1], means[g * 3 + 2]]);
         let o = o.min(0.999);
         out.opacity_logits.push((o / (1.0 - o)).ln() as f32);
         out.log_scales.push([

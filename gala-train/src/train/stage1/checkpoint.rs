@@ -88,7 +88,9 @@ pub fn read(path: &Path) -> Result<TrainerState> {
             .ok_or_else(|| corrupt(format!("metadata {k} missing")))
     };
     let get = |n: &str| -> Result<Vec<f32>> {
-        let t = st.tensor(n).map_err(|_| corrupt(format!("tensor {n} missing")))?;
+        let t = st
+            .tensor(n)
+            .map_err(|_| corrupt(format!("tensor {n} missing")))?;
         if t.dtype() != Dtype::F32 {
             return Err(corrupt(format!("tensor {n} is not f32")));
         }
@@ -102,7 +104,11 @@ pub fn read(path: &Path) -> Result<TrainerState> {
         }
         Ok(v)
     };
-    let (k, f, s) = (num("k")? as usize, num("feat_dim")? as usize, num("seg_dim")? as usize);
+    let (k, f, s) = (
+        num("k")? as usize,
+        num("feat_dim")? as usize,
+        num("seg_dim")? as usize,
+    );
     let anchors = Anchors {
         k,
         feat_dim: f,
@@ -124,13 +130,21 @@ pub fn read(path: &Path) -> Result<TrainerState> {
     }
     let mut adam = Vec::new();
     for name in ADAM {
-        adam.push((get(&format!("adam.{name}.m"))?, get(&format!("adam.{name}.v"))?));
+        adam.push((
+            get(&format!("adam.{name}.m"))?,
+            get(&format!("adam.{name}.v"))?,
+        ));
     }
     Ok(TrainerState {
         anchors,
         decoders: get("decoders")?,
         adam,
-        stats: [get("stats.0")?, get("stats.1")?, get("stats.2")?, get("stats.3")?],
+        stats: [
+            get("stats.0")?,
+            get("stats.1")?,
+            get("stats.2")?,
+            get("stats.3")?,
+        ],
         step: num("step")? as u32,
         voxel: num("voxel")? as f32,
         extent: num("extent")? as f32,

@@ -460,8 +460,10 @@ impl Stage1Trainer {
         };
         self.raster
             .backward_with(&self.work.scene, &og, true, true)?;
-        let in_window = self.step >= self.schedule.start_stat && self.step < self.schedule.update_until;
-        self.backward_and_update(cam, &dims, in_window)?;
+        let in_window =
+            self.step >= self.schedule.start_stat && self.step < self.schedule.update_until;
+        self.backward(cam, &dims, in_window)?;
+        self.adam_step(&dims)?;
         self.step += 1;
         let psnr = None;
         let mut report = StepReport {
@@ -486,7 +488,119 @@ impl Stage1Trainer {
         Ok(report)
     }
 
-    fn backward_and_update(&mut self, cam: &Camera, dims: &DecodeDims, stats: bool) -> Result<()> {
+    /// Loss terms and gradients of view `view` without an optimiser step: `(photometric
+    /// loss, ∂/∂decoders (flat), ∂/∂offsets, ∂/∂f_g, ∂/∂f_s, ∂/∂log-scaling)` (the
+    /// volume regulariser included; the instance loss is not). For gradient checks.
+    #[allow(clippy::type_complexity)]
+    pub fn gradients(
+        &mut self,
+        views: &[TrainView<'_>],
+        view: usize,
+        background: [f32; 3],
+    ) -> Result<(f32, [Vec<f32>; 5])> {
+        let v = views
+            .get(view)
+            .ok_or_else(|| Error::invalid("view index out of range"))?;
+        let cam = v.camera;
+        let dims = self.dims();
+        self.decode(cam)?;
+        self.raster.forward(&self.work.scene, cam, background)?;
+        self.loss
+            .prepare(self.raster.ctx(), cam.width, cam.height)?;
+        self.raster.color_grad_buffer()?;
+        {
+            let ctx = self.raster.ctx();
+            let mut rec = ctx.record()?;
+            self.loss.record(
+                &mut rec,
+                self.raster.color_image()?,
+                &self.targets[view],
+                self.masks[view].as_ref(),
+                cam.width,
+                cam.height,
+                self.cfg.lambda_dssim,
+                self.raster.color_grad()?,
+                &self.terms,
+            )?;
+            rec.submit_wait()?;
+        }
+        let terms = read_terms(self.raster.ctx(), &self.terms)?;
+        let og = OutputGrads {
+            color: &[],
+            features: &[],
+            depth: &[],
+            alpha: &[],
+        };
+        self.raster
+            .backward_with(&self.work.scene, &og, true, true)?;
+        self.backward(cam, &dims, false)?;
+        let ctx = self.raster.ctx();
+        let n = dims.n;
+        Ok((
+            terms.total,
+            [
+                self.mlp_grads.read(ctx)?,
+                self.offsets
+                    .grad
+                    .read_range(ctx, 0, n * self.offsets.width)?,
+                self.feats.grad.read_range(ctx, 0, n * self.feats.width)?,
+                self.seg.grad.read_range(ctx, 0, n * self.seg.width)?,
+                self.scaling
+                    .grad
+                    .read_range(ctx, 0, n * self.scaling.width)?,
+            ],
+        ))
+    }
+
+    /// The photometric loss (+ volume regulariser when `with_reg`) of view `view` at the
+    /// current parameters (for gradient checks).
+    pub fn loss_at(
+        &mut self,
+        views: &[TrainView<'_>],
+        view: usize,
+        background: [f32; 3],
+    ) -> Result<f32> {
+        let cam = views[view].camera;
+        self.decode(cam)?;
+        self.raster.forward(&self.work.scene, cam, background)?;
+        self.loss
+            .prepare(self.raster.ctx(), cam.width, cam.height)?;
+        self.raster.color_grad_buffer()?;
+        let ctx = self.raster.ctx();
+        let mut rec = ctx.record()?;
+        self.loss.record(
+            &mut rec,
+            self.raster.color_image()?,
+            &self.targets[view],
+            self.masks[view].as_ref(),
+            cam.width,
+            cam.height,
+            self.cfg.lambda_dssim,
+            self.raster.color_grad()?,
+            &self.terms,
+        )?;
+        rec.submit_wait()?;
+        Ok(read_terms(ctx, &self.terms)?.total)
+    }
+
+    /// Adds `delta` to one decoder parameter (for gradient checks).
+    pub fn nudge_decoder(&mut self, index: usize, delta: f32) -> Result<()> {
+        let ctx = self.raster.ctx();
+        let mut v = self.mlp_params.read_range(ctx, index, 1)?;
+        v[0] += delta;
+        self.mlp_params.write_at(ctx, index, &v)
+    }
+
+    /// Adds `delta` to one value of a per-anchor group (0 offsets, 1 f_g, 2 f_s, 3 log-scaling).
+    pub fn nudge_anchor(&mut self, group: usize, index: usize, delta: f32) -> Result<()> {
+        let ctx = self.raster.ctx();
+        let g = [&self.offsets, &self.feats, &self.seg, &self.scaling][group];
+        let mut v = g.value.read_range(ctx, index, 1)?;
+        v[0] += delta;
+        g.value.write_at(ctx, index, &v)
+    }
+
+    fn backward(&mut self, cam: &Camera, dims: &DecodeDims, stats: bool) -> Result<()> {
         let ctx = self.raster.ctx();
         let stride = grad_stride(3, dims.ins_dim as u32);
         let reg = self.cfg.lambda_scale / dims.gaussians().max(1) as f32;
@@ -588,11 +702,21 @@ impl Stage1Trainer {
                 },
             )?;
         }
-        // Adam, one dispatch per parameter group, learning rates on Scaffold-GS's schedules.
+        rec.submit_wait()?;
+        Ok(())
+    }
+
+    /// Adam, one dispatch per parameter group, learning rates on Scaffold-GS's schedules.
+    fn adam_step(&mut self, dims: &DecodeDims) -> Result<()> {
+        let ctx = self.raster.ctx();
+        let d = &self.decoders;
+        let (pp, gr) = (&self.mlp_params, &self.mlp_grads);
+        let mut rec = ctx.record()?;
         let t = self.step + 1;
         let it = self.cfg.iterations as u64;
         let lr = &self.cfg.lr;
-        let sched = |a: f32, b: f32| expon_lr(self.step as u64, a as f64, b as f64, 1.0, 0, it) as f32;
+        let sched =
+            |a: f32, b: f32| expon_lr(self.step as u64, a as f64, b as f64, 1.0, 0, it) as f32;
         let cfg = self.adam;
         for (m, rate) in [
             (&d.opacity, sched(lr.mlp_opacity_init, lr.mlp_opacity_final)),
@@ -736,10 +860,7 @@ impl Stage1Trainer {
         let ctx = self.raster.ctx();
         let dims = self.dims();
         let (m, n) = (dims.gaussians(), dims.n);
-        let mut adam = vec![(
-            self.mlp_adam.m().read(ctx)?,
-            self.mlp_adam.v().read(ctx)?,
-        )];
+        let mut adam = vec![(self.mlp_adam.m().read(ctx)?, self.mlp_adam.v().read(ctx)?)];
         for g in [&self.offsets, &self.feats, &self.seg, &self.scaling] {
             let len = n * g.width;
             adam.push((
@@ -788,7 +909,13 @@ impl Stage1Trainer {
         let ctx = t.raster.ctx();
         t.mlp_params.write(ctx, &state.decoders)?;
         let groups = [&t.offsets, &t.feats, &t.seg, &t.scaling];
-        let states = [&t.mlp_adam, &groups[0].adam, &groups[1].adam, &groups[2].adam, &groups[3].adam];
+        let states = [
+            &t.mlp_adam,
+            &groups[0].adam,
+            &groups[1].adam,
+            &groups[2].adam,
+            &groups[3].adam,
+        ];
         for (a, (m, v)) in states.iter().zip(&state.adam) {
             if m.len() != v.len() || m.len() > a.len() {
                 return Err(bad());
