@@ -1,8 +1,9 @@
 // Weight and bias gradients of the fused linear layer (train/ops/mlp.rs; CPU twin
 // train::ops::reference::linear_backward), reduced over the batch without atomics and in a
 // fixed order (deterministic):
-//   `partials`: per chunk c of pc.rows_per_chunk rows and per element e of the
-//     [out][in + 1] gradient (column `in` = bias), partial[c][e] = Σ_{b∈c} dz[b][o]·x̃[b][i]
+//   `partials`: per chunk c of pc.rows_per_chunk rows, output o and block of BLK columns
+//     of the [out][in + 1] gradient (column `in` = bias), partial[c][o][i] =
+//     Σ_{b∈c} dz[b][o]·x̃[b][i]
 //     with dz = dy ⊙ act'(y), x̃ = (x, 1);
 //   `reduce`: per element, Σ_c partial[c][e] in chunk order, written (or added with
 //     pc.accumulate) to grads at pc.w_off + o·in + i / pc.b_off + o.
@@ -17,33 +18,43 @@
 @group(0) @binding(4) var<storage, read_write> grads: array<f32>;    // flat, like params
 
 @compute @workgroup_size(64)
-fn partials(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+fn partials(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+            @builtin(workgroup_id) wid: vec3<u32>) {
+    // One invocation per (chunk, output) and block of BLK columns (workgroup_id.z).
     let t = gid.x + gid.y * nwg.x * 64u;
-    let cols = pc.inputs + 1u;
-    let elems = pc.outputs * cols;
-    if t >= pc.chunks * elems {
+    if t >= pc.chunks * pc.outputs {
         return;
     }
-    let c = t / elems;
-    let e = t - c * elems;
-    let o = e / cols;
-    let i = e - o * cols;
+    let c = t / pc.outputs;
+    let o = t - c * pc.outputs;
+    let cols = pc.inputs + 1u;
+    let i0 = wid.z * BLK;
+    let last = pc.inputs - 1u;
+    var acc: array<f32, BLK>;
+    for (var j = 0u; j < BLK; j++) {
+        acc[j] = 0.0;
+    }
     let b0 = c * pc.rows_per_chunk;
     let b1 = min(b0 + pc.rows_per_chunk, pc.batch);
-    var acc = 0.0;
-    if i < pc.inputs {
-        for (var b = b0; b < b1; b++) {
-            let k = b * pc.outputs + o;
-            let dz = dy[k] * activate_grad(y[k], pc.act);
-            acc = fma(dz, x[b * pc.inputs + i], acc);
-        }
-    } else {
-        for (var b = b0; b < b1; b++) {
-            let k = b * pc.outputs + o;
-            acc += dy[k] * activate_grad(y[k], pc.act);
+    for (var b = b0; b < b1; b++) {
+        let k = b * pc.outputs + o;
+        let dz = dy[k] * activate_grad(y[k], pc.act);
+        let xr = b * pc.inputs;
+        for (var j = 0u; j < BLK; j++) {
+            let i = i0 + j;
+            // Column `in` is the bias (x̃ = 1); columns past it are computed in bounds and
+            // never stored.
+            let xv = select(x[xr + min(i, last)], 1.0, i == pc.inputs);
+            acc[j] = fma(dz, xv, acc[j]);
         }
     }
-    partial[t] = acc;
+    let pr = (c * pc.outputs + o) * cols;
+    for (var j = 0u; j < BLK; j++) {
+        let i = i0 + j;
+        if i < cols {
+            partial[pr + i] = acc[j];
+        }
+    }
 }
 
 @compute @workgroup_size(64)

@@ -44,3 +44,8 @@ fn activate_grad(y: f32, act: u32) -> f32 {
         default: { return 1.0; }
     }
 }
+
+// Outputs (forward), inputs (dx) or gradient columns (dW) one invocation computes: the
+// block index is workgroup_id.z, so the weight loads are the same for the whole
+// workgroup (scalar/broadcast loads) and each row element loaded is used BLK times.
+const BLK: u32 = 16u;

@@ -14,6 +14,10 @@ pub struct MlpTiming {
     pub batch: u32,
     /// GPU, best of the iterations, from the recorder's timestamps (device time).
     pub gpu_ms: f64,
+    /// GPU forward part of the best run (timestamps; NaN without timestamp support).
+    pub gpu_forward_ms: f64,
+    /// GPU backward part of the best run (timestamps; NaN without timestamp support).
+    pub gpu_backward_ms: f64,
     /// GPU, best wall-clock time of record + submit + wait.
     pub gpu_wall_ms: f64,
     /// CPU twin (f32, one thread), best of the iterations.
@@ -46,11 +50,13 @@ pub fn bench_mlp(ctx: &Context, dims: &[u32], batch: u32, iters: u32) -> Result<
     let dxbuf = ctx.buffer::<f32>(x.len().max(1))?;
     let ws = MlpWorkspace::new(ctx, &mlp, batch)?;
     let (mut gpu_ms, mut gpu_wall_ms, mut cpu_ms) = (f64::MAX, f64::MAX, f64::MAX);
+    let (mut gpu_fwd_ms, mut gpu_bwd_ms) = (f64::NAN, f64::NAN);
     for _ in 0..iters.max(1) {
         let t0 = Instant::now();
         let mut rec = ctx.record()?;
         rec.timestamp("start");
         mlp.record_forward(&mut rec, &pbuf, &xbuf, &ws, batch)?;
+        rec.timestamp("forward");
         mlp.record_backward(
             &mut rec,
             &pbuf,
@@ -65,8 +71,14 @@ pub fn bench_mlp(ctx: &Context, dims: &[u32], batch: u32, iters: u32) -> Result<
         rec.timestamp("end");
         let t = rec.submit_wait()?;
         gpu_wall_ms = gpu_wall_ms.min(t0.elapsed().as_secs_f64() * 1e3);
-        if let Some(ms) = t.between("start", "end") {
-            gpu_ms = gpu_ms.min(ms);
+        if let (Some(ms), Some(f), Some(b)) = (
+            t.between("start", "end"),
+            t.between("start", "forward"),
+            t.between("forward", "end"),
+        ) {
+            if ms < gpu_ms {
+                (gpu_ms, gpu_fwd_ms, gpu_bwd_ms) = (ms, f, b);
+            }
         }
         let t0 = Instant::now();
         let a = reference::mlp_forward(&mlp, &params, &x, b);
@@ -79,13 +91,15 @@ pub fn bench_mlp(ctx: &Context, dims: &[u32], batch: u32, iters: u32) -> Result<
         gpu_ms = gpu_wall_ms;
     }
     eprintln!(
-        "mlp {dims:?} B={batch}: GPU {gpu_ms:.2} ms (wall {gpu_wall_ms:.2}), CPU twin {cpu_ms:.2} ms, \
-         GPU/CPU {:.2}",
+        "mlp {dims:?} B={batch}: GPU {gpu_ms:.2} ms (forward {gpu_fwd_ms:.2} + backward \
+         {gpu_bwd_ms:.2}; wall {gpu_wall_ms:.2}), CPU twin {cpu_ms:.2} ms, GPU/CPU {:.2}",
         gpu_ms / cpu_ms
     );
     Ok(MlpTiming {
         batch,
         gpu_ms,
+        gpu_forward_ms: gpu_fwd_ms,
+        gpu_backward_ms: gpu_bwd_ms,
         gpu_wall_ms,
         cpu_ms,
     })

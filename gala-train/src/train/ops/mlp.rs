@@ -11,6 +11,16 @@ pub const MAX_WIDTH: u32 = 1024;
 /// Invocations per workgroup of every linear kernel.
 const WG: u32 = 64;
 
+/// Values one invocation computes (`BLK` in `shaders/include/linear_common.wgsl`).
+const BLK: u32 = 16;
+
+/// Workgroups for `n` invocations (2-D grid in x/y) times ⌈`width`/BLK⌉ blocks in z.
+fn blocked(n: u32, width: u32) -> [u32; 3] {
+    let mut g = gpu::groups_for(n, WG);
+    g[2] = width.div_ceil(BLK);
+    g
+}
+
 /// The nonlinearity applied after a layer's affine map.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Activation {
@@ -160,7 +170,7 @@ pub fn record_linear_forward<'a>(
         &k,
         &[params.bind(), x.bind(), y.bind()],
         &p,
-        gpu::groups_for(batch * layer.outputs, WG),
+        blocked(batch, layer.outputs),
     )
 }
 
@@ -224,7 +234,7 @@ pub fn record_linear_backward<'a>(
     ];
     let elems = layer.param_count() as u32;
     // chunks·elems ≤ scratch.len() (checked) fits u32 on any bindable buffer.
-    rec.dispatch(&wk, &wbind, &p, gpu::groups_for(p.chunks * elems, WG))?;
+    rec.dispatch(&wk, &wbind, &p, blocked(p.chunks * layer.outputs, layer.inputs + 1))?;
     rec.dispatch(&rk, &wbind, &p, gpu::groups_for(elems, WG))?;
     if let (Some(dx), true) = (bufs.dx, batch > 0) {
         let ik = ctx.kernel::<LinearParams>(gpu::shaders::LINEAR_BACKWARD_INPUT, "main", 4)?;
@@ -232,7 +242,7 @@ pub fn record_linear_backward<'a>(
             &ik,
             &[bufs.params.bind(), bufs.y.bind(), bufs.dy.bind(), dx.bind()],
             &p,
-            gpu::groups_for(batch * layer.inputs, WG),
+            blocked(batch, layer.inputs),
         )?;
     }
     Ok(())
@@ -435,7 +445,7 @@ fn record_linear_backward_input<'a>(
         &k,
         &[bufs.params.bind(), bufs.y.bind(), bufs.dy.bind(), dx.bind()],
         &p,
-        gpu::groups_for(batch * layer.inputs, WG),
+        blocked(batch, layer.inputs),
     )
 }
 
