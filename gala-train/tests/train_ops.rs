@@ -15,7 +15,7 @@ use gala_train::train::ops::mlp::{
     record_linear_backward, record_linear_forward, Activation, Linear, LinearBackward, Mlp,
     MlpWorkspace,
 };
-use gala_train::train::ops::{reference as r, record_gather_rows, AdamConfig, AdamState};
+use gala_train::train::ops::{record_gather_rows, reference as r, AdamConfig, AdamState};
 
 mod common;
 use common::Rng;
@@ -226,10 +226,7 @@ fn empty_batch_and_bad_sizes() {
     assert!(record_linear_forward(&mut rec, &layer, &p, &one, &one, 2).is_err()); // x short
     let far = Linear { w_off: 10, ..layer };
     assert!(record_linear_forward(&mut rec, &far, &p, &one, &one, 1).is_err());
-    let wide = Linear {
-        inputs: 0,
-        ..layer
-    };
+    let wide = Linear { inputs: 0, ..layer };
     assert!(record_linear_forward(&mut rec, &wide, &p, &one, &one, 1).is_err());
     assert!(record_linear_backward(&mut rec, &layer, &bufs, 1, false).is_err()); // dy short
     assert!(record_gather_rows(&mut rec, &one, &one, &idx, 2, 2).is_err());
@@ -254,7 +251,9 @@ fn empty_batch_and_bad_sizes() {
     assert!(st.remap_rows(&ctx, &[0, 4], 3).is_err()); // only 4 rows: 0..3
     let mut rec = ctx.record().unwrap();
     let cfg = AdamConfig::default();
-    assert!(st.record_step(&mut rec, &pp, &pp, 10, 3, 0.1, 1, &cfg).is_err());
+    assert!(st
+        .record_step(&mut rec, &pp, &pp, 10, 3, 0.1, 1, &cfg)
+        .is_err());
     drop(rec);
     gpu::assert_clean(&ctx);
 }
@@ -278,11 +277,17 @@ fn mlp_chains_match_twin() {
     c.init(&mut params, 3).unwrap();
     let mut again = vec![0f32; total];
     a.init(&mut again, 1).unwrap();
-    assert_eq!(params[..a.end() as usize], again[..a.end() as usize], "init deterministic");
+    assert_eq!(
+        params[..a.end() as usize],
+        again[..a.end() as usize],
+        "init deterministic"
+    );
     for l in a.layers() {
         let bound = 1.0 / (l.inputs as f32).sqrt();
         let (w, n) = (l.w_off as usize, l.param_count());
-        assert!(params[w..w + n].iter().all(|v| v.abs() <= bound && *v != 0.0));
+        assert!(params[w..w + n]
+            .iter()
+            .all(|v| v.abs() <= bound && *v != 0.0));
     }
 
     let pbuf = ctx.upload(&params).unwrap();
@@ -334,7 +339,12 @@ fn mlp_chains_match_twin() {
             let what = format!("B={batch} mlp {k}");
             let acts = r::mlp_forward(m, &params, &x, n);
             let last = acts.last().unwrap();
-            assert_close(&format!("{what} y"), &read(&ctx, ws.output(), last.len()), last, 1e-5);
+            assert_close(
+                &format!("{what} y"),
+                &read(&ctx, ws.output(), last.len()),
+                last,
+                1e-5,
+            );
             // Backward of the twin from the GPU's saved activations.
             let gacts: Vec<Vec<f32>> = (0..m.layers().len())
                 .map(|l| read(&ctx, ws.activation(l).unwrap(), acts[l].len()))
@@ -362,7 +372,12 @@ fn mlp_chains_match_twin() {
 /// Scalar loss Σ r⊙y of the f64 twin.
 fn loss(mlp: &Mlp, params: &[f64], x: &[f64], rr: &[f64], n: usize) -> f64 {
     let acts = r::mlp_forward(mlp, params, x, n);
-    acts.last().unwrap().iter().zip(rr).map(|(a, b)| a * b).sum()
+    acts.last()
+        .unwrap()
+        .iter()
+        .zip(rr)
+        .map(|(a, b)| a * b)
+        .sum()
 }
 
 #[test]
@@ -482,7 +497,15 @@ fn gather_and_remap_match_twin() {
     let ibuf = ctx.upload(&index).unwrap();
     let dbuf = ctx.upload(&vec![9f32; index.len() * width + 5]).unwrap();
     let mut rec = ctx.record().unwrap();
-    record_gather_rows(&mut rec, &sbuf, &dbuf, &ibuf, index.len() as u32, width as u32).unwrap();
+    record_gather_rows(
+        &mut rec,
+        &sbuf,
+        &dbuf,
+        &ibuf,
+        index.len() as u32,
+        width as u32,
+    )
+    .unwrap();
     record_gather_rows(&mut rec, &sbuf, &dbuf, &ibuf, 0, width as u32).unwrap();
     rec.submit_wait().unwrap();
     let want = r::gather_rows(&src, &index, width);
@@ -501,8 +524,14 @@ fn gather_and_remap_match_twin() {
     keep.push(0);
     st.remap_rows(&ctx, &keep, width as u32).unwrap();
     assert_eq!(st.len(), keep.len() * width);
-    assert_eq!(st.m().read(&ctx).unwrap(), r::gather_rows(&m0, &keep, width));
-    assert_eq!(st.v().read(&ctx).unwrap(), r::gather_rows(&v0, &keep, width));
+    assert_eq!(
+        st.m().read(&ctx).unwrap(),
+        r::gather_rows(&m0, &keep, width)
+    );
+    assert_eq!(
+        st.v().read(&ctx).unwrap(),
+        r::gather_rows(&v0, &keep, width)
+    );
     st.remap_rows(&ctx, &[], width as u32).unwrap();
     assert!(st.is_empty());
     gpu::assert_clean(&ctx);
@@ -517,7 +546,10 @@ fn expon_lr_endpoints_and_midpoint() {
     assert!(close(expon_lr(1000, 1e-2, 1e-4, 1.0, 0, 1000), 1e-4));
     assert!(close(expon_lr(5000, 1e-2, 1e-4, 1.0, 0, 1000), 1e-4));
     assert!(close(expon_lr(500, 1e-2, 1e-4, 1.0, 0, 1000), 1e-3)); // geometric mean
-    assert!(close(expon_lr(250, 1e-2, 1e-4, 1.0, 0, 1000), 10f64.powf(-2.5)));
+    assert!(close(
+        expon_lr(250, 1e-2, 1e-4, 1.0, 0, 1000),
+        10f64.powf(-2.5)
+    ));
     // Scaffold-GS's MLP schedule shape: delay multiplier 0.01 over the first steps.
     let d = expon_lr(0, 0.002, 0.00002, 0.01, 100, 30000);
     assert!(close(d, 0.002 * 0.01));
@@ -525,7 +557,10 @@ fn expon_lr_endpoints_and_midpoint() {
     let want = (0.01 + 0.99 * (std::f64::consts::FRAC_PI_4).sin())
         * (0.002f64.ln() * (1.0 - 50.0 / 30000.0) + 0.00002f64.ln() * (50.0 / 30000.0)).exp();
     assert!(close(mid, want), "{mid} vs {want}");
-    assert!(close(expon_lr(30000, 0.002, 0.00002, 0.01, 100, 30000), 0.00002));
+    assert!(close(
+        expon_lr(30000, 0.002, 0.00002, 0.01, 100, 30000),
+        0.00002
+    ));
     assert_eq!(expon_lr(10, 0.0, 0.0, 0.01, 100, 30000), 0.0);
 }
 

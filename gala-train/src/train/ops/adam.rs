@@ -130,7 +130,9 @@ impl AdamState {
             eps: cfg.eps,
             pad: 0,
         };
-        let k = rec.ctx().kernel::<AdamParams>(gpu::shaders::ADAM, "main", 4)?;
+        let k = rec
+            .ctx()
+            .kernel::<AdamParams>(gpu::shaders::ADAM, "main", 4)?;
         rec.dispatch(
             &k,
             &[params.bind(), grads.bind(), self.m.bind(), self.v.bind()],
@@ -144,7 +146,7 @@ impl AdamState {
     /// `keep[r]`, or zero moments where `keep[r] == u32::MAX` (a new row). Runs its own
     /// submission (a GPU gather) and waits.
     pub fn remap_rows(&mut self, ctx: &Context, keep: &[u32], row_width: u32) -> Result<()> {
-        if row_width == 0 || self.len % row_width as usize != 0 {
+        if row_width == 0 || !self.len.is_multiple_of(row_width as usize) {
             return Err(Error::invalid(format!(
                 "Adam remap: state of {} floats is not whole rows of {row_width}",
                 self.len

@@ -157,7 +157,11 @@ pub fn record_linear_forward<'a>(
 ) -> Result<()> {
     const WHAT: &str = "linear forward";
     let p = layer.check(WHAT, params.len(), batch)?;
-    let (b, i, o) = (batch as usize, layer.inputs as usize, layer.outputs as usize);
+    let (b, i, o) = (
+        batch as usize,
+        layer.inputs as usize,
+        layer.outputs as usize,
+    );
     need(WHAT, "x", x.len(), b * i)?;
     need(WHAT, "y", y.len(), b * o)?;
     if batch == 0 {
@@ -210,12 +214,21 @@ pub fn record_linear_backward<'a>(
     const WHAT: &str = "linear backward";
     let mut p = layer.check(WHAT, bufs.params.len(), batch)?;
     p.accumulate = accumulate as u32;
-    let (b, i, o) = (batch as usize, layer.inputs as usize, layer.outputs as usize);
+    let (b, i, o) = (
+        batch as usize,
+        layer.inputs as usize,
+        layer.outputs as usize,
+    );
     need(WHAT, "gradient buffer", bufs.grads.len(), bufs.params.len())?;
     need(WHAT, "x", bufs.x.len(), b * i)?;
     need(WHAT, "y", bufs.y.len(), b * o)?;
     need(WHAT, "dy", bufs.dy.len(), b * o)?;
-    need(WHAT, "scratch", bufs.scratch.len(), layer.scratch_len(batch))?;
+    need(
+        WHAT,
+        "scratch",
+        bufs.scratch.len(),
+        layer.scratch_len(batch),
+    )?;
     if let Some(dx) = bufs.dx {
         need(WHAT, "dx", dx.len(), b * i)?;
     }
@@ -234,7 +247,12 @@ pub fn record_linear_backward<'a>(
     ];
     let elems = layer.param_count() as u32;
     // chunks·elems ≤ scratch.len() (checked) fits u32 on any bindable buffer.
-    rec.dispatch(&wk, &wbind, &p, blocked(p.chunks * layer.outputs, layer.inputs + 1))?;
+    rec.dispatch(
+        &wk,
+        &wbind,
+        &p,
+        blocked(p.chunks * layer.outputs, layer.inputs + 1),
+    )?;
     rec.dispatch(&rk, &wbind, &p, gpu::groups_for(elems, WG))?;
     if let (Some(dx), true) = (bufs.dx, batch > 0) {
         let ik = ctx.kernel::<LinearParams>(gpu::shaders::LINEAR_BACKWARD_INPUT, "main", 4)?;
@@ -410,7 +428,13 @@ impl Mlp {
             if acc == accumulate {
                 record_linear_backward(rec, l, &bufs, batch, accumulate)?;
             } else {
-                record_linear_backward(rec, l, &LinearBackward { dx: None, ..bufs }, batch, accumulate)?;
+                record_linear_backward(
+                    rec,
+                    l,
+                    &LinearBackward { dx: None, ..bufs },
+                    batch,
+                    accumulate,
+                )?;
                 record_linear_backward_input(rec, l, &bufs, batch, false)?;
             }
             if let Some(d) = d_in {
@@ -498,7 +522,10 @@ impl MlpWorkspace {
             .map(|l| chunks * l.param_count())
             .max()
             .unwrap_or(1);
-        self.hidden_grads = [ctx.buffer_uninit(b * hidden)?, ctx.buffer_uninit(b * hidden)?];
+        self.hidden_grads = [
+            ctx.buffer_uninit(b * hidden)?,
+            ctx.buffer_uninit(b * hidden)?,
+        ];
         self.scratch = ctx.buffer_uninit(scratch.max(1))?;
         self.acts = acts;
         self.dims = Self::dims_of(mlp);

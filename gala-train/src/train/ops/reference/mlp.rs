@@ -53,6 +53,7 @@ pub fn activate_grad<R: Real>(y: R, act: Activation) -> R {
 ///
 /// # Panics
 /// When a slice is shorter than its shape (the twin is for tests).
+#[allow(clippy::too_many_arguments)]
 pub fn linear_forward<R: Real>(
     x: &[R],
     w: &[R],
@@ -82,6 +83,7 @@ pub fn linear_forward<R: Real>(
 ///
 /// # Panics
 /// When a slice is shorter than its shape (the twin is for tests).
+#[allow(clippy::too_many_arguments)]
 pub fn linear_backward<R: Real>(
     x: &[R],
     w: &[R],

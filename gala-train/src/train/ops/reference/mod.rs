@@ -6,4 +6,6 @@ mod adam;
 mod mlp;
 
 pub use adam::{adam_step, gather_rows};
-pub use mlp::{activate, activate_grad, linear_backward, linear_forward, mlp_backward, mlp_forward};
+pub use mlp::{
+    activate, activate_grad, linear_backward, linear_forward, mlp_backward, mlp_forward,
+};
