@@ -24,17 +24,22 @@
 //! * Adam updates `params`, `m`, `v` of its group in place; gradients are only read.
 //!
 //! # Performance choices
-//! * Forward and `dx`: one invocation per output element (`B·out` / `B·in`), reading the
-//!   row and the weights from storage buffers — no shared-memory tiles, which are slow on
-//!   lavapipe (DESIGN §7) and buy little at widths ≤ 64; all loops are bounded by `in`/`out`.
+//! * Forward and `dx`: one invocation per row and block of 16 outputs (inputs for `dx`),
+//!   the block in `workgroup_id.z`, so every weight load is the same address across the
+//!   workgroup (scalar/broadcast loads) and each row element loaded feeds 16 FMAs. No
+//!   shared-memory tiles (slow on lavapipe, DESIGN §7). This blocking halved lavapipe's
+//!   time against one invocation per element (B = 100k, 20→16→16 fwd+bwd: 480 → 222 ms;
+//!   the f32 twin on one core: 99 ms).
 //! * `dW`, `db`: deterministic two-pass reduction without float atomics — per chunk of
-//!   `max(64, ⌈B/1024⌉)` rows one invocation per weight sums its chunk, then one invocation
-//!   per weight sums ≤ 1024 chunk partials in chunk order. `dz = dy ⊙ act'(y)` is recomputed
+//!   `max(64, ⌈B/1024⌉)` rows one invocation per (chunk, output, 16 columns) sums its
+//!   chunk into `scratch [chunks][out][in + 1]`, then one invocation per weight sums ≤ 1024
+//!   chunk partials in chunk order. `dz = dy ⊙ act'(y)` is recomputed
 //!   where needed (a multiply) instead of stored.
 //! * Activations are recomputed in backward from the saved output `y` (no pre-activation
 //!   buffer).
 //! * Adam: one element per invocation, bias corrections folded on the host in f64.
-//! * Every kernel uses 64-lane workgroups on a 2-D grid ([`crate::gpu::groups_for`]), no
+//! * Every kernel uses 64-lane workgroups on a 2-D grid ([`crate::gpu::groups_for`]; the
+//!   linear kernels add column blocks in z), no
 //!   subgroup operations, no shared memory.
 
 pub mod adam;
