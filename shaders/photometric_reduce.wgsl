@@ -1,4 +1,4 @@
-// Photometric loss, pass 5: one workgroup sums pass 2's partials (lane j takes partials
+// Photometric loss, pass 6: one workgroup sums pass 5's partials (lane j takes partials
 // j, j + 256, … in order, then a fixed tree: deterministic) and writes the terms
 // [L1, SSIM, total] with total = (1 − λ)·L1 + λ·(1 − SSIM).
 #include "photometric_common.wgsl"

@@ -1,6 +1,5 @@
 // Photometric loss, pass 2: vertical 11-tap blur of pass 1's maps → μx, μy, E[x²], E[y²],
-// E[xy]; the SSIM map and its partials with respect to μx, E[x²] and E[xy]; workgroup
-// partial sums of the map and of |x − y| (fixed tree order: deterministic).
+// E[xy]; the SSIM map and its partials with respect to μx, E[x²] and E[xy].
 #include "photometric_common.wgsl"
 
 @group(0) @binding(0) var<storage, read> hx: array<f32>;
@@ -8,23 +7,14 @@
 @group(0) @binding(2) var<storage, read> hxx: array<f32>;
 @group(0) @binding(3) var<storage, read> hyy: array<f32>;
 @group(0) @binding(4) var<storage, read> hxy: array<f32>;
-@group(0) @binding(5) var<storage, read> rendered: array<f32>;
-@group(0) @binding(6) var<storage, read> target_img: array<f32>;
-@group(0) @binding(7) var<storage, read> mask: array<f32>;
-@group(0) @binding(8) var<storage, read_write> d_mu: array<f32>;   // ∂S/∂μx
-@group(0) @binding(9) var<storage, read_write> d_xx: array<f32>;   // ∂S/∂E[x²]
-@group(0) @binding(10) var<storage, read_write> d_xy: array<f32>;  // ∂S/∂E[xy]
-@group(0) @binding(11) var<storage, read_write> partials: array<f32>; // [groups][2]: Σ S, Σ |x−y|
-
-var<workgroup> red_s: array<f32, 256>;
-var<workgroup> red_a: array<f32, 256>;
+@group(0) @binding(5) var<storage, read_write> d_mu: array<f32>;   // ∂S/∂μx
+@group(0) @binding(6) var<storage, read_write> d_xx: array<f32>;   // ∂S/∂E[x²]
+@group(0) @binding(7) var<storage, read_write> d_xy: array<f32>;   // ∂S/∂E[xy]
+@group(0) @binding(8) var<storage, read_write> smap: array<f32>;   // S
 
 @compute @workgroup_size(256)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-        @builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>) {
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = linear(gid, nwg);
-    var s_val = 0.0;
-    var a_val = 0.0;
     if i < pc.n {
         let p = i / 3u;
         let row = i32(p / pc.width);
@@ -59,29 +49,6 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         d_mu[i] = (2.0 * my * (a2 - a1)) / den - 2.0 * mx * s * (1.0 / b1 - 1.0 / b2);
         d_xx[i] = -s / b2;
         d_xy[i] = (2.0 * a1) / den;
-        var x = rendered[i];
-        var y = target_img[i];
-        if (pc.flags & 1u) != 0u {
-            let mv = mask[p];
-            x = x * mv;
-            y = y * mv;
-        }
-        s_val = s;
-        a_val = abs(x - y);
-    }
-    red_s[lid] = s_val;
-    red_a[lid] = a_val;
-    workgroupBarrier();
-    for (var st = 128u; st > 0u; st = st >> 1u) {
-        if lid < st {
-            red_s[lid] = red_s[lid] + red_s[lid + st];
-            red_a[lid] = red_a[lid] + red_a[lid + st];
-        }
-        workgroupBarrier();
-    }
-    if lid == 0u {
-        let g = wid.x + wid.y * nwg.x;
-        partials[2u * g] = red_s[0];
-        partials[2u * g + 1u] = red_a[0];
+        smap[i] = s;
     }
 }

@@ -90,7 +90,11 @@ fn twin_forward_matches_direct_ssim_and_l1() {
         let (t, _) = photometric_loss(&x, &y, None, w, h, 0.2).unwrap();
         let ssim = ssim_direct(&x, &y, w, h);
         let l1 = x.iter().zip(&y).map(|(a, b)| (a - b).abs()).sum::<f64>() / x.len() as f64;
-        assert!((t.ssim - ssim).abs() < 1e-12, "{w}x{h}: {} vs {ssim}", t.ssim);
+        assert!(
+            (t.ssim - ssim).abs() < 1e-12,
+            "{w}x{h}: {} vs {ssim}",
+            t.ssim
+        );
         assert!((t.l1 - l1).abs() < 1e-14);
         assert!((t.total - (0.8 * l1 + 0.2 * (1.0 - ssim))).abs() < 1e-12);
         // With a mask: the same as the direct loss on the masked images.
@@ -121,9 +125,15 @@ fn twin_gradient_matches_finite_differences() {
         let mut worst = 0f64;
         for i in 0..x.len() {
             xp[i] = x[i] + step;
-            let lp = photometric_loss(&xp, &y, m.as_deref(), w, h, lambda).unwrap().0.total;
+            let lp = photometric_loss(&xp, &y, m.as_deref(), w, h, lambda)
+                .unwrap()
+                .0
+                .total;
             xp[i] = x[i] - step;
-            let lm = photometric_loss(&xp, &y, m.as_deref(), w, h, lambda).unwrap().0.total;
+            let lm = photometric_loss(&xp, &y, m.as_deref(), w, h, lambda)
+                .unwrap()
+                .0
+                .total;
             xp[i] = x[i];
             let fd = (lp - lm) / (2.0 * step);
             let err = (fd - g[i]).abs();
@@ -235,12 +245,18 @@ fn identical_images_give_ssim_one() {
     let tiny = 1e-3 * 0.2 / n;
     assert_eq!(tc.l1, 0.0);
     assert!((tc.ssim - 1.0).abs() < 1e-6, "{tc:?}");
-    assert!(gc.iter().all(|g| g.abs() <= tiny), "cpu max {:?}", gc.iter().fold(0f32, |a, v| a.max(v.abs())));
+    assert!(
+        gc.iter().all(|g| g.abs() <= tiny),
+        "cpu max {:?}",
+        gc.iter().fold(0f32, |a, v| a.max(v.abs()))
+    );
     let Some(ctx) = gpu::test_context() else {
         return;
     };
     let mut loss = PhotometricLoss::new(&ctx).unwrap();
-    let (tg, gg) = loss.compute(&ctx, &x, &x, None, w as u32, h as u32, 0.2).unwrap();
+    let (tg, gg) = loss
+        .compute(&ctx, &x, &x, None, w as u32, h as u32, 0.2)
+        .unwrap();
     assert_eq!(tg.l1, 0.0);
     assert!((tg.ssim - 1.0).abs() < 1e-6, "{tg:?}");
     assert!((tg.total).abs() < 1e-6, "{tg:?}");
@@ -259,8 +275,12 @@ fn gpu_is_deterministic_and_rejects_bad_buffers() {
     let (x, y) = images(&mut rng, w, h, 0.2);
     let (x, y) = (to_f32(&x), to_f32(&y));
     let mut loss = PhotometricLoss::new(&ctx).unwrap();
-    let a = loss.compute(&ctx, &x, &y, None, w as u32, h as u32, 0.2).unwrap();
-    let b = loss.compute(&ctx, &x, &y, None, w as u32, h as u32, 0.2).unwrap();
+    let a = loss
+        .compute(&ctx, &x, &y, None, w as u32, h as u32, 0.2)
+        .unwrap();
+    let b = loss
+        .compute(&ctx, &x, &y, None, w as u32, h as u32, 0.2)
+        .unwrap();
     assert_eq!(a.0, b.0);
     assert_eq!(a.1, b.1);
 

@@ -9,7 +9,7 @@ struct Params {
     k1: f32,       // (1 − λ)/n: weight of sign(x − y) in ∂L/∂x
     k2: f32,       // −λ/n: ∂L/∂ssim_map per element
     lambda: f32,   // λ
-    m: u32,        // number of workgroup partial sums (reduce pass)
+    m: u32,        // number of partial sums (reduce pass): photometric::SUM_LANES
 }
 
 var<immediate> pc: Params;

@@ -31,19 +31,26 @@
 //!
 //! # Kernels (workgroups of 256, one lane per element, `gpu::groups_for` grids)
 //! 1. `photometric_blur5`: horizontal blur of x, y, x², y², xy → 5 scratch maps.
-//! 2. `photometric_ssim`: vertical blur → μx, μy, Exx, Eyy, Exy; S and the three partials
-//!    (3 scratch maps); per-workgroup tree sums of S and |x − y|.
+//! 2. `photometric_ssim`: vertical blur → μx, μy, Exx, Eyy, Exy; the map S and the three
+//!    partials (4 scratch maps).
 //! 3. `photometric_blur3`: horizontal blur of the partials (into scratch maps 0..3).
 //! 4. `photometric_grad`: vertical blur and the gradient.
-//! 5. `photometric_reduce`: one workgroup sums the partials in a fixed order → terms.
+//! 5. `photometric_sum`: [`SUM_LANES`] lanes, lane `l` sums S and |x − y| over elements
+//!    `l, l + SUM_LANES, …` in order (no barriers: a workgroup tree reduction with barriers
+//!    made pass 2 five times slower on lavapipe).
+//! 6. `photometric_reduce`: one workgroup sums the lanes' partials in a fixed order → terms.
 //!
 //! All sums are in a fixed order (no float atomics): results are bit-reproducible on a
-//! device. Scratch: 8 maps of `n` f32 plus `2·groups` f32, grow-only ([`PhotometricLoss::prepare`]).
+//! device. Scratch: 9 maps of `n` f32 plus `2·SUM_LANES` f32, grow-only
+//! ([`PhotometricLoss::prepare`]).
 //!
 //! # Tolerances (tests/train_loss.rs)
-//! GPU vs the f32 twin ([`super::reference`]): terms `|Δ| ≤ 1e-5·max(1, |t|)`; gradient
-//! `|Δ| ≤ 1e-6·max|g| + 1e-4·max|g|`-scaled, see the test. The f64 twin vs central finite
-//! differences: `|Δ| ≤ 1e-6·max|g|` with step 1e-6.
+//! GPU vs the f32 twin ([`super::reference`], same passes and tap order): terms
+//! `|Δ| ≤ 1e-5·max(1, |t|)`; gradient `|Δ| ≤ 1e-4·max|g|` (observed ≤ 3e-6·max|g| on
+//! lavapipe up to 333×197). The f64 twin vs central finite differences (step 1e-6):
+//! `|Δ| ≤ 1e-6·max|g| + 1e-12` (observed ≤ 2e-7·max|g|); its SSIM equals a direct 2-D
+//! 11×11 evaluation to 1e-12. Identical images: L1 = 0, |SSIM − 1| < 1e-6,
+//! `|g| ≤ 1e-3·λ/n`.
 
 use super::reference::check_shapes;
 use crate::gpu::{self, Buffer, Context, Recorder};
@@ -73,6 +80,9 @@ pub const WINDOW: [f32; 11] = [
 
 const WG: u32 = 256;
 
+/// Lanes of the summing pass (`LANES` in `shaders/photometric_sum.wgsl`).
+pub const SUM_LANES: usize = 4096;
+
 /// Push constants of every photometric kernel (`Params` in
 /// `shaders/include/photometric_common.wgsl`).
 #[repr(C)]
@@ -96,9 +106,9 @@ struct Params {
 pub struct PhotometricLoss {
     /// Scratch maps, `n` f32 each: pass 1's five blurs, then pass 3's three.
     maps_a: [Buffer<f32>; 5],
-    /// Scratch maps, `n` f32 each: pass 2's three SSIM partials.
-    maps_b: [Buffer<f32>; 3],
-    /// Workgroup partial sums `[groups][2]`.
+    /// Scratch maps, `n` f32 each: pass 2's three SSIM partials and the SSIM map.
+    maps_b: [Buffer<f32>; 4],
+    /// The summing lanes' partial sums `[SUM_LANES][2]`.
     partials: Buffer<f32>,
     /// A one-element stand-in bound where no mask is given.
     dummy_mask: Buffer<f32>,
@@ -108,11 +118,6 @@ pub struct PhotometricLoss {
 
 fn grid(n: usize) -> [u32; 3] {
     gpu::groups_for(n as u32, WG)
-}
-
-fn group_count(n: usize) -> usize {
-    let g = grid(n);
-    g[0] as usize * g[1] as usize
 }
 
 impl PhotometricLoss {
@@ -126,8 +131,13 @@ impl PhotometricLoss {
                 ctx.buffer(1)?,
                 ctx.buffer(1)?,
             ],
-            maps_b: [ctx.buffer(1)?, ctx.buffer(1)?, ctx.buffer(1)?],
-            partials: ctx.buffer(2)?,
+            maps_b: [
+                ctx.buffer(1)?,
+                ctx.buffer(1)?,
+                ctx.buffer(1)?,
+                ctx.buffer(1)?,
+            ],
+            partials: ctx.buffer(2 * SUM_LANES)?,
             dummy_mask: ctx.buffer(1)?,
             capacity: 1,
         })
@@ -136,16 +146,26 @@ impl PhotometricLoss {
     /// Grows the scratch to hold a `width × height` frame (by 1.5× when it grows, so a
     /// sequence of slightly larger frames reallocates rarely). Call before recording.
     pub fn prepare(&mut self, ctx: &Context, width: u32, height: u32) -> Result<()> {
-        let n = check_shapes(usize::MAX, usize::MAX, None, width as usize, height as usize)?;
+        let n = check_shapes(
+            usize::MAX,
+            usize::MAX,
+            None,
+            width as usize,
+            height as usize,
+        )?;
         if n <= self.capacity {
             return Ok(());
         }
         let cap = n.max(self.capacity + self.capacity / 2);
         let alloc = |len: usize| ctx.buffer_uninit::<f32>(len);
-        self.maps_a = [alloc(cap)?, alloc(cap)?, alloc(cap)?, alloc(cap)?, alloc(cap)?];
-        self.maps_b = [alloc(cap)?, alloc(cap)?, alloc(cap)?];
-        // + 256: a grid for fewer elements can round up to a few more workgroups.
-        self.partials = alloc(2 * (group_count(cap) + 256))?;
+        self.maps_a = [
+            alloc(cap)?,
+            alloc(cap)?,
+            alloc(cap)?,
+            alloc(cap)?,
+            alloc(cap)?,
+        ];
+        self.maps_b = [alloc(cap)?, alloc(cap)?, alloc(cap)?, alloc(cap)?];
         self.capacity = cap;
         Ok(())
     }
@@ -158,7 +178,7 @@ impl PhotometricLoss {
     /// Records the loss of `rendered` against `target` (`[height][width][3]` f32 each,
     /// optional `mask` `[height][width]` in {0, 1}) with SSIM weight `lambda`: writes
     /// `∂L/∂rendered` `[height][width][3]` into `grad_out` and `[L1, SSIM, total]` into
-    /// `terms_out[0..3]`. Five dispatches; nothing is read back. Errors (one line) when a
+    /// `terms_out[0..3]`. Six dispatches; nothing is read back. Errors (one line) when a
     /// buffer is too short, the frame exceeds what [`Self::prepare`] sized, or `lambda` is
     /// not finite.
     #[allow(clippy::too_many_arguments)]
@@ -191,8 +211,7 @@ impl PhotometricLoss {
                 terms_out.len()
             )));
         }
-        let m = group_count(n);
-        if n > self.capacity || self.partials.len() < 2 * m {
+        if n > self.capacity {
             return Err(Error::invalid(format!(
                 "photometric loss: scratch holds {} values, frame needs {n} (call prepare)",
                 self.capacity
@@ -208,11 +227,11 @@ impl PhotometricLoss {
             k1: (1.0 - lambda) / nf,
             k2: -lambda / nf,
             lambda,
-            m: m as u32,
+            m: SUM_LANES as u32,
         };
         let mk = mask.unwrap_or(&self.dummy_mask);
         let [a0, a1, a2, a3, a4] = &self.maps_a;
-        let [b0, b1, b2] = &self.maps_b;
+        let [b0, b1, b2, b3] = &self.maps_b;
         let ctx = rec.ctx();
 
         let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_BLUR5, "main", 8)?;
@@ -231,7 +250,7 @@ impl PhotometricLoss {
             &p,
             groups,
         )?;
-        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_SSIM, "main", 12)?;
+        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_SSIM, "main", 9)?;
         rec.dispatch(
             &k,
             &[
@@ -240,13 +259,10 @@ impl PhotometricLoss {
                 a2.bind(),
                 a3.bind(),
                 a4.bind(),
-                rendered.bind(),
-                target.bind(),
-                mk.bind(),
                 b0.bind(),
                 b1.bind(),
                 b2.bind(),
-                self.partials.bind(),
+                b3.bind(),
             ],
             &p,
             groups,
@@ -280,13 +296,21 @@ impl PhotometricLoss {
             &p,
             groups,
         )?;
-        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_REDUCE, "main", 2)?;
+        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_SUM, "main", 5)?;
         rec.dispatch(
             &k,
-            &[self.partials.bind(), terms_out.bind()],
+            &[
+                b3.bind(),
+                rendered.bind(),
+                target.bind(),
+                mk.bind(),
+                self.partials.bind(),
+            ],
             &p,
-            [1, 1, 1],
-        )
+            [(SUM_LANES / 64) as u32, 1, 1],
+        )?;
+        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_REDUCE, "main", 2)?;
+        rec.dispatch(&k, &[self.partials.bind(), terms_out.bind()], &p, [1, 1, 1])
     }
 
     /// One-shot helper: uploads the images (and mask), runs [`Self::record`], and returns
@@ -338,7 +362,9 @@ impl PhotometricLoss {
 /// (after the recording was submitted).
 pub fn read_terms(ctx: &Context, terms: &Buffer<f32>) -> Result<super::LossTerms<f32>> {
     if terms.len() < TERMS_LEN {
-        return Err(Error::invalid("photometric loss: terms buffer shorter than 3"));
+        return Err(Error::invalid(
+            "photometric loss: terms buffer shorter than 3",
+        ));
     }
     let t = terms.read_range(ctx, 0, TERMS_LEN)?;
     Ok(super::LossTerms {
@@ -361,7 +387,13 @@ pub struct BenchResult {
 /// Times forward + backward on a `width × height` pair of synthetic images, best of
 /// `iters` (≥ 1), on the device and with the CPU twin.
 pub fn bench(ctx: &Context, width: u32, height: u32, iters: usize) -> Result<BenchResult> {
-    let n = check_shapes(usize::MAX, usize::MAX, None, width as usize, height as usize)?;
+    let n = check_shapes(
+        usize::MAX,
+        usize::MAX,
+        None,
+        width as usize,
+        height as usize,
+    )?;
     let x: Vec<f32> = (0..n)
         .map(|i| 0.5 + 0.4 * ((i as f32) * 0.37).sin())
         .collect();
