@@ -2,12 +2,8 @@
 // of a zero-padded "same" convolution with a symmetric kernel is the same convolution).
 #include "photometric_common.wgsl"
 
-@group(0) @binding(0) var<storage, read> d_mu: array<f32>;
-@group(0) @binding(1) var<storage, read> d_xx: array<f32>;
-@group(0) @binding(2) var<storage, read> d_xy: array<f32>;
-@group(0) @binding(3) var<storage, read_write> h_mu: array<f32>;
-@group(0) @binding(4) var<storage, read_write> h_xx: array<f32>;
-@group(0) @binding(5) var<storage, read_write> h_xy: array<f32>;
+@group(0) @binding(0) var<storage, read> d3: array<vec4<f32>>;       // (∂S/∂μx, ∂S/∂E[x²], ∂S/∂E[xy], 0)
+@group(0) @binding(1) var<storage, read_write> h3: array<vec4<f32>>;  // the same, row-blurred
 
 @compute @workgroup_size(256)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -19,20 +15,14 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let row = p / pc.width;
     let col = i32(p - row * pc.width);
     let w = i32(pc.width);
-    var a = 0.0;
-    var b = 0.0;
-    var c = 0.0;
+    var acc = vec4<f32>(0.0);
     for (var k = 0; k < 11; k++) {
         let cc = col + k - RADIUS;
         if cc >= 0 && cc < w {
             let j = u32(i32(i) + 3 * (k - RADIUS));
             let g = WIN[k];
-            a += g * d_mu[j];
-            b += g * d_xx[j];
-            c += g * d_xy[j];
+            acc += g * d3[j];
         }
     }
-    h_mu[i] = a;
-    h_xx[i] = b;
-    h_xy[i] = c;
+    h3[i] = acc;
 }

@@ -1,15 +1,14 @@
 // Photometric loss, pass 1: horizontal 11-tap blur (zero padding) of the five maps
-// x, y, x², y², x·y with x = rendered·mask, y = target·mask. One lane per element.
+// x, y, x², y², x·y with x = rendered·mask, y = target·mask, written as a vec4 map
+// (x, y, x², y²) and a scalar map (xy): fewer, wider loads in pass 2 (lavapipe is bound by
+// the number of storage loads). One lane per element.
 #include "photometric_common.wgsl"
 
 @group(0) @binding(0) var<storage, read> rendered: array<f32>;   // [H][W][3]
 @group(0) @binding(1) var<storage, read> target_img: array<f32>; // [H][W][3]
 @group(0) @binding(2) var<storage, read> mask: array<f32>;       // [H][W] (flags bit 0)
-@group(0) @binding(3) var<storage, read_write> hx: array<f32>;
-@group(0) @binding(4) var<storage, read_write> hy: array<f32>;
-@group(0) @binding(5) var<storage, read_write> hxx: array<f32>;
-@group(0) @binding(6) var<storage, read_write> hyy: array<f32>;
-@group(0) @binding(7) var<storage, read_write> hxy: array<f32>;
+@group(0) @binding(3) var<storage, read_write> h4: array<vec4<f32>>; // (x, y, x², y²)
+@group(0) @binding(4) var<storage, read_write> hxy: array<f32>;
 
 @compute @workgroup_size(256)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -45,9 +44,6 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             sxy += g * (x * y);
         }
     }
-    hx[i] = sx;
-    hy[i] = sy;
-    hxx[i] = sxx;
-    hyy[i] = syy;
+    h4[i] = vec4<f32>(sx, sy, sxx, syy);
     hxy[i] = sxy;
 }

@@ -2,13 +2,11 @@
 // ∂L/∂rendered = mask·(k1·sign(x − y) + k2·(G*∂μ + 2x·G*∂xx + y·G*∂xy)).
 #include "photometric_common.wgsl"
 
-@group(0) @binding(0) var<storage, read> h_mu: array<f32>;
-@group(0) @binding(1) var<storage, read> h_xx: array<f32>;
-@group(0) @binding(2) var<storage, read> h_xy: array<f32>;
-@group(0) @binding(3) var<storage, read> rendered: array<f32>;
-@group(0) @binding(4) var<storage, read> target_img: array<f32>;
-@group(0) @binding(5) var<storage, read> mask: array<f32>;
-@group(0) @binding(6) var<storage, read_write> grad: array<f32>;  // [H][W][3]
+@group(0) @binding(0) var<storage, read> h3: array<vec4<f32>>;   // pass 3's row-blurred partials
+@group(0) @binding(1) var<storage, read> rendered: array<f32>;
+@group(0) @binding(2) var<storage, read> target_img: array<f32>;
+@group(0) @binding(3) var<storage, read> mask: array<f32>;
+@group(0) @binding(4) var<storage, read_write> grad: array<f32>;  // [H][W][3]
 
 @compute @workgroup_size(256)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -20,17 +18,13 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let row = i32(p / pc.width);
     let h = i32(pc.height);
     let stride = 3 * i32(pc.width);
-    var a = 0.0;
-    var b = 0.0;
-    var c = 0.0;
+    var acc = vec4<f32>(0.0);
     for (var k = 0; k < 11; k++) {
         let r = row + k - RADIUS;
         if r >= 0 && r < h {
             let j = u32(i32(i) + stride * (k - RADIUS));
             let g = WIN[k];
-            a += g * h_mu[j];
-            b += g * h_xx[j];
-            c += g * h_xy[j];
+            acc += g * h3[j];
         }
     }
     var x = rendered[i];
@@ -41,6 +35,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         x = x * mv;
         y = y * mv;
     }
+    let a = acc.x;
+    let b = acc.y;
+    let c = acc.z;
     let d = x - y;
     var sg = 0.0;
     if d > 0.0 {

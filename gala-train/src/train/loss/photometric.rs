@@ -30,10 +30,12 @@
 //! The gradient is `mask · ∂L/∂x'` (zero at masked pixels).
 //!
 //! # Kernels (workgroups of 256, one lane per element, `gpu::groups_for` grids)
-//! 1. `photometric_blur5`: horizontal blur of x, y, x², y², xy → 5 scratch maps.
+//! 1. `photometric_blur5`: horizontal blur of x, y, x², y², xy → a vec4 map (x, y, x², y²)
+//!    and a scalar map (xy). Lavapipe's time follows the number of storage loads: vec4
+//!    maps cut passes 2–4 from 55/33/33 loads per element to 22/11/11.
 //! 2. `photometric_ssim`: vertical blur → μx, μy, Exx, Eyy, Exy; the map S and the three
-//!    partials (4 scratch maps).
-//! 3. `photometric_blur3`: horizontal blur of the partials (into scratch maps 0..3).
+//!    partials (a vec4 map).
+//! 3. `photometric_blur3`: horizontal blur of the partials (into pass 1's vec4 map).
 //! 4. `photometric_grad`: vertical blur and the gradient.
 //! 5. `photometric_sum`: [`SUM_LANES`] lanes, lane `l` sums S and |x − y| over elements
 //!    `l, l + SUM_LANES, …` in order (no barriers: a workgroup tree reduction with barriers
@@ -41,7 +43,8 @@
 //! 6. `photometric_reduce`: one workgroup sums the lanes' partials in a fixed order → terms.
 //!
 //! All sums are in a fixed order (no float atomics): results are bit-reproducible on a
-//! device. Scratch: 9 maps of `n` f32 plus `2·SUM_LANES` f32, grow-only
+//! device. Scratch: `10·n` f32 (two vec4 maps, two scalar maps) plus `2·SUM_LANES` f32,
+//! grow-only
 //! ([`PhotometricLoss::prepare`]).
 //!
 //! # Tolerances (tests/train_loss.rs)
@@ -104,10 +107,14 @@ struct Params {
 /// [`PhotometricLoss::record`] into a recorder; after `submit_wait` the gradient and the
 /// terms are in the caller's buffers.
 pub struct PhotometricLoss {
-    /// Scratch maps, `n` f32 each: pass 1's five blurs, then pass 3's three.
-    maps_a: [Buffer<f32>; 5],
-    /// Scratch maps, `n` f32 each: pass 2's three SSIM partials and the SSIM map.
-    maps_b: [Buffer<f32>; 4],
+    /// `[n]` vec4: pass 1's row blurs of (x, y, x², y²), then pass 3's of the partials.
+    map4_a: Buffer<[f32; 4]>,
+    /// `[n]`: pass 1's row blur of xy.
+    map_xy: Buffer<f32>,
+    /// `[n]` vec4: pass 2's partials (∂S/∂μx, ∂S/∂E[x²], ∂S/∂E[xy], 0).
+    map4_b: Buffer<[f32; 4]>,
+    /// `[n]`: the SSIM map.
+    map_s: Buffer<f32>,
     /// The summing lanes' partial sums `[SUM_LANES][2]`.
     partials: Buffer<f32>,
     /// A one-element stand-in bound where no mask is given.
@@ -124,19 +131,10 @@ impl PhotometricLoss {
     /// Empty scratch (one element each); [`Self::prepare`] sizes it.
     pub fn new(ctx: &Context) -> Result<Self> {
         Ok(PhotometricLoss {
-            maps_a: [
-                ctx.buffer(1)?,
-                ctx.buffer(1)?,
-                ctx.buffer(1)?,
-                ctx.buffer(1)?,
-                ctx.buffer(1)?,
-            ],
-            maps_b: [
-                ctx.buffer(1)?,
-                ctx.buffer(1)?,
-                ctx.buffer(1)?,
-                ctx.buffer(1)?,
-            ],
+            map4_a: ctx.buffer(1)?,
+            map_xy: ctx.buffer(1)?,
+            map4_b: ctx.buffer(1)?,
+            map_s: ctx.buffer(1)?,
             partials: ctx.buffer(2 * SUM_LANES)?,
             dummy_mask: ctx.buffer(1)?,
             capacity: 1,
@@ -157,15 +155,10 @@ impl PhotometricLoss {
             return Ok(());
         }
         let cap = n.max(self.capacity + self.capacity / 2);
-        let alloc = |len: usize| ctx.buffer_uninit::<f32>(len);
-        self.maps_a = [
-            alloc(cap)?,
-            alloc(cap)?,
-            alloc(cap)?,
-            alloc(cap)?,
-            alloc(cap)?,
-        ];
-        self.maps_b = [alloc(cap)?, alloc(cap)?, alloc(cap)?, alloc(cap)?];
+        self.map4_a = ctx.buffer_uninit(cap)?;
+        self.map_xy = ctx.buffer_uninit(cap)?;
+        self.map4_b = ctx.buffer_uninit(cap)?;
+        self.map_s = ctx.buffer_uninit(cap)?;
         self.capacity = cap;
         Ok(())
     }
@@ -230,64 +223,36 @@ impl PhotometricLoss {
             m: SUM_LANES as u32,
         };
         let mk = mask.unwrap_or(&self.dummy_mask);
-        let [a0, a1, a2, a3, a4] = &self.maps_a;
-        let [b0, b1, b2, b3] = &self.maps_b;
+        let (a4, axy, b4, sm) = (&self.map4_a, &self.map_xy, &self.map4_b, &self.map_s);
         let ctx = rec.ctx();
 
-        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_BLUR5, "main", 8)?;
+        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_BLUR5, "main", 5)?;
         rec.dispatch(
             &k,
             &[
                 rendered.bind(),
                 target.bind(),
                 mk.bind(),
-                a0.bind(),
-                a1.bind(),
-                a2.bind(),
-                a3.bind(),
                 a4.bind(),
+                axy.bind(),
             ],
             &p,
             groups,
         )?;
-        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_SSIM, "main", 9)?;
+        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_SSIM, "main", 4)?;
+        rec.dispatch(
+            &k,
+            &[a4.bind(), axy.bind(), b4.bind(), sm.bind()],
+            &p,
+            groups,
+        )?;
+        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_BLUR3, "main", 2)?;
+        rec.dispatch(&k, &[b4.bind(), a4.bind()], &p, groups)?;
+        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_GRAD, "main", 5)?;
         rec.dispatch(
             &k,
             &[
-                a0.bind(),
-                a1.bind(),
-                a2.bind(),
-                a3.bind(),
                 a4.bind(),
-                b0.bind(),
-                b1.bind(),
-                b2.bind(),
-                b3.bind(),
-            ],
-            &p,
-            groups,
-        )?;
-        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_BLUR3, "main", 6)?;
-        rec.dispatch(
-            &k,
-            &[
-                b0.bind(),
-                b1.bind(),
-                b2.bind(),
-                a0.bind(),
-                a1.bind(),
-                a2.bind(),
-            ],
-            &p,
-            groups,
-        )?;
-        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_GRAD, "main", 7)?;
-        rec.dispatch(
-            &k,
-            &[
-                a0.bind(),
-                a1.bind(),
-                a2.bind(),
                 rendered.bind(),
                 target.bind(),
                 mk.bind(),
@@ -300,7 +265,7 @@ impl PhotometricLoss {
         rec.dispatch(
             &k,
             &[
-                b3.bind(),
+                sm.bind(),
                 rendered.bind(),
                 target.bind(),
                 mk.bind(),
