@@ -47,6 +47,12 @@
 //! grow-only
 //! ([`PhotometricLoss::prepare`]).
 //!
+//! # Measured (lavapipe, Mesa 25.0.7, 2-core EPYC shared with other jobs)
+//! [`bench`] (forward + backward, best of 5; `cargo test --release --test train_loss --
+//! --ignored --nocapture bench`): 320×240 GPU 33 ms vs the f32 CPU twin (one thread) 38 ms;
+//! 640×480 GPU 130 ms vs 150 ms. History at 320×240: 58 ms with a workgroup tree reduction
+//! in pass 2, 39 ms with the barrier-free summing pass, 33 ms with vec4 maps.
+//!
 //! # Tolerances (tests/train_loss.rs)
 //! GPU vs the f32 twin ([`super::reference`], same passes and tap order): terms
 //! `|Δ| ≤ 1e-5·max(1, |t|)`; gradient `|Δ| ≤ 1e-4·max|g|` (observed ≤ 3e-6·max|g| on
@@ -280,6 +286,7 @@ impl PhotometricLoss {
 
     /// One-shot helper: uploads the images (and mask), runs [`Self::record`], and returns
     /// the terms and `∂L/∂rendered` on the host (tests, tools; the trainer records instead).
+    #[allow(clippy::too_many_arguments)]
     pub fn compute(
         &mut self,
         ctx: &Context,
