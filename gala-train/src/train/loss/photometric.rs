@@ -30,20 +30,36 @@
 //! The gradient is `mask · ∂L/∂x'` (zero at masked pixels).
 //!
 //! # Kernels (workgroups of 256, one lane per element, `gpu::groups_for` grids)
-//! 1. `photometric_blur5`: horizontal blur of x, y, x², y², xy → 5 scratch maps.
-//! 2. `photometric_ssim`: vertical blur → μx, μy, Exx, Eyy, Exy; S and the three partials
-//!    (3 scratch maps); per-workgroup tree sums of S and |x − y|.
-//! 3. `photometric_blur3`: horizontal blur of the partials (into scratch maps 0..3).
+//! 1. `photometric_blur5`: horizontal blur of x, y, x², y², xy → a vec4 map (x, y, x², y²)
+//!    and a scalar map (xy). Lavapipe's time follows the number of storage loads: vec4
+//!    maps cut passes 2–4 from 55/33/33 loads per element to 22/11/11.
+//! 2. `photometric_ssim`: vertical blur → μx, μy, Exx, Eyy, Exy; the map S and the three
+//!    partials (a vec4 map).
+//! 3. `photometric_blur3`: horizontal blur of the partials (into pass 1's vec4 map).
 //! 4. `photometric_grad`: vertical blur and the gradient.
-//! 5. `photometric_reduce`: one workgroup sums the partials in a fixed order → terms.
+//! 5. `photometric_sum`: [`SUM_LANES`] lanes, lane `l` sums S and |x − y| over elements
+//!    `l, l + SUM_LANES, …` in order (no barriers: a workgroup tree reduction with barriers
+//!    made pass 2 five times slower on lavapipe).
+//! 6. `photometric_reduce`: one workgroup sums the lanes' partials in a fixed order → terms.
 //!
 //! All sums are in a fixed order (no float atomics): results are bit-reproducible on a
-//! device. Scratch: 8 maps of `n` f32 plus `2·groups` f32, grow-only ([`PhotometricLoss::prepare`]).
+//! device. Scratch: `10·n` f32 (two vec4 maps, two scalar maps) plus `2·SUM_LANES` f32,
+//! grow-only
+//! ([`PhotometricLoss::prepare`]).
+//!
+//! # Measured (lavapipe, Mesa 25.0.7, 2-core EPYC shared with other jobs)
+//! [`bench`] (forward + backward, best of 5; `cargo test --release --test train_loss --
+//! --ignored --nocapture bench`): 320×240 GPU 33 ms vs the f32 CPU twin (one thread) 38 ms;
+//! 640×480 GPU 130 ms vs 150 ms. History at 320×240: 58 ms with a workgroup tree reduction
+//! in pass 2, 39 ms with the barrier-free summing pass, 33 ms with vec4 maps.
 //!
 //! # Tolerances (tests/train_loss.rs)
-//! GPU vs the f32 twin ([`super::reference`]): terms `|Δ| ≤ 1e-5·max(1, |t|)`; gradient
-//! `|Δ| ≤ 1e-6·max|g| + 1e-4·max|g|`-scaled, see the test. The f64 twin vs central finite
-//! differences: `|Δ| ≤ 1e-6·max|g|` with step 1e-6.
+//! GPU vs the f32 twin ([`super::reference`], same passes and tap order): terms
+//! `|Δ| ≤ 1e-5·max(1, |t|)`; gradient `|Δ| ≤ 1e-4·max|g|` (observed ≤ 3e-6·max|g| on
+//! lavapipe up to 333×197). The f64 twin vs central finite differences (step 1e-6):
+//! `|Δ| ≤ 1e-6·max|g| + 1e-12` (observed ≤ 2e-7·max|g|); its SSIM equals a direct 2-D
+//! 11×11 evaluation to 1e-12. Identical images: L1 = 0, |SSIM − 1| < 1e-6,
+//! `|g| ≤ 1e-3·λ/n`.
 
 use super::reference::check_shapes;
 use crate::gpu::{self, Buffer, Context, Recorder};
@@ -73,6 +89,9 @@ pub const WINDOW: [f32; 11] = [
 
 const WG: u32 = 256;
 
+/// Lanes of the summing pass (`LANES` in `shaders/photometric_sum.wgsl`).
+pub const SUM_LANES: usize = 4096;
+
 /// Push constants of every photometric kernel (`Params` in
 /// `shaders/include/photometric_common.wgsl`).
 #[repr(C)]
@@ -94,11 +113,15 @@ struct Params {
 /// [`PhotometricLoss::record`] into a recorder; after `submit_wait` the gradient and the
 /// terms are in the caller's buffers.
 pub struct PhotometricLoss {
-    /// Scratch maps, `n` f32 each: pass 1's five blurs, then pass 3's three.
-    maps_a: [Buffer<f32>; 5],
-    /// Scratch maps, `n` f32 each: pass 2's three SSIM partials.
-    maps_b: [Buffer<f32>; 3],
-    /// Workgroup partial sums `[groups][2]`.
+    /// `[n]` vec4: pass 1's row blurs of (x, y, x², y²), then pass 3's of the partials.
+    map4_a: Buffer<[f32; 4]>,
+    /// `[n]`: pass 1's row blur of xy.
+    map_xy: Buffer<f32>,
+    /// `[n]` vec4: pass 2's partials (∂S/∂μx, ∂S/∂E[x²], ∂S/∂E[xy], 0).
+    map4_b: Buffer<[f32; 4]>,
+    /// `[n]`: the SSIM map.
+    map_s: Buffer<f32>,
+    /// The summing lanes' partial sums `[SUM_LANES][2]`.
     partials: Buffer<f32>,
     /// A one-element stand-in bound where no mask is given.
     dummy_mask: Buffer<f32>,
@@ -110,24 +133,15 @@ fn grid(n: usize) -> [u32; 3] {
     gpu::groups_for(n as u32, WG)
 }
 
-fn group_count(n: usize) -> usize {
-    let g = grid(n);
-    g[0] as usize * g[1] as usize
-}
-
 impl PhotometricLoss {
     /// Empty scratch (one element each); [`Self::prepare`] sizes it.
     pub fn new(ctx: &Context) -> Result<Self> {
         Ok(PhotometricLoss {
-            maps_a: [
-                ctx.buffer(1)?,
-                ctx.buffer(1)?,
-                ctx.buffer(1)?,
-                ctx.buffer(1)?,
-                ctx.buffer(1)?,
-            ],
-            maps_b: [ctx.buffer(1)?, ctx.buffer(1)?, ctx.buffer(1)?],
-            partials: ctx.buffer(2)?,
+            map4_a: ctx.buffer(1)?,
+            map_xy: ctx.buffer(1)?,
+            map4_b: ctx.buffer(1)?,
+            map_s: ctx.buffer(1)?,
+            partials: ctx.buffer(2 * SUM_LANES)?,
             dummy_mask: ctx.buffer(1)?,
             capacity: 1,
         })
@@ -147,17 +161,10 @@ impl PhotometricLoss {
             return Ok(());
         }
         let cap = n.max(self.capacity + self.capacity / 2);
-        let alloc = |len: usize| ctx.buffer_uninit::<f32>(len);
-        self.maps_a = [
-            alloc(cap)?,
-            alloc(cap)?,
-            alloc(cap)?,
-            alloc(cap)?,
-            alloc(cap)?,
-        ];
-        self.maps_b = [alloc(cap)?, alloc(cap)?, alloc(cap)?];
-        // + 256: a grid for fewer elements can round up to a few more workgroups.
-        self.partials = alloc(2 * (group_count(cap) + 256))?;
+        self.map4_a = ctx.buffer_uninit(cap)?;
+        self.map_xy = ctx.buffer_uninit(cap)?;
+        self.map4_b = ctx.buffer_uninit(cap)?;
+        self.map_s = ctx.buffer_uninit(cap)?;
         self.capacity = cap;
         Ok(())
     }
@@ -170,7 +177,7 @@ impl PhotometricLoss {
     /// Records the loss of `rendered` against `target` (`[height][width][3]` f32 each,
     /// optional `mask` `[height][width]` in {0, 1}) with SSIM weight `lambda`: writes
     /// `∂L/∂rendered` `[height][width][3]` into `grad_out` and `[L1, SSIM, total]` into
-    /// `terms_out[0..3]`. Five dispatches; nothing is read back. Errors (one line) when a
+    /// `terms_out[0..3]`. Six dispatches; nothing is read back. Errors (one line) when a
     /// buffer is too short, the frame exceeds what [`Self::prepare`] sized, or `lambda` is
     /// not finite.
     #[allow(clippy::too_many_arguments)]
@@ -203,8 +210,7 @@ impl PhotometricLoss {
                 terms_out.len()
             )));
         }
-        let m = group_count(n);
-        if n > self.capacity || self.partials.len() < 2 * m {
+        if n > self.capacity {
             return Err(Error::invalid(format!(
                 "photometric loss: scratch holds {} values, frame needs {n} (call prepare)",
                 self.capacity
@@ -220,70 +226,39 @@ impl PhotometricLoss {
             k1: (1.0 - lambda) / nf,
             k2: -lambda / nf,
             lambda,
-            m: m as u32,
+            m: SUM_LANES as u32,
         };
         let mk = mask.unwrap_or(&self.dummy_mask);
-        let [a0, a1, a2, a3, a4] = &self.maps_a;
-        let [b0, b1, b2] = &self.maps_b;
+        let (a4, axy, b4, sm) = (&self.map4_a, &self.map_xy, &self.map4_b, &self.map_s);
         let ctx = rec.ctx();
 
-        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_BLUR5, "main", 8)?;
+        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_BLUR5, "main", 5)?;
         rec.dispatch(
             &k,
             &[
                 rendered.bind(),
                 target.bind(),
                 mk.bind(),
-                a0.bind(),
-                a1.bind(),
-                a2.bind(),
-                a3.bind(),
                 a4.bind(),
+                axy.bind(),
             ],
             &p,
             groups,
         )?;
-        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_SSIM, "main", 12)?;
+        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_SSIM, "main", 4)?;
+        rec.dispatch(
+            &k,
+            &[a4.bind(), axy.bind(), b4.bind(), sm.bind()],
+            &p,
+            groups,
+        )?;
+        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_BLUR3, "main", 2)?;
+        rec.dispatch(&k, &[b4.bind(), a4.bind()], &p, groups)?;
+        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_GRAD, "main", 5)?;
         rec.dispatch(
             &k,
             &[
-                a0.bind(),
-                a1.bind(),
-                a2.bind(),
-                a3.bind(),
                 a4.bind(),
-                rendered.bind(),
-                target.bind(),
-                mk.bind(),
-                b0.bind(),
-                b1.bind(),
-                b2.bind(),
-                self.partials.bind(),
-            ],
-            &p,
-            groups,
-        )?;
-        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_BLUR3, "main", 6)?;
-        rec.dispatch(
-            &k,
-            &[
-                b0.bind(),
-                b1.bind(),
-                b2.bind(),
-                a0.bind(),
-                a1.bind(),
-                a2.bind(),
-            ],
-            &p,
-            groups,
-        )?;
-        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_GRAD, "main", 7)?;
-        rec.dispatch(
-            &k,
-            &[
-                a0.bind(),
-                a1.bind(),
-                a2.bind(),
                 rendered.bind(),
                 target.bind(),
                 mk.bind(),
@@ -292,12 +267,26 @@ impl PhotometricLoss {
             &p,
             groups,
         )?;
+        let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_SUM, "main", 5)?;
+        rec.dispatch(
+            &k,
+            &[
+                sm.bind(),
+                rendered.bind(),
+                target.bind(),
+                mk.bind(),
+                self.partials.bind(),
+            ],
+            &p,
+            [(SUM_LANES / 64) as u32, 1, 1],
+        )?;
         let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_REDUCE, "main", 2)?;
         rec.dispatch(&k, &[self.partials.bind(), terms_out.bind()], &p, [1, 1, 1])
     }
 
     /// One-shot helper: uploads the images (and mask), runs [`Self::record`], and returns
     /// the terms and `∂L/∂rendered` on the host (tests, tools; the trainer records instead).
+    #[allow(clippy::too_many_arguments)]
     pub fn compute(
         &mut self,
         ctx: &Context,
