@@ -189,6 +189,11 @@ pub trait Observer {
     fn step(&mut self, _r: &StepReport, _total: u32) {}
     /// A line worth showing (warnings, refinements).
     fn note(&mut self, _line: &str) {}
+    /// Asked after every step: `true` checkpoints and stops the run with
+    /// an error (`--resume` continues it).
+    fn should_stop(&mut self) -> bool {
+        false
+    }
 }
 
 /// An observer that shows nothing.
@@ -338,6 +343,12 @@ pub fn fit(
         }
         if ck_every > 0 && done % ck_every == 0 && done < total {
             checkpoint::write(&run.checkpoint(), &mut trainer)?;
+        }
+        if done < total && obs.should_stop() {
+            checkpoint::write(&run.checkpoint(), &mut trainer)?;
+            return Err(Error::invalid(format!(
+                "stopped at step {done} of {total}; the checkpoint is saved (--resume continues)"
+            )));
         }
     }
     let train_seconds = t0.elapsed().as_secs_f64();

@@ -1,0 +1,235 @@
+//! Stage 1 end to end on a small synthetic scene (lavapipe without a GPU; skipped without
+//! Vulkan unless GALA_REQUIRE_VULKAN=1): the whole-chain gradient against finite
+//! differences, that `fit` learns (held-out PSNR well above the untrained model's), that a
+//! stopped run resumed from its checkpoint follows the uninterrupted run's loss curve, and
+//! that bad input is one clear error.
+
+use gala_train::data::dataset::{load_dataset, DatasetOptions, Holdout};
+use gala_train::fit::{fit, image_quality, FitConfig, Observer, Quiet};
+use gala_train::gpu;
+use gala_train::synth::{generate, SynthConfig};
+use gala_train::train::stage1::anchors::{init_anchors, median_nn_distance};
+use gala_train::train::stage1::config::Stage1Config;
+use gala_train::train::stage1::trainer::{Stage1Trainer, TrainView};
+use std::path::{Path, PathBuf};
+
+fn scene(dir: &Path) -> PathBuf {
+    let p = dir.join("scene");
+    let cfg = SynthConfig {
+        width: 64,
+        height: 48,
+        views: 8,
+        points_per_view: 150,
+        dim: 16,
+        ..Default::default()
+    };
+    generate(&cfg, &p, false).unwrap();
+    p
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("gala-stage1-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// ∂(photometric loss)/∂θ from the GPU chain (decoders, offsets, f_g, log-scaling) vs
+/// central differences of the GPU loss, on the parameters with the largest gradients.
+/// SSIM only (λ = 1; L1's kinks make differences meaningless), h = 2e-3 on f32:
+/// |analytic − fd| ≤ 0.2·|fd| + 2e-4·max|grad|: loose because the rasterizer's analytic
+/// gradient leaves out its thresholds (extents, 1/255 alpha cut, early stop at T < 1e-4,
+/// the 0.99 clamp), which the differences see; measured agreement is 1–15%. Each kernel
+/// on the way has its own tight twin and finite-difference test.
+#[test]
+fn stage1_gradient_matches_finite_differences() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let dir = tmp("fd");
+    let data = load_dataset(&scene(&dir), &DatasetOptions::default()).unwrap();
+    let views: Vec<TrainView> = data
+        .train
+        .iter()
+        .map(|v| TrainView {
+            camera: &v.camera,
+            rgb: &v.rgb,
+            valid: None,
+            sam: None,
+        })
+        .collect();
+    // No volume regulariser: `loss_at` is the photometric loss alone.
+    let cfg = Stage1Config {
+        lambda_dssim: 1.0,
+        lambda_scale: 0.0,
+        ..Default::default()
+    };
+    let voxel = median_nn_distance(&data.points).unwrap() * 2.0;
+    let mut a = init_anchors(&data.points, voxel, 3, 16, 16, 1).unwrap();
+    // Non-zero geometry features so every decoder weight matters.
+    for (i, f) in a.feats.iter_mut().enumerate() {
+        *f = ((i * 7919 % 101) as f32 / 101.0 - 0.5) * 0.5;
+    }
+    let mut t = Stage1Trainer::new(ctx, &cfg, a, &views, voxel, 1.0, 3).unwrap();
+    let (_, g) = t.gradients(&views, 0, [0.0; 3]).unwrap();
+    let h = 2e-3f32;
+    let mut checked = 0;
+    for (group, grads) in g.iter().enumerate() {
+        if group == 3 {
+            continue; // f_s: no photometric gradient (instance loss only)
+        }
+        let max = grads.iter().fold(0f32, |m, x| m.max(x.abs()));
+        assert!(max > 0.0, "group {group} has no gradient");
+        let mut idx: Vec<usize> = (0..grads.len()).collect();
+        idx.sort_by(|&i, &j| grads[j].abs().total_cmp(&grads[i].abs()));
+        for &i in idx.iter().take(4) {
+            let nudge = |t: &mut Stage1Trainer, d: f32| {
+                if group == 0 {
+                    t.nudge_decoder(i, d).unwrap()
+                } else {
+                    t.nudge_anchor(group - 1, i, d).unwrap()
+                }
+            };
+            nudge(&mut t, h);
+            let up = t.loss_at(&views, 0, [0.0; 3]).unwrap() as f64;
+            nudge(&mut t, -2.0 * h);
+            let dn = t.loss_at(&views, 0, [0.0; 3]).unwrap() as f64;
+            nudge(&mut t, h);
+            let fd = (up - dn) / (2.0 * h as f64);
+            let an = grads[i] as f64;
+            eprintln!("group {group} [{i}]: analytic {an:e} fd {fd:e}");
+            assert!(
+                (an - fd).abs() <= 0.2 * fd.abs() + 2e-4 * max as f64,
+                "group {group} [{i}]: analytic {an:e} fd {fd:e} (max {max:e})"
+            );
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, 16);
+    gpu::assert_clean(t.ctx());
+}
+
+struct StopAt(u32, u32);
+impl Observer for StopAt {
+    fn step(&mut self, r: &gala_train::train::stage1::trainer::StepReport, _: u32) {
+        self.1 = r.step + 1;
+    }
+    fn should_stop(&mut self) -> bool {
+        self.1 == self.0
+    }
+}
+
+fn losses(run: &Path) -> Vec<(u64, f64)> {
+    std::fs::read_to_string(run.join("log.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            (v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap())
+        })
+        .collect()
+}
+
+#[test]
+fn fit_learns_resumes_and_rejects_bad_input() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let dir = tmp("fit");
+    let scene = scene(&dir);
+    let base = FitConfig {
+        scene: scene.clone(),
+        out: dir.join("run"),
+        stage1_only: true,
+        holdout_every: Some(4),
+        holdout: None,
+        images_scale: 1,
+        background: [0.0; 3],
+        seed: 7,
+        stage1: Stage1Config {
+            iterations: 120,
+            eval_every: 10,
+            checkpoint_every: 0,
+            ..Default::default()
+        },
+    };
+    // The untrained model's held-out PSNR, for comparison.
+    let data = load_dataset(
+        &scene,
+        &DatasetOptions {
+            holdout: Holdout::Every(4),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let m = fit(&base, false, ctx, &mut Quiet).unwrap();
+    let ctx = gpu::test_context().unwrap();
+    let views: Vec<TrainView> = data
+        .train
+        .iter()
+        .map(|v| TrainView {
+            camera: &v.camera,
+            rgb: &v.rgb,
+            valid: None,
+            sam: None,
+        })
+        .collect();
+    let voxel = median_nn_distance(&data.points).unwrap();
+    let a = init_anchors(&data.points, voxel, 3, 16, 16, 7).unwrap();
+    let mut t0 = Stage1Trainer::new(ctx, &base.stage1, a, &views, voxel, 1.0, 7).unwrap();
+    let v = &data.test[0];
+    let out = t0.render(&v.camera, [0.0; 3]).unwrap();
+    let (psnr0, _) = image_quality(&out.color, &v.rgb, None, v.camera.width, v.camera.height).unwrap();
+    assert!(
+        m.psnr > psnr0 + 4.0,
+        "held-out PSNR {:.2} dB after 120 steps vs {psnr0:.2} dB untrained",
+        m.psnr
+    );
+    for f in ["config.json", "metrics.json", "point_cloud.ply", "checkpoints/stage1.safetensors"] {
+        assert!(base.out.join(f).is_file(), "{f} missing");
+    }
+    let ply = gala_train::data::ply::read_ply(base.out.join("point_cloud.ply")).unwrap();
+    assert!(ply.len() > 100 && ply.feature_dim == 16);
+    // A second fit into the same run is refused (nothing overwritten).
+    let before = std::fs::read(base.out.join("metrics.json")).unwrap();
+    let again = fit(&base, false, gpu::test_context().unwrap(), &mut Quiet);
+    assert!(again.unwrap_err().to_string().contains("--resume"));
+    assert_eq!(before, std::fs::read(base.out.join("metrics.json")).unwrap());
+
+    // Stopped at 50 and resumed: the loss curve follows the uninterrupted run's. The
+    // rasterizer's backward sums with float atomics (order varies), so allow 2%.
+    let split = FitConfig {
+        out: dir.join("split"),
+        ..base.clone()
+    };
+    let err = fit(&split, false, gpu::test_context().unwrap(), &mut StopAt(50, 0)).unwrap_err();
+    assert!(err.to_string().contains("stopped at step 50"), "{err}");
+    let m2 = fit(&split, true, gpu::test_context().unwrap(), &mut Quiet).unwrap();
+    let (a, b) = (losses(&base.out), losses(&split.out));
+    assert_eq!(a.len(), b.len());
+    for ((sa, la), (sb, lb)) in a.iter().zip(&b) {
+        assert_eq!(sa, sb);
+        assert!((la - lb).abs() <= 0.02 * la, "step {sa}: {la} vs resumed {lb}");
+    }
+    assert!((m.psnr - m2.psnr).abs() < 0.5, "{} vs {}", m.psnr, m2.psnr);
+
+    // Bad input: one line, nothing written.
+    let bad = FitConfig {
+        scene: dir.join("nope"),
+        out: dir.join("bad"),
+        ..base.clone()
+    };
+    let e = fit(&bad, false, gpu::test_context().unwrap(), &mut Quiet).unwrap_err();
+    assert!(!e.to_string().contains('\n'));
+    assert!(!dir.join("bad").exists());
+    let e = fit(
+        &FitConfig {
+            out: dir.join("bad2"),
+            ..base.clone()
+        },
+        true,
+        gpu::test_context().unwrap(),
+        &mut Quiet,
+    );
+    assert!(e.is_err() || dir.join("bad2/config.json").is_file());
+}
