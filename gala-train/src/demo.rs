@@ -201,7 +201,11 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
         let v = train[step as usize % train.len()];
         let scene = gpu.upload(&g)?;
         let img = gpu.render(&scene, &v.cam, [0.0; 3])?;
-        let (sampled, ids) = sample_pixels(&v.mask_ids, opts.instance_pixels as usize, &mut rng);
+        let (sampled, ids) = crate::train::instance::sample_masked_pixels(
+            &v.mask_ids,
+            opts.instance_pixels as usize,
+            &mut rng,
+        );
         let feats: Vec<f32> = sampled
             .iter()
             .flat_map(|&p| img.features[p * D_INS..(p + 1) * D_INS].iter().copied())
@@ -591,19 +595,6 @@ fn load_views(
         });
     }
     Ok((views, table))
-}
-
-/// Up to `n` distinct masked pixels (all of them when fewer), with their mask ids.
-fn sample_pixels(mask_ids: &[i32], n: usize, rng: &mut Rng) -> (Vec<usize>, Vec<i32>) {
-    let mut px: Vec<usize> = (0..mask_ids.len()).filter(|&p| mask_ids[p] >= 0).collect();
-    let take = n.min(px.len());
-    for i in 0..take {
-        let j = i + rng.below(px.len() - i);
-        px.swap(i, j);
-    }
-    px.truncate(take);
-    let ids = px.iter().map(|&p| mask_ids[p]).collect();
-    (px, ids)
 }
 
 fn write_rgb_renders(

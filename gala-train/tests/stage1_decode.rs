@@ -4,6 +4,8 @@
 //! Tolerances: forward |gpu − cpu| ≤ 1e-5·(1 + |cpu|) (exp/sigmoid differ by ulps);
 //! backward ≤ 1e-5·(1 + |cpu|) (no atomics: same order of sums); FD relative 1e-6.
 
+#![allow(clippy::needless_range_loop)]
+
 use gala_train::gpu;
 use gala_train::train::stage1::decode::{self as dec, DecodeParams};
 use gala_train::train::stage1::reference::{self as r, DecodeDims};

@@ -179,13 +179,19 @@ fn fit_learns_resumes_and_rejects_bad_input() {
     let mut t0 = Stage1Trainer::new(ctx, &base.stage1, a, &views, voxel, 1.0, 7).unwrap();
     let v = &data.test[0];
     let out = t0.render(&v.camera, [0.0; 3]).unwrap();
-    let (psnr0, _) = image_quality(&out.color, &v.rgb, None, v.camera.width, v.camera.height).unwrap();
+    let (psnr0, _) =
+        image_quality(&out.color, &v.rgb, None, v.camera.width, v.camera.height).unwrap();
     assert!(
         m.psnr > psnr0 + 4.0,
         "held-out PSNR {:.2} dB after 120 steps vs {psnr0:.2} dB untrained",
         m.psnr
     );
-    for f in ["config.json", "metrics.json", "point_cloud.ply", "checkpoints/stage1.safetensors"] {
+    for f in [
+        "config.json",
+        "metrics.json",
+        "point_cloud.ply",
+        "checkpoints/stage1.safetensors",
+    ] {
         assert!(base.out.join(f).is_file(), "{f} missing");
     }
     let ply = gala_train::data::ply::read_ply(base.out.join("point_cloud.ply")).unwrap();
@@ -194,7 +200,10 @@ fn fit_learns_resumes_and_rejects_bad_input() {
     let before = std::fs::read(base.out.join("metrics.json")).unwrap();
     let again = fit(&base, false, gpu::test_context().unwrap(), &mut Quiet);
     assert!(again.unwrap_err().to_string().contains("--resume"));
-    assert_eq!(before, std::fs::read(base.out.join("metrics.json")).unwrap());
+    assert_eq!(
+        before,
+        std::fs::read(base.out.join("metrics.json")).unwrap()
+    );
 
     // Stopped at 50 and resumed: the loss curve follows the uninterrupted run's. The
     // rasterizer's backward sums with float atomics (order varies), so allow 2%.
@@ -202,14 +211,23 @@ fn fit_learns_resumes_and_rejects_bad_input() {
         out: dir.join("split"),
         ..base.clone()
     };
-    let err = fit(&split, false, gpu::test_context().unwrap(), &mut StopAt(50, 0)).unwrap_err();
+    let err = fit(
+        &split,
+        false,
+        gpu::test_context().unwrap(),
+        &mut StopAt(50, 0),
+    )
+    .unwrap_err();
     assert!(err.to_string().contains("stopped at step 50"), "{err}");
     let m2 = fit(&split, true, gpu::test_context().unwrap(), &mut Quiet).unwrap();
     let (a, b) = (losses(&base.out), losses(&split.out));
     assert_eq!(a.len(), b.len());
     for ((sa, la), (sb, lb)) in a.iter().zip(&b) {
         assert_eq!(sa, sb);
-        assert!((la - lb).abs() <= 0.02 * la, "step {sa}: {la} vs resumed {lb}");
+        assert!(
+            (la - lb).abs() <= 0.02 * la,
+            "step {sa}: {la} vs resumed {lb}"
+        );
     }
     assert!((m.psnr - m2.psnr).abs() < 0.5, "{} vs {}", m.psnr, m2.psnr);
 

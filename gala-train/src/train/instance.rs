@@ -126,6 +126,50 @@ pub fn instance_loss_grad(features: &[f32], d: usize, pr: &Prototypes) -> (f32, 
     (loss as f32, grad)
 }
 
+/// Up to `n` distinct pixels with a mask (all of them when fewer), drawn without
+/// replacement, with their mask ids.
+pub fn sample_masked_pixels(
+    mask_ids: &[i32],
+    n: usize,
+    rng: &mut crate::synth::rng::Rng,
+) -> (Vec<usize>, Vec<i32>) {
+    let mut px: Vec<usize> = (0..mask_ids.len()).filter(|&p| mask_ids[p] >= 0).collect();
+    let take = n.min(px.len());
+    for i in 0..take {
+        let j = i + rng.below(px.len() - i);
+        px.swap(i, j);
+    }
+    px.truncate(take);
+    let ids = px.iter().map(|&p| mask_ids[p]).collect();
+    (px, ids)
+}
+
+/// The instance loss of a rendered feature image `[H·W][d]` with SAM ids `[H·W]`, on up to
+/// `pixels` sampled masked pixels, and its gradient as an image `[H·W][d]` (zero where not
+/// sampled).
+pub fn instance_image_grad(
+    image: &[f32],
+    mask_ids: &[i32],
+    d: usize,
+    pixels: usize,
+    rng: &mut crate::synth::rng::Rng,
+) -> (f32, Vec<f32>) {
+    let (sampled, ids) = sample_masked_pixels(mask_ids, pixels, rng);
+    let feats: Vec<f32> = sampled
+        .iter()
+        .flat_map(|&p| image[p * d..(p + 1) * d].iter().copied())
+        .collect();
+    let pr = prototypes(&feats, &ids, d);
+    let (loss, grad) = instance_loss_grad(&feats, d, &pr);
+    let mut dimg = vec![0f32; image.len()];
+    for (s, &p) in sampled.iter().enumerate() {
+        for i in 0..d {
+            dimg[p * d + i] += grad[s * d + i];
+        }
+    }
+    (loss, dimg)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -223,48 +267,4 @@ mod tests {
         let last = instance_loss_grad(&f, 3, &prototypes(&f, &ids, 3)).0;
         assert!(last < 0.5 * first, "{first} -> {last}");
     }
-}
-
-/// Up to `n` distinct pixels with a mask (all of them when fewer), drawn without
-/// replacement, with their mask ids.
-pub fn sample_masked_pixels(
-    mask_ids: &[i32],
-    n: usize,
-    rng: &mut crate::synth::rng::Rng,
-) -> (Vec<usize>, Vec<i32>) {
-    let mut px: Vec<usize> = (0..mask_ids.len()).filter(|&p| mask_ids[p] >= 0).collect();
-    let take = n.min(px.len());
-    for i in 0..take {
-        let j = i + rng.below(px.len() - i);
-        px.swap(i, j);
-    }
-    px.truncate(take);
-    let ids = px.iter().map(|&p| mask_ids[p]).collect();
-    (px, ids)
-}
-
-/// The instance loss of a rendered feature image `[H·W][d]` with SAM ids `[H·W]`, on up to
-/// `pixels` sampled masked pixels, and its gradient as an image `[H·W][d]` (zero where not
-/// sampled).
-pub fn instance_image_grad(
-    image: &[f32],
-    mask_ids: &[i32],
-    d: usize,
-    pixels: usize,
-    rng: &mut crate::synth::rng::Rng,
-) -> (f32, Vec<f32>) {
-    let (sampled, ids) = sample_masked_pixels(mask_ids, pixels, rng);
-    let feats: Vec<f32> = sampled
-        .iter()
-        .flat_map(|&p| image[p * d..(p + 1) * d].iter().copied())
-        .collect();
-    let pr = prototypes(&feats, &ids, d);
-    let (loss, grad) = instance_loss_grad(&feats, d, &pr);
-    let mut dimg = vec![0f32; image.len()];
-    for (s, &p) in sampled.iter().enumerate() {
-        for i in 0..d {
-            dimg[p * d + i] += grad[s * d + i];
-        }
-    }
-    (loss, dimg)
 }

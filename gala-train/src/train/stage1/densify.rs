@@ -124,7 +124,7 @@ pub fn refine(
                 continue;
             }
             let grad = stats.grad_accum[g] / count;
-            if !(grad >= threshold) || !rng.chance(keep_p) {
+            if grad.is_nan() || grad < threshold || !rng.chance(keep_p) {
                 continue;
             }
             let q = gpos(g);

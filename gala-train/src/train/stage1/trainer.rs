@@ -481,7 +481,7 @@ impl Stage1Trainer {
         let s = self.schedule;
         if self.step > s.update_from
             && self.step <= s.update_until
-            && (self.step - s.update_from) % s.interval == 0
+            && (self.step - s.update_from).is_multiple_of(s.interval)
         {
             report.refine = Some(self.refine()?);
         }
