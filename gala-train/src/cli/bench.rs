@@ -14,6 +14,96 @@ pub enum Command {
     Raster(RasterArgs),
     /// The GPU radix sort (both kernel variants) vs a stable CPU sort.
     Sort(SortArgs),
+    /// One stage-1 training iteration on a scene, split by phase, and device memory.
+    Train(TrainArgs),
+}
+
+/// Flags of `gala-train bench train`.
+#[derive(clap::Args, Debug)]
+pub struct TrainArgs {
+    /// Scene directory.
+    #[arg(long)]
+    pub scene: PathBuf,
+    /// Downscale factor of the images.
+    #[arg(long, default_value_t = 1)]
+    pub images_scale: u32,
+    /// Timed iterations (after 5 warm-up ones).
+    #[arg(long, default_value_t = 30)]
+    pub iters: u32,
+}
+
+/// Runs `bench train`: per-phase median milliseconds of a stage-1 step (no densification
+/// happens within the bench: it sits at the start of a 30k-step schedule).
+fn bench_train(a: TrainArgs) -> Result<()> {
+    use crate::data::dataset::{load_dataset, DatasetOptions};
+    use crate::train::stage1::anchors::{init_anchors, median_nn_distance};
+    use crate::train::stage1::config::Stage1Config;
+    use crate::train::stage1::trainer::{Stage1Trainer, TrainView};
+    let data = load_dataset(
+        &a.scene,
+        &DatasetOptions {
+            images_scale: a.images_scale,
+            ..Default::default()
+        },
+    )?;
+    let views: Vec<TrainView> = data
+        .train
+        .iter()
+        .map(|v| TrainView {
+            camera: &v.camera,
+            rgb: &v.rgb,
+            valid: v.valid.as_deref(),
+            sam: v.sam.as_deref(),
+        })
+        .collect();
+    let cfg = Stage1Config::default();
+    let voxel = median_nn_distance(&data.points)?;
+    let anchors = init_anchors(&data.points, voxel, cfg.k, cfg.feat_dim, cfg.seg_dim, 0)?;
+    let ctx = crate::gpu::Context::new()?;
+    let extent = crate::fit::camera_extent(&data);
+    let mut t = Stage1Trainer::new(ctx, &cfg, anchors, &views, voxel, extent, 0)?;
+    let mut rows: Vec<[f64; 8]> = Vec::new();
+    for i in 0..a.iters + 5 {
+        let r = t.train_step(&views, t.view_at(i), [0.0; 3])?;
+        if i >= 5 {
+            let mut row = [0.0; 8];
+            row[..7].copy_from_slice(&r.phase_ms);
+            row[7] = r.phase_ms.iter().sum();
+            rows.push(row);
+        }
+    }
+    let names = [
+        "decode",
+        "rasterize",
+        "photometric loss",
+        "instance loss",
+        "raster backward",
+        "decoder backward",
+        "adam",
+        "total",
+    ];
+    let (w, h) = (views[0].camera.width, views[0].camera.height);
+    println!(
+        "stage-1 step on {} ({} views {w}x{h}, {} anchors, {} Gaussians), median of {} steps:",
+        t.ctx().info().name,
+        views.len(),
+        t.anchors(),
+        t.anchors() * cfg.k,
+        rows.len()
+    );
+    for (k, name) in names.iter().enumerate() {
+        let mut v: Vec<f64> = rows.iter().map(|r| r[k]).collect();
+        v.sort_by(f64::total_cmp);
+        let med = v.get(v.len() / 2).copied().unwrap_or(0.0);
+        println!("  {name:<18} {med:9.2} ms");
+    }
+    let (live, peak) = t.ctx().memory_used();
+    println!(
+        "  device memory: {:.1} MiB live, {:.1} MiB peak",
+        live as f64 / 1048576.0,
+        peak as f64 / 1048576.0
+    );
+    Ok(())
 }
 
 /// Flags of `gala-train bench sort`.
@@ -90,6 +180,7 @@ fn parse_res(s: &str) -> std::result::Result<(u32, u32), String> {
 /// Runs `gala-train bench ...`.
 pub fn run(cmd: Command) -> Result<()> {
     match cmd {
+        Command::Train(a) => bench_train(a),
         Command::Sort(a) => {
             let ctx = crate::gpu::Context::new()?;
             for &n in &a.sizes {

@@ -61,16 +61,26 @@ impl Anchors {
         }
     }
 
-    /// Appends anchors at `positions` with features copied from anchors `sources`, zero
-    /// offsets and isotropic log-scaling `ln(size)`.
-    pub fn append(&mut self, positions: &[[f32; 3]], sources: &[usize], size: f32) {
+    /// Appends anchors at `positions` with features copied from the anchors `sources` of
+    /// `from` (indices into `from`, which may be another set, e.g. before pruning), zero
+    /// offsets and isotropic log-scaling `ln(size)`. Sources out of range are skipped.
+    pub fn append_from(
+        &mut self,
+        from: &Anchors,
+        positions: &[[f32; 3]],
+        sources: &[usize],
+        size: f32,
+    ) {
         for (p, &s) in positions.iter().zip(sources) {
+            if s >= from.len() {
+                continue;
+            }
             self.positions.extend_from_slice(p);
             self.offsets.extend(std::iter::repeat_n(0.0, self.k * 3));
-            let f = self.feats[s * self.feat_dim..(s + 1) * self.feat_dim].to_vec();
-            self.feats.extend(f);
-            let g = self.seg_feats[s * self.seg_dim..(s + 1) * self.seg_dim].to_vec();
-            self.seg_feats.extend(g);
+            self.feats
+                .extend_from_slice(&from.feats[s * self.feat_dim..(s + 1) * self.feat_dim]);
+            self.seg_feats
+                .extend_from_slice(&from.seg_feats[s * self.seg_dim..(s + 1) * self.seg_dim]);
             self.log_scaling.extend(std::iter::repeat_n(size.ln(), 6));
         }
     }

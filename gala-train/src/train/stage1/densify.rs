@@ -155,7 +155,7 @@ pub fn refine(
     let mut out = anchors.select(&keep);
     let mut origin: Vec<Option<usize>> = keep.iter().map(|&a| Some(a)).collect();
     for ((q, &s), &size) in new_pos.iter().zip(&new_src).zip(&sizes) {
-        out.append(&[*q], &[s], size);
+        out.append_from(anchors, &[*q], &[s], size);
         origin.push(None);
     }
     let report = RefineReport {
@@ -164,4 +164,47 @@ pub fn refine(
         anchors: out.len(),
     };
     (out, origin, report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Anchor 0 is pruned and a Gaussian of anchor 3 grows a new anchor in the same
+    /// refinement: the new anchor copies anchor 3's features (indices before pruning).
+    #[test]
+    fn grown_anchor_copies_its_source_across_pruning() {
+        let n = 4;
+        let a = Anchors {
+            k: 1,
+            feat_dim: 1,
+            seg_dim: 1,
+            positions: (0..n).flat_map(|i| [i as f32, 0.0, 0.0]).collect(),
+            offsets: vec![0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.4, 0.0, 0.0],
+            feats: vec![10.0, 11.0, 12.0, 13.0],
+            seg_feats: vec![20.0, 21.0, 22.0, 23.0],
+            log_scaling: vec![0.0; n * 6],
+        };
+        let stats = WindowStats {
+            grad_accum: vec![0.0, 0.0, 0.0, 1.0 * 100.0],
+            grad_count: vec![0.0, 0.0, 0.0, 100.0],
+            opacity_accum: vec![0.0, 100.0, 100.0, 100.0],
+            anchor_count: vec![100.0; n],
+        };
+        let p = DensifyParams {
+            update_depth: 1,
+            update_init_factor: 1,
+            ..Default::default()
+        };
+        // Level 0 keeps a candidate with probability 1/2: try seeds until one is kept.
+        let (out, origin, rep) = (0..64)
+            .map(|s| refine(&a, &stats, 0.1, 100, &p, &mut Rng::new(s)))
+            .find(|r| r.2.grown == 1)
+            .expect("a seed keeps the candidate");
+        assert_eq!(rep.pruned, 1);
+        assert_eq!(origin, vec![Some(1), Some(2), Some(3), None]);
+        assert_eq!(out.feats, vec![11.0, 12.0, 13.0, 13.0]);
+        assert_eq!(out.seg_feats, vec![21.0, 22.0, 23.0, 23.0]);
+        assert!((out.positions[9] - 3.4).abs() < 1e-5);
+    }
 }

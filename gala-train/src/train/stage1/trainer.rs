@@ -150,8 +150,6 @@ pub struct StepReport {
     pub photometric: f32,
     /// Instance loss (unweighted), 0 when off.
     pub instance: f32,
-    /// PSNR of this training view (dB, from the rendered image over valid pixels).
-    pub psnr: Option<f32>,
     /// Anchors.
     pub anchors: usize,
     /// Neural Gaussians decoded (N·K).
@@ -160,6 +158,10 @@ pub struct StepReport {
     pub intersections: u32,
     /// A refinement that ran after this step.
     pub refine: Option<RefineReport>,
+    /// Wall milliseconds of the phases: decode, rasterize (project + sort + composite),
+    /// photometric loss, instance loss (host), rasterizer backward, decoder backward,
+    /// optimiser (each ends in a submit + wait, so the split is exact).
+    pub phase_ms: [f64; 7],
 }
 
 /// The stage-1 trainer: model and optimiser state on the device.
@@ -404,8 +406,16 @@ impl Stage1Trainer {
         let cam = v.camera;
         let (w, h) = (cam.width, cam.height);
         let dims = self.dims();
+        let mut clock = std::time::Instant::now();
+        let mut phase = [0f64; 7];
+        let mut lap = |k: usize, clock: &mut std::time::Instant| {
+            phase[k] = clock.elapsed().as_secs_f64() * 1e3;
+            *clock = std::time::Instant::now();
+        };
         self.decode(cam)?;
+        lap(0, &mut clock);
         let stats = self.raster.forward(&self.work.scene, cam, background)?;
+        lap(1, &mut clock);
         // Photometric loss on the device, its gradient straight into the rasterizer's input.
         self.loss.prepare(self.raster.ctx(), w, h)?;
         self.raster.color_grad_buffer()?;
@@ -426,6 +436,7 @@ impl Stage1Trainer {
             rec.submit_wait()?;
         }
         let terms = read_terms(self.raster.ctx(), &self.terms)?;
+        lap(2, &mut clock);
         if !terms.total.is_finite() {
             return Err(Error::invalid(format!(
                 "stage 1: non-finite loss at step {} (view {})",
@@ -452,6 +463,7 @@ impl Stage1Trainer {
             }
             feat_grad = g;
         }
+        lap(3, &mut clock);
         let og = OutputGrads {
             color: &[],
             features: &feat_grad,
@@ -462,21 +474,23 @@ impl Stage1Trainer {
             .backward_with(&self.work.scene, &og, true, true)?;
         let in_window =
             self.step >= self.schedule.start_stat && self.step < self.schedule.update_until;
+        lap(4, &mut clock);
         self.backward(cam, &dims, in_window)?;
+        lap(5, &mut clock);
         self.adam_step(&dims)?;
+        lap(6, &mut clock);
         self.step += 1;
-        let psnr = None;
         let mut report = StepReport {
             step: self.step - 1,
             l1: terms.l1,
             ssim: terms.ssim,
             photometric: terms.total,
             instance: ins_loss,
-            psnr,
             anchors: dims.n,
             gaussians: dims.gaussians(),
             intersections: stats.intersections,
             refine: None,
+            phase_ms: phase,
         };
         let s = self.schedule;
         if self.step > s.update_from
