@@ -102,6 +102,10 @@ pub struct ViewMetrics {
     pub psnr: f64,
     /// SSIM (3DGS's 11×11 Gaussian window).
     pub ssim: f64,
+    /// With ground-truth instance maps (`gt/instances/<stem>.png`, the synthetic scene):
+    /// mean cosine of rendered instance features within one instance / across instances.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub instance_cos: Option<(f64, f64)>,
 }
 
 /// `RUN/metrics.json`.
@@ -121,6 +125,10 @@ pub struct FitMetrics {
     pub psnr: f64,
     /// Mean SSIM.
     pub ssim: f64,
+    /// Mean over views of the instance-field cosines `(within, across)`, when ground truth
+    /// exists.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub instance_cos: Option<(f64, f64)>,
     /// Seconds of stage-1 training.
     pub train_seconds: f64,
 }
@@ -189,6 +197,8 @@ pub trait Observer {
     fn step(&mut self, _r: &StepReport, _total: u32) {}
     /// A line worth showing (warnings, refinements).
     fn note(&mut self, _line: &str) {}
+    /// The held-out PSNR at a logged step.
+    fn psnr(&mut self, _db: f64) {}
     /// Asked after every step: `true` checkpoints and stops the run with
     /// an error (`--resume` continues it).
     fn should_stop(&mut self) -> bool {
@@ -333,11 +343,13 @@ pub fn fit(
         let done = step + 1;
         if done % every == 0 || done == total {
             let ms = ms_window.elapsed().as_secs_f64() * 1e3 / every as f64;
+            let psnr = curve_psnr(&mut trainer, &data, cfg.background)?;
+            obs.psnr(psnr);
             ms_window = Instant::now();
             let line = serde_json::json!({
                 "step": done, "l1": r.l1, "ssim": r.ssim, "loss": r.photometric,
                 "instance": r.instance, "anchors": r.anchors, "gaussians": r.gaussians,
-                "ms_per_step": ms,
+                "psnr": psnr, "ms_per_step": ms,
             });
             writeln!(log, "{line}").map_err(|e| Error::io(run.log(), e))?;
         }
@@ -358,6 +370,33 @@ pub fn fit(
     let ply = crate::train::stage1::bake::bake(&mut trainer, &views, cfg.background)?;
     crate::data::ply::write_ply(run.ply(), &ply)?;
     Ok(metrics)
+}
+
+/// Mean PSNR of the held-out views (the first training view when there are none), for
+/// the log's curve (not timed: `ms_per_step` excludes it).
+fn curve_psnr(t: &mut Stage1Trainer, data: &Dataset, background: [f32; 3]) -> Result<f64> {
+    let list: Vec<&View> = if data.test.is_empty() {
+        data.train.iter().take(1).collect()
+    } else {
+        data.test.iter().collect()
+    };
+    let mut sum = 0.0;
+    for v in &list {
+        let out = t.render(&v.camera, background)?;
+        let (w, h) = (v.camera.width, v.camera.height);
+        let clamp: Vec<f64> = out.color.iter().map(|x| x.clamp(0.0, 1.0) as f64).collect();
+        let (mut se, mut n) = (0.0, 0.0);
+        for p in 0..(w * h) as usize {
+            let m = v.valid.as_ref().map_or(1.0, |m| m[p] as f64);
+            for c in 0..3 {
+                let d = clamp[p * 3 + c] - v.rgb[p * 3 + c] as f64;
+                se += m * d * d;
+                n += m;
+            }
+        }
+        sum += -10.0 * (se / n.max(1.0)).max(1e-20).log10();
+    }
+    Ok(sum / list.len().max(1) as f64)
 }
 
 /// Renders the held-out views (or, without any, the training views) into `RUN/renders/`
@@ -387,13 +426,45 @@ fn evaluate_views(
             h,
             &v.rgb,
         )?;
+        let gt = data
+            .root
+            .join("gt/instances")
+            .join(format!("{}.png", v.name));
+        let instance_cos = match crate::data::images::read_image(&gt) {
+            Ok(img) if img.width == w && img.height == h && out.feature_dim > 0 => {
+                let ids: Vec<i32> = img
+                    .rgb
+                    .chunks(3)
+                    .map(|c| (c[0] * 255.0).round() as i32)
+                    .collect();
+                let mut rng = crate::synth::rng::Rng::new(0x1f);
+                crate::eval::instance_field::cosine_contrast(
+                    &out.features,
+                    out.feature_dim,
+                    &ids,
+                    20_000,
+                    &mut rng,
+                )
+                .map(|(a, b, _)| (a, b))
+            }
+            _ => None,
+        };
         views.push(ViewMetrics {
             view: v.name.clone(),
             psnr,
             ssim,
+            instance_cos,
         });
     }
     let n = views.len().max(1) as f64;
+    let with: Vec<(f64, f64)> = views.iter().filter_map(|v| v.instance_cos).collect();
+    let instance_cos = (!with.is_empty()).then(|| {
+        let k = with.len() as f64;
+        (
+            with.iter().map(|x| x.0).sum::<f64>() / k,
+            with.iter().map(|x| x.1).sum::<f64>() / k,
+        )
+    });
     Ok(FitMetrics {
         protocol,
         iterations: trainer.step(),
@@ -401,7 +472,55 @@ fn evaluate_views(
         gaussians: trainer.anchors() * trainer.config().k,
         psnr: views.iter().map(|v| v.psnr).sum::<f64>() / n,
         ssim: views.iter().map(|v| v.ssim).sum::<f64>() / n,
+        instance_cos,
         views,
         train_seconds,
     })
+}
+
+/// A trained run loaded for rendering: its configuration and the model of its checkpoint.
+pub fn load_run(run: &Path, ctx: Context) -> Result<(FitConfig, Stage1Trainer)> {
+    let dir = RunDir {
+        root: run.to_path_buf(),
+    };
+    let text = std::fs::read_to_string(dir.config())
+        .map_err(|_| Error::invalid(format!("{} is not a run (no config.json)", run.display())))?;
+    let cfg: FitConfig = serde_json::from_str(&text)
+        .map_err(|e| Error::format(dir.config(), format!("not a fit configuration: {e}")))?;
+    if !dir.checkpoint().is_file() {
+        return Err(Error::invalid(format!(
+            "{} has no checkpoint yet ({})",
+            run.display(),
+            dir.checkpoint().display()
+        )));
+    }
+    let state = checkpoint::read(&dir.checkpoint())?;
+    let t = checkpoint::restore(ctx, &cfg.stage1, state, &[], cfg.seed)?;
+    Ok((cfg, t))
+}
+
+/// Renders a run with its live (view-dependent) decoders for `cams`: one
+/// `<image stem>.png|npy` per camera in `out`.
+pub fn render_run(
+    run: &Path,
+    cams: &[crate::Camera],
+    out: &Path,
+    format: crate::raster::pipeline::ImageFormat,
+    background: [f32; 3],
+    ctx: Context,
+) -> Result<Vec<PathBuf>> {
+    let (_, mut t) = load_run(run, ctx)?;
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let mut written = Vec::new();
+    for cam in cams {
+        let img = t.render(cam, background)?;
+        let stem = Path::new(&cam.name)
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| cam.name.clone());
+        let path = out.join(format!("{stem}.{}", format.extension()));
+        crate::raster::pipeline::write_image(&img, &path, format)?;
+        written.push(path);
+    }
+    Ok(written)
 }

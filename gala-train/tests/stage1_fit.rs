@@ -196,6 +196,24 @@ fn fit_learns_resumes_and_rejects_bad_input() {
     }
     let ply = gala_train::data::ply::read_ply(base.out.join("point_cloud.ply")).unwrap();
     assert!(ply.len() > 100 && ply.feature_dim == 16);
+    // `render --run`: the live decoders from the checkpoint reproduce the held-out score.
+    let rdir = dir.join("render");
+    let files = gala_train::fit::render_run(
+        &base.out,
+        &[v.camera.clone()],
+        &rdir,
+        gala_train::raster::pipeline::ImageFormat::Npy,
+        [0.0; 3],
+        gpu::test_context().unwrap(),
+    )
+    .unwrap();
+    let arr = gala_train::data::npy::read_npy(&files[0]).unwrap();
+    let gala_train::data::npy::NpyData::F32(rgb) = arr.data else {
+        panic!("render wrote {:?}", arr.shape)
+    };
+    let (p1, _) = image_quality(&rgb, &v.rgb, None, v.camera.width, v.camera.height).unwrap();
+    let first = &m.views.iter().find(|x| x.view == v.name).unwrap();
+    assert!((p1 - first.psnr).abs() < 0.01, "{p1} vs {}", first.psnr);
     // A second fit into the same run is refused (nothing overwritten).
     let before = std::fs::read(base.out.join("metrics.json")).unwrap();
     let again = fit(&base, false, gpu::test_context().unwrap(), &mut Quiet);

@@ -24,6 +24,14 @@ pub struct Args {
 struct Bar {
     bar: ProgressBar,
     l1: f32,
+    psnr: Option<f64>,
+}
+
+/// Set by SIGINT: the run checkpoints and stops at the end of the step.
+static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+extern "C" fn on_sigint(_: libc::c_int) {
+    STOP.store(true, std::sync::atomic::Ordering::SeqCst);
 }
 
 impl Observer for Bar {
@@ -37,14 +45,21 @@ impl Observer for Bar {
             0.95 * self.l1 + 0.05 * r.l1
         };
         // PSNR of the running L1 would mislead; show the photometric terms and the size.
+        let psnr = self.psnr.map_or("–".into(), |p| format!("{p:.2}"));
         self.bar.set_message(format!(
-            "L1 {:.4}  SSIM {:.3}  ins {:.3}  {} Gaussians",
-            self.l1, r.ssim, r.instance, r.gaussians
+            "L1 {:.4}  PSNR {psnr} dB (held out)  ins {:.3}  {} Gaussians",
+            self.l1, r.instance, r.gaussians
         ));
         self.bar.set_position(r.step as u64 + 1);
     }
     fn note(&mut self, line: &str) {
         self.bar.suspend(|| eprintln!("{line}"));
+    }
+    fn psnr(&mut self, db: f64) {
+        self.psnr = Some(db);
+    }
+    fn should_stop(&mut self) -> bool {
+        STOP.load(std::sync::atomic::Ordering::SeqCst)
     }
 }
 
@@ -77,7 +92,16 @@ pub fn run(args: Args) -> Result<()> {
         ProgressStyle::with_template("stage 1 {bar:30} {pos}/{len} {per_sec} {msg}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    let mut obs = Bar { bar, l1: 0.0 };
+    let mut obs = Bar {
+        bar,
+        l1: 0.0,
+        psnr: None,
+    };
+    // Ctrl-C checkpoints the run and stops it cleanly (`--resume` continues).
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, on_sigint as *const () as libc::sighandler_t);
+    }
     let m = fit(&cfg, args.resume, ctx, &mut obs)?;
     obs.bar.finish_and_clear();
     println!(

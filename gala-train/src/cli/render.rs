@@ -10,8 +10,12 @@ use crate::{Error, Result};
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// A standard 3DGS PLY to render.
-    #[arg(long, conflicts_with = "points")]
+    #[arg(long, conflicts_with_all = ["points", "run"])]
     pub ply: Option<PathBuf>,
+    /// A trained run directory (`gala-train fit --out RUN`), rendered with its live,
+    /// view-dependent decoders.
+    #[arg(long, conflicts_with = "points")]
+    pub run: Option<PathBuf>,
     /// Instead of a PLY: a point cloud rendered as isotropic Gaussians — a gsplat-style
     /// `.npz` (`means3d`, `colors`, optional `viewmats`/`Ks`/`width`/`height`) or a COLMAP
     /// model / scene directory (its `points3D`).
@@ -34,7 +38,7 @@ pub struct Args {
     #[arg(long)]
     pub cpu: bool,
     /// Render at 1/N resolution (COLMAP's images_N convention).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, alias = "images-scale", default_value_t = 1)]
     pub downscale: u32,
     /// Render only the first N cameras.
     #[arg(long)]
@@ -60,6 +64,19 @@ fn parse_rgb(s: &str) -> std::result::Result<[f32; 3], String> {
 
 /// Runs `gala-train render`.
 pub fn run(args: Args) -> Result<()> {
+    if let Some(run) = &args.run {
+        let cams = run_cameras(&args)?;
+        let files = crate::fit::render_run(
+            run,
+            &cams,
+            &args.out,
+            args.format,
+            args.background,
+            crate::gpu::Context::new()?,
+        )?;
+        eprintln!("wrote {} images to {}", files.len(), args.out.display());
+        return Ok(());
+    }
     let (g, stored_cams) = match (&args.ply, &args.points) {
         (Some(p), None) => (crate::data::ply::read_ply(p)?, vec![]),
         (None, Some(p)) => {
@@ -108,4 +125,28 @@ pub fn run(args: Args) -> Result<()> {
     )?;
     eprintln!("wrote {} images to {}", files.len(), args.out.display());
     Ok(())
+}
+
+/// The cameras of `render --run`: `--cameras` (or the run's own scene), downscaled.
+fn run_cameras(args: &Args) -> Result<Vec<crate::Camera>> {
+    let src = match (&args.cameras, &args.run) {
+        (Some(c), _) => c.clone(),
+        (None, Some(run)) => {
+            let text = std::fs::read_to_string(run.join("config.json")).map_err(|_| {
+                Error::invalid(format!("{} is not a run (no config.json)", run.display()))
+            })?;
+            let cfg: crate::fit::FitConfig = serde_json::from_str(&text)
+                .map_err(|e| Error::invalid(format!("{}: {e}", run.display())))?;
+            cfg.scene
+        }
+        _ => return Err(Error::invalid("no cameras: give --cameras")),
+    };
+    let mut cams = crate::data::cameras::load_cameras(&src)?;
+    if let Some(n) = args.max_views {
+        cams.truncate(n);
+    }
+    if args.downscale == 0 {
+        return Err(Error::invalid("--downscale must be at least 1"));
+    }
+    Ok(cams.iter().map(|c| c.downscaled(args.downscale)).collect())
 }

@@ -219,7 +219,7 @@ fn work(ctx: &Context, d: &Decoders, dims: &DecodeDims) -> Result<Work> {
 
 impl Stage1Trainer {
     /// A trainer for `anchors` (from [`super::anchors::init_anchors`] or a checkpoint) over
-    /// `views` (uploaded once). `extent` is the scene radius (offsets' learning rate scale),
+    /// `views` (uploaded once; none for a model that only renders). `extent` is the scene radius (offsets' learning rate scale),
     /// `voxel` the anchor grid cell.
     pub fn new(
         ctx: Context,
@@ -231,9 +231,6 @@ impl Stage1Trainer {
         seed: u64,
     ) -> Result<Stage1Trainer> {
         cfg.validate()?;
-        if views.is_empty() {
-            return Err(Error::invalid("no training views"));
-        }
         let decoders = Decoders::new(cfg)?;
         let init = decoders.init(seed)?;
         let mlp_params = ctx.upload(&init)?;
@@ -327,7 +324,7 @@ impl Stage1Trainer {
     /// Index of the view trained at `step`: a fresh permutation of the views per epoch,
     /// determined by the seed and the epoch (so a resumed run sees the same order).
     pub fn view_at(&self, step: u32) -> usize {
-        let n = self.targets.len();
+        let n = self.targets.len().max(1);
         let epoch = step as usize / n;
         let mut order: Vec<usize> = (0..n).collect();
         let mut rng = Rng::fork(self.seed, 0x7a11 ^ epoch as u64);
