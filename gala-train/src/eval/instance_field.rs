@@ -58,7 +58,7 @@ mod tests {
 
     #[test]
     fn separated_and_collapsed_fields() {
-        let ids: Vec<i32> = (0..400).map(|p| (p / 100) as i32).collect();
+        let ids: Vec<i32> = (0..400).map(|p| p / 100).collect();
         // One axis per instance: within 1, across 0.
         let sep: Vec<f32> = (0..400)
             .flat_map(|p| (0..4).map(move |c| if c == p / 100 { 1.0 } else { 0.0 }))
