@@ -200,7 +200,7 @@ fn fit_learns_resumes_and_rejects_bad_input() {
     let rdir = dir.join("render");
     let files = gala_train::fit::render_run(
         &base.out,
-        &[v.camera.clone()],
+        std::slice::from_ref(&v.camera),
         &rdir,
         gala_train::raster::pipeline::ImageFormat::Npy,
         [0.0; 3],
