@@ -24,11 +24,10 @@ use crate::gpu::Context;
 use crate::model::eval::{evaluate, EvalOptions};
 use crate::model::ModelSpec;
 use crate::raster::pipeline::{encode_png, GpuRasterizer};
-use crate::raster::points::{gaussians_from_points, read_colmap_points};
-use crate::raster::reference::OutputGrads;
+use crate::raster::points::read_colmap_points;
 use crate::synth::{self, rng::Rng, SynthConfig};
-use crate::train::head::Adam;
-use crate::train::instance::{instance_loss_grad, prototypes};
+use crate::fit::{fit_run, FitConfig};
+use crate::train::stage1::config::Stage1Config;
 use crate::train::stage2::{head_to_safetensors, train_stage2, Stage2Config, Stage2View};
 use crate::{Camera, Error, Gaussians, Result};
 use gala_formats::Precision;
@@ -46,8 +45,8 @@ pub struct DemoOptions {
     pub out: PathBuf,
     /// Scene and training seed.
     pub seed: u64,
-    /// Instance-field steps (one view each).
-    pub instance_steps: u32,
+    /// Stage-1 steps (Scaffold-GS + instance field, one view each).
+    pub stage1_steps: u32,
     /// Pixels sampled per instance step (GALA: 8192).
     pub instance_pixels: u32,
     /// Stage-2 steps.
@@ -67,7 +66,7 @@ impl Default for DemoOptions {
         DemoOptions {
             out: PathBuf::from("demo-out"),
             seed: 0,
-            instance_steps: 400,
+            stage1_steps: 800,
             instance_pixels: 8192,
             stage2_steps: 300,
             stage2_batch: 1024,
@@ -89,6 +88,11 @@ pub struct DemoReport {
     pub views: (usize, usize),
     /// Instance loss, mean of the first and last 10% of steps.
     pub instance_loss: (f32, f32),
+    /// Stage 1's held-out PSNR (dB) on the labelled views.
+    pub stage1_psnr: f64,
+    /// Stage 1's instance field on the labelled views: mean cosine within / across
+    /// ground-truth instances.
+    pub instance_cos: Option<(f64, f64)>,
     /// Stage-2 loss, mean of the first and last 10% of steps.
     pub stage2_loss: (f64, f64),
     /// LERF-OVS 2D on the held-out labelled views, f32 model.
@@ -170,10 +174,6 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
     );
 
     let pts = read_colmap_points(&scene_dir)?;
-    let mut g = gaussians_from_points(&pts, 0.8, 0.9)?;
-    let mut rng = Rng::fork(opts.seed, 0xfea7);
-    g.feature_dim = D_INS as u32;
-    g.features = (0..g.len() * D_INS).map(|_| rng.normal()).collect();
     let embeddings = Embeddings::load(scene_dir.join("embeddings.json"))?;
     let labels = crate::data::lerf::read_label_dir(scene_dir.join("label"))?;
     let (views, table) = load_views(&scene_dir, &pts.cameras, &labels)?;
@@ -187,55 +187,52 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
     }
 
     lap(0);
-    let mut gpu = GpuRasterizer::new(ctx);
+    // Stage 1 (Scaffold-GS + instance field) with the labelled views held out.
+    let run = out.join("run");
+    if run.join("config.json").is_file() {
+        // The demo's own intermediate run from an earlier demo in this folder.
+        std::fs::remove_dir_all(&run).map_err(|e| Error::io(&run, e))?;
+    }
+    let holdout = out.join("holdout.txt");
+    let names: Vec<&str> = held.iter().map(|v| v.cam.name.as_str()).collect();
+    write_atomic(&holdout, names.join("\n").as_bytes())?;
+    let fit_cfg = FitConfig {
+        scene: scene_dir.clone(),
+        out: run.clone(),
+        stage1_only: true,
+        holdout_every: None,
+        holdout: Some(holdout),
+        images_scale: 1,
+        background: [0.0; 3],
+        seed: opts.seed,
+        stage1: Stage1Config {
+            iterations: opts.stage1_steps,
+            instance_pixels: opts.instance_pixels,
+            eval_every: (opts.stage1_steps / 4).max(1),
+            checkpoint_every: 0,
+            ..Default::default()
+        },
+    };
+    let mut obs = DemoObserver {
+        bar: bar(opts.stage1_steps as u64, "stage 1"),
+        instance: Vec::new(),
+    };
+    let (fit_metrics, trainer) = fit_run(&fit_cfg, false, ctx, &mut obs)?;
+    obs.bar.finish();
+    let inst_losses = obs.instance;
+    let g = crate::data::ply::read_ply(run.join("point_cloud.ply"))?;
+    if g.feature_dim as usize != D_INS {
+        return Err(Error::invalid("demo: the baked run has no instance features"));
+    }
+    let mut gpu = GpuRasterizer::new(trainer.into_context());
     let device = gpu.ctx().info().name.clone();
-    eprintln!("vulkan device: {device}; {} Gaussians", g.len());
+    eprintln!(
+        "vulkan device: {device}; stage 1: held-out PSNR {:.2} dB, {} baked Gaussians",
+        fit_metrics.psnr,
+        g.len()
+    );
     let renders = out.join("renders");
     write_rgb_renders(&mut gpu, &g, &views, &renders)?;
-
-    // Instance field through the GPU rasterizer.
-    let pb = bar(opts.instance_steps as u64, "instance");
-    let mut adam = Adam::new(g.features.len(), 0.02);
-    let mut inst_losses = Vec::new();
-    for step in 0..opts.instance_steps {
-        let v = train[step as usize % train.len()];
-        let scene = gpu.upload(&g)?;
-        let img = gpu.render(&scene, &v.cam, [0.0; 3])?;
-        let (sampled, ids) = crate::train::instance::sample_masked_pixels(
-            &v.mask_ids,
-            opts.instance_pixels as usize,
-            &mut rng,
-        );
-        let feats: Vec<f32> = sampled
-            .iter()
-            .flat_map(|&p| img.features[p * D_INS..(p + 1) * D_INS].iter().copied())
-            .collect();
-        let pr = prototypes(&feats, &ids, D_INS);
-        let (loss, grad) = instance_loss_grad(&feats, D_INS, &pr);
-        let mut dimg = vec![0f32; img.features.len()];
-        for (s, &p) in sampled.iter().enumerate() {
-            for i in 0..D_INS {
-                dimg[p * D_INS + i] += grad[s * D_INS + i];
-            }
-        }
-        let og = OutputGrads {
-            color: &[],
-            features: &dimg,
-            depth: &[],
-            alpha: &[],
-        };
-        let pg = gpu.backward(&scene, &og, true)?;
-        if pg.features.iter().any(|x| !x.is_finite()) {
-            return Err(Error::invalid(format!(
-                "instance step {step}: non-finite gradient"
-            )));
-        }
-        adam.step(&mut g.features, &pg.features);
-        inst_losses.push(loss as f64);
-        pb.set_message(format!("loss {loss:.3}"));
-        pb.inc(1);
-    }
-    pb.finish();
     let instance_loss = ends(&inst_losses);
     lap(1);
 
@@ -372,6 +369,8 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
         gaussians: g.len(),
         views: (train.len(), held.len()),
         instance_loss: (instance_loss.0 as f32, instance_loss.1 as f32),
+        stage1_psnr: fit_metrics.psnr,
+        instance_cos: fit_metrics.instance_cos,
         stage2_loss,
         miou: metrics[0].miou,
         macc: metrics[0].macc,
@@ -595,6 +594,25 @@ fn load_views(
         });
     }
     Ok((views, table))
+}
+
+/// Collects stage 1's instance losses and draws its bar.
+struct DemoObserver {
+    bar: ProgressBar,
+    instance: Vec<f64>,
+}
+
+impl crate::fit::Observer for DemoObserver {
+    fn step(&mut self, r: &crate::train::stage1::trainer::StepReport, _total: u32) {
+        self.instance.push(r.instance as f64);
+        self.bar.set_message(format!("L1 {:.4} ins {:.1}", r.l1, r.instance));
+        self.bar.inc(1);
+    }
+    fn note(&mut self, line: &str) {
+        if !line.contains("+0 anchors") {
+            self.bar.suspend(|| eprintln!("{line}"));
+        }
+    }
 }
 
 fn write_rgb_renders(

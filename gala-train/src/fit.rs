@@ -258,6 +258,17 @@ pub fn fit(
     ctx: Context,
     obs: &mut dyn Observer,
 ) -> Result<FitMetrics> {
+    fit_run(cfg, resume, ctx, obs).map(|(m, _)| m)
+}
+
+/// [`fit`], also returning the trained model (its context comes back with
+/// [`Stage1Trainer::into_context`]).
+pub fn fit_run(
+    cfg: &FitConfig,
+    resume: bool,
+    ctx: Context,
+    obs: &mut dyn Observer,
+) -> Result<(FitMetrics, Stage1Trainer)> {
     cfg.stage1.validate()?;
     let run = RunDir {
         root: cfg.out.clone(),
@@ -369,7 +380,7 @@ pub fn fit(
     write_json_atomic(&run.metrics(), &metrics)?;
     let ply = crate::train::stage1::bake::bake(&mut trainer, &views, cfg.background)?;
     crate::data::ply::write_ply(run.ply(), &ply)?;
-    Ok(metrics)
+    Ok((metrics, trainer))
 }
 
 /// Mean PSNR of the held-out views (the first training view when there are none), for

@@ -14,7 +14,7 @@ fn demo_pipeline_learns_and_quantizes() {
     let opts = DemoOptions {
         out: dir.clone(),
         seed: 3,
-        instance_steps: 160,
+        stage1_steps: 300,
         instance_pixels: 4096,
         stage2_steps: 160,
         stage2_batch: 512,

@@ -12,9 +12,9 @@ pub struct Args {
     /// Scene and training seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Instance-field steps (one view each).
-    #[arg(long, default_value_t = DemoOptions::default().instance_steps)]
-    pub instance_steps: u32,
+    /// Stage-1 steps (Scaffold-GS + instance field, one view each).
+    #[arg(long, default_value_t = DemoOptions::default().stage1_steps)]
+    pub stage1_steps: u32,
     /// Stage-2 steps.
     #[arg(long, default_value_t = DemoOptions::default().stage2_steps)]
     pub stage2_steps: u32,
@@ -28,7 +28,7 @@ pub fn run(args: Args) -> crate::Result<()> {
     let opts = DemoOptions {
         out: args.out,
         seed: args.seed,
-        instance_steps: args.instance_steps,
+        stage1_steps: args.stage1_steps,
         stage2_steps: args.stage2_steps,
         stage2_batch: args.stage2_batch,
         ..Default::default()

@@ -387,6 +387,11 @@ impl GpuRasterizer {
         &self.ctx
     }
 
+    /// Gives the context back (the workspace is freed).
+    pub fn into_context(self) -> Context {
+        self.ctx
+    }
+
     /// Device bytes of the per-frame workspace (excluding the scene).
     pub fn workspace_bytes(&self) -> u64 {
         let w = &self.ws;

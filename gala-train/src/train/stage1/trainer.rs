@@ -292,6 +292,12 @@ impl Stage1Trainer {
     pub fn ctx(&self) -> &Context {
         self.raster.ctx()
     }
+
+    /// Gives the context back (the model's device buffers are freed).
+    pub fn into_context(self) -> Context {
+        let Stage1Trainer { raster, .. } = self;
+        raster.into_context()
+    }
     /// Steps taken.
     pub fn step(&self) -> u32 {
         self.step
