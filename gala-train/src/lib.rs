@@ -16,6 +16,7 @@ pub mod gpu;
 pub mod model;
 pub mod raster;
 pub mod synth;
+pub mod text;
 pub mod train;
 
 pub use camera::Camera;

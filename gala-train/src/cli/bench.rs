@@ -14,6 +14,29 @@ pub enum Command {
     Raster(RasterArgs),
     /// The GPU radix sort (both kernel variants) vs a stable CPU sort.
     Sort(SortArgs),
+    /// The native CLIP text tower at ViT-B-16's shape: ms per phrase, one and all threads,
+    /// vs the naive forward and the FLOP bound.
+    Text(TextArgs),
+}
+
+/// Flags of `gala-train bench text`.
+#[derive(clap::Args, Debug)]
+pub struct TextArgs {
+    /// Tokens per phrase, SOT and EOT included (comma-separated).
+    #[arg(long, default_value = "5,77", value_delimiter = ',')]
+    pub tokens: Vec<usize>,
+    /// Phrases per forward call.
+    #[arg(long, default_value_t = 1)]
+    pub batch: usize,
+    /// Timed repetitions (the best is reported).
+    #[arg(long, default_value_t = 5)]
+    pub iters: usize,
+    /// Skip the naive forward.
+    #[arg(long)]
+    pub no_naive: bool,
+    /// Also write the rows as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
 }
 
 /// Flags of `gala-train bench sort`.
@@ -90,6 +113,15 @@ fn parse_res(s: &str) -> std::result::Result<(u32, u32), String> {
 /// Runs `gala-train bench ...`.
 pub fn run(cmd: Command) -> Result<()> {
     match cmd {
+        Command::Text(a) => {
+            let rows = crate::text::bench::run(&a.tokens, a.batch, a.iters, !a.no_naive)?;
+            if let Some(p) = a.json {
+                let s = serde_json::to_string_pretty(&rows)
+                    .map_err(|e| Error::invalid(format!("json: {e}")))?;
+                crate::error::write_atomic(&p, s.as_bytes())?;
+            }
+            Ok(())
+        }
         Command::Sort(a) => {
             let ctx = crate::gpu::Context::new()?;
             for &n in &a.sizes {

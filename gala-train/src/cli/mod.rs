@@ -9,6 +9,7 @@ pub mod model;
 pub mod render;
 pub mod scene;
 pub mod synth;
+pub mod text;
 
 /// GALA: open-vocabulary Gaussian splatting — train, export, query, evaluate.
 #[derive(Parser, Debug)]
@@ -40,6 +41,9 @@ pub enum Command {
     Bench(bench::Command),
     /// The embedded default job, end to end on the CPU.
     Demo(demo::Args),
+    /// The native OpenCLIP text encoder: tokenize, embed.
+    #[command(subcommand)]
+    Text(text::Command),
 }
 
 /// Runs a parsed command line.
@@ -52,5 +56,6 @@ pub fn run(cli: Cli) -> crate::Result<()> {
         Command::Eval(c) => eval::run(c),
         Command::Bench(c) => bench::run(c),
         Command::Demo(a) => demo::run(a),
+        Command::Text(c) => text::run(c),
     }
 }

@@ -1,0 +1,138 @@
+//! `gala-train bench text`: ms per phrase at a tower's real shape with random weights, one
+//! thread and all threads, against the naive forward and the FLOP bound in the same run.
+
+use super::model::{forward_naive, RawWeights, Scratch, TextConfig, TextTower};
+use super::tokenizer::{EOT, SOT};
+use crate::{Error, Result};
+use std::time::Instant;
+
+/// One measured case.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct TextBenchRow {
+    /// Tokens per phrase (SOT and EOT included).
+    pub tokens: usize,
+    /// Phrases per forward call.
+    pub batch: usize,
+    /// Rayon threads.
+    pub threads: usize,
+    /// Best ms per phrase, blocked kernel.
+    pub ms_per_phrase: f64,
+    /// ms per phrase of the naive forward (one thread; measured once per length).
+    pub naive_ms_per_phrase: Option<f64>,
+    /// FLOP-bound ms per phrase at the measured peak × threads.
+    pub flop_bound_ms: f64,
+    /// Achieved GFLOP/s.
+    pub gflops: f64,
+}
+
+/// Floating-point operations of one forward over `n` tokens (matrix products, attention).
+pub fn flops(cfg: &TextConfig, n: usize) -> f64 {
+    let (w, m, l) = (cfg.width as f64, cfg.mlp as f64, cfg.layers as f64);
+    let n = n as f64;
+    let per_layer = 2.0 * n * (4.0 * w * w + 2.0 * w * m) + 2.0 * n * (n + 1.0) * w;
+    l * per_layer + 2.0 * w * cfg.embed_dim as f64
+}
+
+fn best_ms(iters: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    let mut best = f64::INFINITY;
+    f()?; // warm-up
+    for _ in 0..iters.max(1) {
+        let t = Instant::now();
+        f()?;
+        best = best.min(t.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok(best)
+}
+
+/// Runs the benchmark and prints a table.
+pub fn run(lengths: &[usize], batch: usize, iters: usize, naive: bool) -> Result<Vec<TextBenchRow>> {
+    let cfg = TextConfig::vit_b_16();
+    let raw = RawWeights::random(&cfg, 7);
+    let tower = TextTower::new(&raw);
+    let simd = gala_infer::Simd::detect();
+    let (ops, chk) = simd.peak_probe(20_000_000);
+    let t = Instant::now();
+    let (ops2, chk2) = simd.peak_probe(20_000_000);
+    let peak1 = ops2 as f64 / t.elapsed().as_secs_f64() / 1e9;
+    let all = rayon::current_num_threads();
+    println!(
+        "text tower ViT-B-16 shape (W {}, {} layers, MLP {}), random weights; kernel {}; \
+         one-core FMA peak {peak1:.1} GFLOP/s (probe {}); {all} threads available",
+        cfg.width,
+        cfg.layers,
+        cfg.mlp,
+        tower.kernel().name(),
+        (ops + ops2) as f32 + chk * 0.0 + chk2 * 0.0
+    );
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .map_err(|e| Error::invalid(format!("thread pool: {e}")))?;
+    let mut rng = crate::synth::rng::Rng::new(3);
+    let mut rows = Vec::new();
+    println!("tokens batch threads  ms/phrase  naive ms  FLOP-bound ms  GFLOP/s");
+    for &n in lengths {
+        if !(2..=cfg.context).contains(&n) {
+            return Err(Error::invalid(format!("--tokens: {n} outside 2..={}", cfg.context)));
+        }
+        let seq: Vec<Vec<u32>> = (0..batch.max(1))
+            .map(|_| {
+                let mut s = vec![SOT];
+                s.extend((0..n - 2).map(|_| rng.below(SOT as usize) as u32));
+                s.push(EOT);
+                s
+            })
+            .collect();
+        let seqs: Vec<&[u32]> = seq.iter().map(Vec::as_slice).collect();
+        let e = cfg.embed_dim;
+        let mut out = vec![0f32; seqs.len() * e];
+        let naive_ms = if naive {
+            let t = Instant::now();
+            let v = forward_naive(&raw, seqs[0]);
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            let mut s = Scratch::default();
+            tower.forward_batch(&seqs, &mut s, &mut out)?;
+            let diff = v.iter().zip(&out[..e]).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            if diff > 1e-4 {
+                return Err(Error::invalid(format!("blocked and naive forwards differ by {diff}")));
+            }
+            Some(ms)
+        } else {
+            None
+        };
+        for threads in [1, all] {
+            let mut s = Scratch::default();
+            let mut go = || tower.forward_batch(&seqs, &mut s, &mut out);
+            let ms = if threads == 1 {
+                one.install(|| best_ms(iters, &mut go))?
+            } else {
+                best_ms(iters, &mut go)?
+            } / seqs.len() as f64;
+            let f = flops(&cfg, n);
+            let row = TextBenchRow {
+                tokens: n,
+                batch: seqs.len(),
+                threads,
+                ms_per_phrase: ms,
+                naive_ms_per_phrase: naive_ms,
+                flop_bound_ms: f / (peak1 * 1e9 * threads as f64) * 1e3,
+                gflops: f / (ms * 1e-3) / 1e9,
+            };
+            println!(
+                "{:>6} {:>5} {:>7} {:>10.2} {:>9} {:>14.2} {:>8.1}",
+                row.tokens,
+                row.batch,
+                row.threads,
+                row.ms_per_phrase,
+                row.naive_ms_per_phrase.map_or("-".into(), |v| format!("{v:.1}")),
+                row.flop_bound_ms,
+                row.gflops
+            );
+            rows.push(row);
+            if all == 1 {
+                break;
+            }
+        }
+    }
+    Ok(rows)
+}

@@ -1,0 +1,217 @@
+//! `C = A·Wᵀ + b` for the text tower: `A` is `[m, k]` activations (m = tokens, small),
+//! `W` is a PyTorch `[n, k]` weight packed once at load into 16-column panels
+//! (`[⌈n/16⌉][k][16]`, zero-padded), so each panel is one contiguous stream.
+//!
+//! The kernel keeps a 6×16 tile of `C` in twelve AVX2 registers and adds one rank-1 update
+//! per `k` (two panel loads, six broadcasts, twelve FMAs). Panels are split across the
+//! rayon pool. AVX2+FMA is chosen at run time from `gala_infer::simd::Simd::detect`'s CPUID
+//! check; the portable kernel is the same loop in plain Rust (and the reference).
+#![allow(unsafe_code)]
+
+use rayon::prelude::*;
+
+/// Columns per panel.
+pub const NR: usize = 16;
+/// Rows of `A` per register tile.
+const MR: usize = 6;
+/// Panels per parallel task.
+const PANELS_PER_TASK: usize = 4;
+
+/// A weight matrix packed into column panels.
+#[derive(Clone, Debug)]
+pub struct Packed {
+    /// Output columns (`W`'s rows).
+    pub n: usize,
+    /// Reduction length (`W`'s columns).
+    pub k: usize,
+    data: Vec<f32>,
+}
+
+impl Packed {
+    /// Packs row-major `w` (`[n, k]`, PyTorch `Linear.weight`).
+    pub fn from_rows(w: &[f32], n: usize, k: usize) -> Self {
+        assert_eq!(w.len(), n * k, "weight size");
+        let panels = n.div_ceil(NR);
+        let mut data = vec![0f32; panels * k * NR];
+        for j in 0..n {
+            let (p, c) = (j / NR, j % NR);
+            let dst = &mut data[p * k * NR..][..k * NR];
+            for (kk, &v) in w[j * k..][..k].iter().enumerate() {
+                dst[kk * NR + c] = v;
+            }
+        }
+        Packed { n, k, data }
+    }
+
+    fn panel(&self, p: usize) -> &[f32] {
+        &self.data[p * self.k * NR..][..self.k * NR]
+    }
+}
+
+/// Which kernel runs the tiles.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kernel {
+    /// Plain Rust (no FMA).
+    Portable,
+    /// AVX2 + FMA; only constructed after the CPU check.
+    #[cfg(target_arch = "x86_64")]
+    Avx2Fma,
+}
+
+impl Kernel {
+    /// The fastest kernel this CPU supports.
+    pub fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if gala_infer::Simd::detect().name() == "avx2+fma" {
+                return Kernel::Avx2Fma;
+            }
+        }
+        Kernel::Portable
+    }
+
+    /// Short name for reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernel::Portable => "portable",
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx2Fma => "avx2+fma",
+        }
+    }
+}
+
+/// `c[m, n] = a[m, k] · wᵀ + bias` (`c` row-major, overwritten).
+pub fn gemm(kernel: Kernel, a: &[f32], m: usize, w: &Packed, bias: &[f32], c: &mut [f32]) {
+    let (n, k) = (w.n, w.k);
+    assert!(a.len() >= m * k && c.len() >= m * n && bias.len() == n, "gemm sizes");
+    let panels = n.div_ceil(NR);
+    let tasks = panels.div_ceil(PANELS_PER_TASK);
+    let run = |t: usize| -> Vec<f32> {
+        let p0 = t * PANELS_PER_TASK;
+        let np = PANELS_PER_TASK.min(panels - p0);
+        // Tile-major scratch: [np][m][NR].
+        let mut out = vec![0f32; np * m * NR];
+        for q in 0..np {
+            let panel = w.panel(p0 + q);
+            let dst = &mut out[q * m * NR..][..m * NR];
+            let mut r = 0;
+            while r < m {
+                let rows = MR.min(m - r);
+                tile(kernel, &a[r * k..], k, rows, panel, &mut dst[r * NR..]);
+                r += rows;
+            }
+        }
+        out
+    };
+    let blocks: Vec<Vec<f32>> = if m * n * k >= 1 << 18 && rayon::current_num_threads() > 1 {
+        (0..tasks).into_par_iter().map(run).collect()
+    } else {
+        (0..tasks).map(run).collect()
+    };
+    for (t, blk) in blocks.iter().enumerate() {
+        let p0 = t * PANELS_PER_TASK;
+        for (q, tilebuf) in blk.chunks_exact(m * NR).enumerate() {
+            let j0 = (p0 + q) * NR;
+            let cols = NR.min(n - j0);
+            for i in 0..m {
+                let src = &tilebuf[i * NR..][..cols];
+                let dst = &mut c[i * n + j0..][..cols];
+                for ((d, s), b) in dst.iter_mut().zip(src).zip(&bias[j0..j0 + cols]) {
+                    *d = s + b;
+                }
+            }
+        }
+    }
+}
+
+/// `rows` (≤ MR) rows of `a` (stride `k`) times one panel into `out` (`[rows][NR]`).
+fn tile(kernel: Kernel, a: &[f32], k: usize, rows: usize, panel: &[f32], out: &mut [f32]) {
+    assert!(rows <= MR && a.len() >= (rows - 1) * k + k && panel.len() >= k * NR);
+    assert!(out.len() >= rows * NR);
+    match kernel {
+        Kernel::Portable => tile_portable(a, k, rows, panel, out),
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `Avx2Fma` is only constructed after the CPUID/XGETBV check; the slice
+        // lengths were asserted above and the kernel reads/writes only within them.
+        Kernel::Avx2Fma => unsafe {
+            match rows {
+                1 => x86::tile::<1>(a, k, panel, out),
+                2 => x86::tile::<2>(a, k, panel, out),
+                3 => x86::tile::<3>(a, k, panel, out),
+                4 => x86::tile::<4>(a, k, panel, out),
+                5 => x86::tile::<5>(a, k, panel, out),
+                _ => x86::tile::<6>(a, k, panel, out),
+            }
+        },
+    }
+}
+
+fn tile_portable(a: &[f32], k: usize, rows: usize, panel: &[f32], out: &mut [f32]) {
+    let mut acc = [[0f32; NR]; MR];
+    for kk in 0..k {
+        let b = &panel[kk * NR..][..NR];
+        for r in 0..rows {
+            let av = a[r * k + kk];
+            for (x, &bv) in acc[r].iter_mut().zip(b) {
+                *x += av * bv;
+            }
+        }
+    }
+    for r in 0..rows {
+        out[r * NR..][..NR].copy_from_slice(&acc[r]);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::NR;
+    use core::arch::x86_64::*;
+
+    /// # Safety
+    /// AVX2 and FMA must be available; `a` holds `R` rows of stride `k`, `panel` `k·NR`
+    /// values and `out` `R·NR` (checked by the caller).
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn tile<const R: usize>(a: &[f32], k: usize, panel: &[f32], out: &mut [f32]) {
+        let ap = a.as_ptr();
+        let bp = panel.as_ptr();
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        for kk in 0..k {
+            let b0 = _mm256_loadu_ps(bp.add(kk * NR));
+            let b1 = _mm256_loadu_ps(bp.add(kk * NR + 8));
+            for r in 0..R {
+                let av = _mm256_broadcast_ss(&*ap.add(r * k + kk));
+                acc[r][0] = _mm256_fmadd_ps(av, b0, acc[r][0]);
+                acc[r][1] = _mm256_fmadd_ps(av, b1, acc[r][1]);
+            }
+        }
+        let op = out.as_mut_ptr();
+        for r in 0..R {
+            _mm256_storeu_ps(op.add(r * NR), acc[r][0]);
+            _mm256_storeu_ps(op.add(r * NR + 8), acc[r][1]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn matches_naive() {
+        let (m, n, k) = (13, 37, 29);
+        let a: Vec<f32> = (0..m * k).map(|i| ((i * 7 % 11) as f32 - 5.0) * 0.1).collect();
+        let w: Vec<f32> = (0..n * k).map(|i| ((i * 5 % 13) as f32 - 6.0) * 0.1).collect();
+        let b: Vec<f32> = (0..n).map(|i| i as f32 * 0.01).collect();
+        let p = Packed::from_rows(&w, n, k);
+        for kern in [Kernel::Portable, Kernel::detect()] {
+            let mut c = vec![0f32; m * n];
+            gemm(kern, &a, m, &p, &b, &mut c);
+            for i in 0..m {
+                for j in 0..n {
+                    let r: f32 = (0..k).map(|t| a[i * k + t] * w[j * k + t]).sum::<f32>() + b[j];
+                    assert!((c[i * n + j] - r).abs() < 1e-4, "{kern:?} {i} {j}");
+                }
+            }
+        }
+    }
+}
