@@ -1,7 +1,7 @@
 //! open_clip's `SimpleTokenizer` (the OpenAI CLIP BPE): clean, split, byte-level BPE.
 //!
 //! Steps, in open_clip's order: the ftfy fixes listed in `docs/text.md` (HTML entities
-//! when the text has no `<`, Latin ligatures, full/half width, curly quotes, control
+//! when the text has no `<`, terminal escapes, Latin ligatures, full/half width, curly quotes, control
 //! characters), `html.unescape` twice, whitespace runs → one space, trim, lowercase; then
 //! the pattern `<start_of_text>|<end_of_text>|'s|'t|'re|'ve|'m|'ll|'d|\p{L}+|\p{N}|[^\s\p{L}\p{N}]+`
 //! splits words, each word's UTF-8 bytes go through GPT-2's byte→character map, and BPE
@@ -159,6 +159,7 @@ impl Tokenizer {
         if !t.contains('<') {
             t = self.unescape(&t, true);
         }
+        let t = remove_terminal_escapes(&t);
         let t: String = t
             .chars()
             .flat_map(|c| {
@@ -327,6 +328,28 @@ impl Tokenizer {
         }
         out.extend(w);
     }
+}
+
+/// ftfy's `remove_terminal_escapes`: drops `ESC [ (digits|;)* letter`.
+fn remove_terminal_escapes(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    let mut rest = s;
+    while let Some(p) = rest.find("\u{1b}[") {
+        out.push_str(&rest[..p]);
+        let tail = &rest[p + 2..];
+        let params = tail
+            .find(|c: char| !(c.is_ascii_digit() || c == ';'))
+            .unwrap_or(tail.len());
+        match tail[params..].chars().next() {
+            Some(c) if c.is_ascii_alphabetic() => rest = &tail[params + 1..],
+            _ => {
+                out.push_str("\u{1b}[");
+                rest = tail;
+            }
+        }
+    }
+    out.push_str(rest);
+    out
 }
 
 fn invalid_codepoint(n: u32) -> bool {
