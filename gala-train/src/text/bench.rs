@@ -21,8 +21,16 @@ pub struct TextBenchRow {
     pub naive_ms_per_phrase: Option<f64>,
     /// FLOP-bound ms per phrase at the measured peak × threads.
     pub flop_bound_ms: f64,
+    /// Weight bytes ÷ the one-core read bandwidth of the same kernel (ms per call).
+    pub memory_bound_ms: f64,
     /// Achieved GFLOP/s.
     pub gflops: f64,
+}
+
+/// Weights a forward reads once per call (matrix entries of all blocks and the projection).
+fn flops_weights(cfg: &TextConfig) -> f64 {
+    let (w, m) = (cfg.width as f64, cfg.mlp as f64);
+    cfg.layers as f64 * (4.0 * w * w + 2.0 * w * m) + w * cfg.embed_dim as f64
 }
 
 /// Floating-point operations of one forward over `n` tokens (matrix products, attention).
@@ -55,6 +63,12 @@ pub fn run(lengths: &[usize], batch: usize, iters: usize, naive: bool) -> Result
     let (ops2, chk2) = simd.peak_probe(20_000_000);
     let peak1 = ops2 as f64 / t.elapsed().as_secs_f64() / 1e9;
     let all = rayon::current_num_threads();
+    let weight_bytes = 4.0 * flops_weights(&cfg);
+    let gbs = super::gemm::read_bandwidth(tower.kernel(), weight_bytes as usize, 3);
+    println!(
+        "weights streamed per call: {:.0} MB; one-core read bandwidth {gbs:.1} GB/s",
+        weight_bytes / 1e6
+    );
     println!(
         "text tower ViT-B-16 shape (W {}, {} layers, MLP {}), random weights; kernel {}; \
          one-core FMA peak {peak1:.1} GFLOP/s (probe {}); {all} threads available",
@@ -70,7 +84,7 @@ pub fn run(lengths: &[usize], batch: usize, iters: usize, naive: bool) -> Result
         .map_err(|e| Error::invalid(format!("thread pool: {e}")))?;
     let mut rng = crate::synth::rng::Rng::new(3);
     let mut rows = Vec::new();
-    println!("tokens batch threads  ms/phrase  naive ms  FLOP-bound ms  GFLOP/s");
+    println!("tokens batch threads  ms/phrase  naive ms  FLOP-bound ms  memory-bound ms  GFLOP/s");
     for &n in lengths {
         if !(2..=cfg.context).contains(&n) {
             return Err(Error::invalid(format!("--tokens: {n} outside 2..={}", cfg.context)));
@@ -116,16 +130,18 @@ pub fn run(lengths: &[usize], batch: usize, iters: usize, naive: bool) -> Result
                 ms_per_phrase: ms,
                 naive_ms_per_phrase: naive_ms,
                 flop_bound_ms: f / (peak1 * 1e9 * threads as f64) * 1e3,
+                memory_bound_ms: weight_bytes / (gbs * 1e9) * 1e3 / seqs.len() as f64,
                 gflops: f / (ms * 1e-3) / 1e9,
             };
             println!(
-                "{:>6} {:>5} {:>7} {:>10.2} {:>9} {:>14.2} {:>8.1}",
+                "{:>6} {:>5} {:>7} {:>10.2} {:>9} {:>14.2} {:>16.2} {:>8.1}",
                 row.tokens,
                 row.batch,
                 row.threads,
                 row.ms_per_phrase,
                 row.naive_ms_per_phrase.map_or("-".into(), |v| format!("{v:.1}")),
                 row.flop_bound_ms,
+                row.memory_bound_ms,
                 row.gflops
             );
             rows.push(row);

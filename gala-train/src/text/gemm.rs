@@ -24,27 +24,33 @@ pub struct Packed {
     pub n: usize,
     /// Reduction length (`W`'s columns).
     pub k: usize,
-    data: Vec<f32>,
+    data: Vec<Line>,
 }
+
+/// One `k` step of a panel: 16 floats on their own 64-byte cache line (an unaligned
+/// panel would make every step touch two lines).
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+#[repr(C, align(64))]
+struct Line([f32; NR]);
 
 impl Packed {
     /// Packs row-major `w` (`[n, k]`, PyTorch `Linear.weight`).
     pub fn from_rows(w: &[f32], n: usize, k: usize) -> Self {
         assert_eq!(w.len(), n * k, "weight size");
         let panels = n.div_ceil(NR);
-        let mut data = vec![0f32; panels * k * NR];
+        let mut data = vec![Line([0.0; NR]); panels * k];
         for j in 0..n {
             let (p, c) = (j / NR, j % NR);
-            let dst = &mut data[p * k * NR..][..k * NR];
+            let dst = &mut data[p * k..][..k];
             for (kk, &v) in w[j * k..][..k].iter().enumerate() {
-                dst[kk * NR + c] = v;
+                dst[kk].0[c] = v;
             }
         }
         Packed { n, k, data }
     }
 
     fn panel(&self, p: usize) -> &[f32] {
-        &self.data[p * self.k * NR..][..self.k * NR]
+        bytemuck::cast_slice(&self.data[p * self.k..][..self.k])
     }
 }
 
@@ -124,6 +130,25 @@ pub fn gemm(kernel: Kernel, a: &[f32], m: usize, w: &Packed, bias: &[f32], c: &m
     }
 }
 
+/// Best-of-`reps` single-thread read bandwidth (GB/s) over `bytes` of packed lines: one
+/// 1-row tile over a panel of that size, i.e. this kernel's own load stream. It is the
+/// memory bound of a forward at small m, where every weight is read once per call.
+pub fn read_bandwidth(kernel: Kernel, bytes: usize, reps: usize) -> f64 {
+    let k = bytes.div_ceil(64).max(1);
+    let lines = vec![Line([1.0; NR]); k];
+    let panel: &[f32] = bytemuck::cast_slice(&lines);
+    let ones = vec![1.0f32; k];
+    let mut out = [0f32; NR];
+    let mut best = f64::INFINITY;
+    for _ in 0..reps.max(1) + 1 {
+        let t = std::time::Instant::now();
+        tile(kernel, &ones, k, 1, panel, &mut out);
+        best = best.min(t.elapsed().as_secs_f64());
+        assert_eq!(out[0], k as f32, "probe");
+    }
+    (k * 64) as f64 / best / 1e9
+}
+
 /// `rows` (≤ MR) rows of `a` (stride `k`) times one panel into `out` (`[rows][NR]`).
 fn tile(kernel: Kernel, a: &[f32], k: usize, rows: usize, panel: &[f32], out: &mut [f32]) {
     assert!(rows <= MR && a.len() >= (rows - 1) * k + k && panel.len() >= k * NR);
@@ -165,6 +190,7 @@ fn tile_portable(a: &[f32], k: usize, rows: usize, panel: &[f32], out: &mut [f32
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::NR;
+    const PREFETCH: usize = 16;
     use core::arch::x86_64::*;
 
     /// # Safety
@@ -176,6 +202,9 @@ mod x86 {
         let bp = panel.as_ptr();
         let mut acc = [[_mm256_setzero_ps(); 2]; R];
         for kk in 0..k {
+            // Panels are streamed once per call (from L3/DRAM at the small m of a phrase);
+            // ask for the line PREFETCH steps ahead (past the end: a harmless hint).
+            _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add((kk + PREFETCH) * NR) as *const i8);
             let b0 = _mm256_loadu_ps(bp.add(kk * NR));
             let b1 = _mm256_loadu_ps(bp.add(kk * NR + 8));
             for r in 0..R {
