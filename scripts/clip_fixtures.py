@@ -105,7 +105,7 @@ def tables(merges_path):
         t = one(chr(cp))
         if t != chr(cp):
             m.append((cp, t))
-    lines += ["", "/// ftfy %s's per-character fixes, composed in its order (Latin ligatures, character" % ftfy.__version__,
+    lines += ["/// ftfy %s's per-character fixes, composed in its order (Latin ligatures, character" % ftfy.__version__,
               "/// width, curly quotes, control characters): code point → replacement (empty: removed).",
               f"pub(super) const FTFY_CHAR_MAP: [(u32, &str); {len(m)}] = ["]
     for cp, t in m:

@@ -164,7 +164,10 @@ fn embeddings_match_open_clip() {
     let err = max_err(&got, &want);
     assert!(err < 1e-5, "max |Δ| = {err:e}");
     // One phrase at a time gives the same vectors as the stacked batch.
-    let single: Vec<Vec<f32>> = refs.iter().map(|t| enc.embed(&[t]).unwrap().remove(0)).collect();
+    let single: Vec<Vec<f32>> = refs
+        .iter()
+        .map(|t| enc.embed(&[t]).unwrap().remove(0))
+        .collect();
     assert!(max_err(&single, &want) < 1e-5);
     // The textbook forward agrees too.
     let bytes = weights_bytes();
@@ -288,7 +291,10 @@ fn bad_weights_are_one_line_errors() {
         assert!(e.contains(want), "{tag}: {e}");
     }
     // A missing directory / file is an IO error naming the path.
-    let e = TextEncoder::load("/nonexistent/clip").err().unwrap().to_string();
+    let e = TextEncoder::load("/nonexistent/clip")
+        .err()
+        .unwrap()
+        .to_string();
     assert!(e.starts_with("/nonexistent/clip: "), "{e}");
 }
 
@@ -304,7 +310,13 @@ fn cli_tokenize_embed_and_exit_codes() {
         .unwrap();
     assert!(out.status.success());
     let ids: Vec<Vec<u32>> = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(ids, vec![vec![49406, 320, 1125, 539, 320, 2368, 49407], vec![49406, 49407]]);
+    assert_eq!(
+        ids,
+        vec![
+            vec![49406, 320, 1125, 539, 320, 2368, 49407],
+            vec![49406, 49407]
+        ]
+    );
 
     let (texts, _, want) = expected();
     let dir = model_dir("cli", &weights_bytes(), Some(&config_text()));
@@ -316,7 +328,11 @@ fn cli_tokenize_embed_and_exit_codes() {
         .arg(&table)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let e = gala_train::data::embeddings::Embeddings::load(&table).unwrap();
     assert_eq!(e.dim, 24);
     assert_eq!(e.negatives, ["object", "things", "stuff", "texture"]);

@@ -53,14 +53,19 @@ fn best_ms(iters: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
 }
 
 /// Runs the benchmark and prints a table.
-pub fn run(lengths: &[usize], batch: usize, iters: usize, naive: bool) -> Result<Vec<TextBenchRow>> {
+pub fn run(
+    lengths: &[usize],
+    batch: usize,
+    iters: usize,
+    naive: bool,
+) -> Result<Vec<TextBenchRow>> {
     let cfg = TextConfig::vit_b_16();
     let raw = RawWeights::random(&cfg, 7);
     let tower = TextTower::new(&raw);
     let simd = gala_infer::Simd::detect();
-    let (ops, chk) = simd.peak_probe(20_000_000);
+    std::hint::black_box(simd.peak_probe(20_000_000));
     let t = Instant::now();
-    let (ops2, chk2) = simd.peak_probe(20_000_000);
+    let (ops2, _) = std::hint::black_box(simd.peak_probe(20_000_000));
     let peak1 = ops2 as f64 / t.elapsed().as_secs_f64() / 1e9;
     let all = rayon::current_num_threads();
     let weight_bytes = 4.0 * flops_weights(&cfg);
@@ -71,12 +76,11 @@ pub fn run(lengths: &[usize], batch: usize, iters: usize, naive: bool) -> Result
     );
     println!(
         "text tower ViT-B-16 shape (W {}, {} layers, MLP {}), random weights; kernel {}; \
-         one-core FMA peak {peak1:.1} GFLOP/s (probe {}); {all} threads available",
+         one-core FMA peak {peak1:.1} GFLOP/s; {all} threads available",
         cfg.width,
         cfg.layers,
         cfg.mlp,
         tower.kernel().name(),
-        (ops + ops2) as f32 + chk * 0.0 + chk2 * 0.0
     );
     let one = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
@@ -87,7 +91,10 @@ pub fn run(lengths: &[usize], batch: usize, iters: usize, naive: bool) -> Result
     println!("tokens batch threads  ms/phrase  naive ms  FLOP-bound ms  memory-bound ms  GFLOP/s");
     for &n in lengths {
         if !(2..=cfg.context).contains(&n) {
-            return Err(Error::invalid(format!("--tokens: {n} outside 2..={}", cfg.context)));
+            return Err(Error::invalid(format!(
+                "--tokens: {n} outside 2..={}",
+                cfg.context
+            )));
         }
         let seq: Vec<Vec<u32>> = (0..batch.max(1))
             .map(|_| {
@@ -106,9 +113,15 @@ pub fn run(lengths: &[usize], batch: usize, iters: usize, naive: bool) -> Result
             let ms = t.elapsed().as_secs_f64() * 1e3;
             let mut s = Scratch::default();
             tower.forward_batch(&seqs, &mut s, &mut out)?;
-            let diff = v.iter().zip(&out[..e]).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            let diff = v
+                .iter()
+                .zip(&out[..e])
+                .map(|(a, b)| (a - b).abs())
+                .fold(0f32, f32::max);
             if diff > 1e-4 {
-                return Err(Error::invalid(format!("blocked and naive forwards differ by {diff}")));
+                return Err(Error::invalid(format!(
+                    "blocked and naive forwards differ by {diff}"
+                )));
             }
             Some(ms)
         } else {
@@ -139,7 +152,8 @@ pub fn run(lengths: &[usize], batch: usize, iters: usize, naive: bool) -> Result
                 row.batch,
                 row.threads,
                 row.ms_per_phrase,
-                row.naive_ms_per_phrase.map_or("-".into(), |v| format!("{v:.1}")),
+                row.naive_ms_per_phrase
+                    .map_or("-".into(), |v| format!("{v:.1}")),
                 row.flop_bound_ms,
                 row.memory_bound_ms,
                 row.gflops

@@ -89,7 +89,10 @@ impl Kernel {
 /// `c[m, n] = a[m, k] · wᵀ + bias` (`c` row-major, overwritten).
 pub fn gemm(kernel: Kernel, a: &[f32], m: usize, w: &Packed, bias: &[f32], c: &mut [f32]) {
     let (n, k) = (w.n, w.k);
-    assert!(a.len() >= m * k && c.len() >= m * n && bias.len() == n, "gemm sizes");
+    assert!(
+        a.len() >= m * k && c.len() >= m * n && bias.len() == n,
+        "gemm sizes"
+    );
     let panels = n.div_ceil(NR);
     let tasks = panels.div_ceil(PANELS_PER_TASK);
     let run = |t: usize| -> Vec<f32> {
@@ -190,7 +193,7 @@ fn tile_portable(a: &[f32], k: usize, rows: usize, panel: &[f32], out: &mut [f32
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::NR;
-    const PREFETCH: usize = 16;
+    const PREFETCH: usize = 48;
     use core::arch::x86_64::*;
 
     /// # Safety
@@ -228,8 +231,12 @@ mod tests {
     #[test]
     fn matches_naive() {
         let (m, n, k) = (13, 37, 29);
-        let a: Vec<f32> = (0..m * k).map(|i| ((i * 7 % 11) as f32 - 5.0) * 0.1).collect();
-        let w: Vec<f32> = (0..n * k).map(|i| ((i * 5 % 13) as f32 - 6.0) * 0.1).collect();
+        let a: Vec<f32> = (0..m * k)
+            .map(|i| ((i * 7 % 11) as f32 - 5.0) * 0.1)
+            .collect();
+        let w: Vec<f32> = (0..n * k)
+            .map(|i| ((i * 5 % 13) as f32 - 6.0) * 0.1)
+            .collect();
         let b: Vec<f32> = (0..n).map(|i| i as f32 * 0.01).collect();
         let p = Packed::from_rows(&w, n, k);
         for kern in [Kernel::Portable, Kernel::detect()] {

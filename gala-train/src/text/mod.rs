@@ -6,6 +6,7 @@ pub mod bench;
 pub mod gemm;
 pub mod model;
 pub mod tokenizer;
+#[rustfmt::skip]
 mod unicode_classes;
 
 use crate::{Error, Result};
@@ -89,7 +90,10 @@ impl TextEncoder {
     /// normalised), one `Vec` of [`TextEncoder::dim`] values per text.
     pub fn embed(&self, texts: &[&str]) -> Result<Vec<Vec<f32>>> {
         let ctx = self.tower.config().context;
-        let ids: Vec<Vec<u32>> = texts.iter().map(|t| self.tokenizer.tokenize(t, ctx)).collect();
+        let ids: Vec<Vec<u32>> = texts
+            .iter()
+            .map(|t| self.tokenizer.tokenize(t, ctx))
+            .collect();
         self.embed_ids(&ids)
     }
 

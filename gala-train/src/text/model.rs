@@ -97,9 +97,8 @@ impl RawWeights {
     /// Deterministic random weights of shape `cfg` (for benchmarks).
     pub fn random(cfg: &TextConfig, seed: u64) -> Self {
         let mut rng = crate::synth::rng::Rng::new(seed);
-        let mut v = |n: usize, s: f32| -> Vec<f32> {
-            (0..n).map(|_| (rng.range(-1.0, 1.0)) * s).collect()
-        };
+        let mut v =
+            |n: usize, s: f32| -> Vec<f32> { (0..n).map(|_| (rng.range(-1.0, 1.0)) * s).collect() };
         let (w, m) = (cfg.width, cfg.mlp);
         let ws = (w as f32).powf(-0.5);
         let blocks = (0..cfg.layers)
@@ -200,7 +199,7 @@ impl RawWeights {
         };
         if let Some(c) = config {
             apply_config(&mut cfg, c).map_err(|m| Error::format(path, m))?;
-        } else if w % 8 != 0 {
+        } else if !w.is_multiple_of(8) {
             return Err(Error::format(
                 path,
                 format!("width {w} is not a multiple of 8 heads; give open_clip_config.json"),
@@ -276,7 +275,7 @@ fn apply_config(cfg: &mut TextConfig, c: &serde_json::Value) -> std::result::Res
         }
     }
     cfg.heads = num(t, "heads")?.unwrap_or(8);
-    if cfg.heads == 0 || cfg.width % cfg.heads != 0 {
+    if cfg.heads == 0 || !cfg.width.is_multiple_of(cfg.heads) {
         return Err(format!(
             "config text_cfg.heads = {} does not divide width {}",
             cfg.heads, cfg.width
@@ -288,14 +287,23 @@ fn apply_config(cfg: &mut TextConfig, c: &serde_json::Value) -> std::result::Res
         .unwrap_or(false);
     // Variants this forward does not implement.
     let set = |k: &str| t.get(k).is_some_and(|v| !v.is_null() && v != false);
-    for k in ["hf_model_name", "ls_init_value", "embed_cls", "no_causal_mask", "proj_bias", "attn_pooler_heads"] {
+    for k in [
+        "hf_model_name",
+        "ls_init_value",
+        "embed_cls",
+        "no_causal_mask",
+        "proj_bias",
+        "attn_pooler_heads",
+    ] {
         if set(k) {
             return Err(format!("config text_cfg.{k} is set; not supported"));
         }
     }
     if let Some(p) = t.get("pool_type").and_then(|v| v.as_str()) {
         if p != "argmax" {
-            return Err(format!("config text_cfg.pool_type = {p:?}; only \"argmax\" is supported"));
+            return Err(format!(
+                "config text_cfg.pool_type = {p:?}; only \"argmax\" is supported"
+            ));
         }
     }
     Ok(())
@@ -327,7 +335,10 @@ impl Reader<'_> {
             .map_err(|_| Error::format(self.path, format!("missing tensor {full}")))?;
         let got = t.shape().to_vec();
         let ok = got.len() == shape.len()
-            && got.iter().zip(shape).all(|(g, s)| s.is_none_or(|s| s == *g));
+            && got
+                .iter()
+                .zip(shape)
+                .all(|(g, s)| s.is_none_or(|s| s == *g));
         if !ok {
             let want: Vec<String> = shape
                 .iter()
@@ -335,7 +346,10 @@ impl Reader<'_> {
                 .collect();
             return Err(Error::format(
                 self.path,
-                format!("tensor {full} has shape {got:?}, expected [{}]", want.join(", ")),
+                format!(
+                    "tensor {full} has shape {got:?}, expected [{}]",
+                    want.join(", ")
+                ),
             ));
         }
         let data = t.data();
@@ -468,7 +482,12 @@ impl TextTower {
     /// Encodes several token sequences (each `[SOT, …, EOT]`, ≤ context, ids < vocab) in
     /// one pass whose matrix products cover all their tokens; writes one unit vector of
     /// `embed_dim` per sequence into `out`.
-    pub fn forward_batch(&self, seqs: &[&[u32]], scratch: &mut Scratch, out: &mut [f32]) -> Result<()> {
+    pub fn forward_batch(
+        &self,
+        seqs: &[&[u32]],
+        scratch: &mut Scratch,
+        out: &mut [f32],
+    ) -> Result<()> {
         let c = &self.cfg;
         let (w, e) = (c.width, c.embed_dim);
         if out.len() != seqs.len() * e {
@@ -485,7 +504,10 @@ impl TextTower {
                 )));
             }
             if let Some(&bad) = s.iter().find(|&&t| t as usize >= c.vocab) {
-                return Err(Error::invalid(format!("token id {bad} ≥ vocab {}", c.vocab)));
+                return Err(Error::invalid(format!(
+                    "token id {bad} ≥ vocab {}",
+                    c.vocab
+                )));
             }
             let max = *s.iter().max().expect("non-empty");
             lens.push(s.iter().position(|&t| t == max).expect("present") + 1);
@@ -532,7 +554,14 @@ impl TextTower {
         }
         let mut normed = vec![0f32; seqs.len() * w];
         layer_norm(&pooled, &mut normed, w, &self.ln_final);
-        gemm(k, &normed, seqs.len(), &self.projection.w, &self.projection.b, out);
+        gemm(
+            k,
+            &normed,
+            seqs.len(),
+            &self.projection.w,
+            &self.projection.b,
+            out,
+        );
         for v in out.chunks_exact_mut(e) {
             let n = v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
             if n > 0.0 {
@@ -621,7 +650,8 @@ fn erf(x: f32) -> f32 {
     let t = 1.0 / (1.0 + 0.327_591_1 * z);
     let poly = t
         * (0.254_829_592
-            + t * (-0.284_496_736 + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
+            + t * (-0.284_496_736
+                + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
     let y = 1.0 - poly * (-z * z).exp();
     (if x < 0.0 { -y } else { y }) as f32
 }
@@ -649,8 +679,8 @@ pub fn forward_naive(raw: &RawWeights, ids: &[u32]) -> Vec<f32> {
     let mut x = vec![0f32; n * w];
     for p in 0..n {
         for i in 0..w {
-            x[p * w + i] = raw.token_embedding[ids[p] as usize * w + i]
-                + raw.positional_embedding[p * w + i];
+            x[p * w + i] =
+                raw.token_embedding[ids[p] as usize * w + i] + raw.positional_embedding[p * w + i];
         }
     }
     let mut h = vec![0f32; n * w];
@@ -660,7 +690,10 @@ pub fn forward_naive(raw: &RawWeights, ids: &[u32]) -> Vec<f32> {
         let qkv = lin(&h, &b.in_proj_weight, &b.in_proj_bias, 3 * w, w);
         let mut att = vec![0f32; n * w];
         attention(&qkv, &mut att, &[n], w, c.heads, &mut scores);
-        add(&mut x, &lin(&att, &b.out_proj_weight, &b.out_proj_bias, w, w));
+        add(
+            &mut x,
+            &lin(&att, &b.out_proj_weight, &b.out_proj_bias, w, w),
+        );
         layer_norm(&x, &mut h, w, &b.ln_2);
         let mut f = lin(&h, &b.fc_weight, &b.fc_bias, m, w);
         gelu(&mut f, c.quick_gelu);
@@ -670,7 +703,9 @@ pub fn forward_naive(raw: &RawWeights, ids: &[u32]) -> Vec<f32> {
     layer_norm(&x[(n - 1) * w..], &mut pooled, w, &raw.ln_final);
     let mut y = vec![0f32; e];
     for j in 0..e {
-        y[j] = (0..w).map(|i| pooled[i] * raw.text_projection[i * e + j]).sum();
+        y[j] = (0..w)
+            .map(|i| pooled[i] * raw.text_projection[i * e + j])
+            .sum();
     }
     let norm = y.iter().map(|v| v * v).sum::<f32>().sqrt();
     y.iter().map(|v| v / norm).collect()

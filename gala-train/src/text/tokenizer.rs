@@ -265,15 +265,16 @@ impl Tokenizer {
             if b.get(used) == Some(&b';') {
                 used += 1;
             }
-            let rep = if let Some(c) = u32::try_from(num).ok().and_then(|n| self.charrefs.get(&n))
-            {
+            let rep = if let Some(c) = u32::try_from(num).ok().and_then(|n| self.charrefs.get(&n)) {
                 c.to_string()
             } else if (0xD800..=0xDFFF).contains(&num) || num > 0x10FFFF {
                 "\u{FFFD}".into()
             } else if invalid_codepoint(num as u32) {
                 String::new()
             } else {
-                char::from_u32(num as u32).map(String::from).unwrap_or_default()
+                char::from_u32(num as u32)
+                    .map(String::from)
+                    .unwrap_or_default()
             };
             return (Some(rep), used);
         }
@@ -310,7 +311,11 @@ impl Tokenizer {
         while w.len() > 1 {
             let best = w
                 .windows(2)
-                .filter_map(|p| self.merges.get(&(p[0], p[1])).map(|&(r, id)| (r, p[0], p[1], id)))
+                .filter_map(|p| {
+                    self.merges
+                        .get(&(p[0], p[1]))
+                        .map(|&(r, id)| (r, p[0], p[1], id))
+                })
                 .min();
             let Some((_, a, b, id)) = best else { break };
             let mut next = Vec::with_capacity(w.len());
@@ -353,7 +358,8 @@ fn remove_terminal_escapes(s: &str) -> String {
 }
 
 fn invalid_codepoint(n: u32) -> bool {
-    matches!(n, 0x1..=0x8 | 0xB | 0xE..=0x1F | 0x7F..=0x9F | 0xFDD0..=0xFDEF) || n & 0xFFFE == 0xFFFE
+    matches!(n, 0x1..=0x8 | 0xB | 0xE..=0x1F | 0x7F..=0x9F | 0xFDD0..=0xFDEF)
+        || n & 0xFFFE == 0xFFFE
 }
 
 fn in_ranges(table: &[(u32, u32)], c: char) -> bool {
