@@ -346,6 +346,28 @@ fn cli_tokenize_embed_and_exit_codes() {
         assert!(err < 1e-5, "{t:?}: {err:e}");
     }
 
+    // --vocab: one phrase per line.
+    let vocab = dir.join("vocab.txt");
+    std::fs::write(&vocab, format!("# robot words\n{}\n\n  stuff \n", texts[4])).unwrap();
+    let out = bin()
+        .args(["text", "embed", "--clip"])
+        .arg(&dir)
+        .arg("--vocab")
+        .arg(&vocab)
+        .arg("--out")
+        .arg(&table)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let e = gala_train::data::embeddings::Embeddings::load(&table).unwrap();
+    assert_eq!(e.embeddings.len(), 5);
+    let err = max_err(&[e.require(&texts[4]).unwrap().to_vec()], &want[4..5]);
+    assert!(err < 1e-5, "{err:e}");
+
     std::fs::write(dir.join("open_clip_model.safetensors"), b"garbage").unwrap();
     let out = bin()
         .args(["text", "embed", "--clip"])

@@ -32,8 +32,12 @@ pub struct EmbedArgs {
     #[arg(long)]
     pub clip: PathBuf,
     /// Phrases to embed (the four LangSplat negatives are added).
-    #[arg(long, num_args = 1.., required = true)]
+    #[arg(long, num_args = 1.., required_unless_present = "vocab")]
     pub text: Vec<String>,
+    /// A vocabulary file: one phrase per line (blank lines and `#` comments skipped). The
+    /// table then goes into a `.gala` with `model import --embeddings`.
+    #[arg(long)]
+    pub vocab: Option<PathBuf>,
     /// Output JSON table.
     #[arg(long)]
     pub out: PathBuf,
@@ -49,8 +53,18 @@ pub fn run(cmd: Command) -> Result<()> {
             Ok(())
         }
         Command::Embed(a) => {
+            let mut phrases: Vec<String> = a.text.clone();
+            if let Some(p) = &a.vocab {
+                let s = std::fs::read_to_string(p).map_err(|e| crate::Error::io(p, e))?;
+                phrases.extend(
+                    s.lines()
+                        .map(str::trim)
+                        .filter(|l| !l.is_empty() && !l.starts_with('#'))
+                        .map(String::from),
+                );
+            }
             let enc = TextEncoder::load(&a.clip)?;
-            let phrases: Vec<&str> = a.text.iter().map(String::as_str).collect();
+            let phrases: Vec<&str> = phrases.iter().map(String::as_str).collect();
             let json = enc.table_json(&phrases)?;
             crate::error::write_atomic(&a.out, json.as_bytes())
         }
