@@ -610,19 +610,20 @@ pub(crate) fn attention(
                 let mut max = f32::NEG_INFINITY;
                 for j in 0..=i {
                     let kv = &qkv[(r0 + j) * 3 * w + w + h * hd..][..hd];
-                    let s = q.iter().zip(kv).map(|(a, b)| a * b).sum::<f32>() * scale;
+                    let s = dot(q, kv) * scale;
                     scores[j] = s;
                     max = max.max(s);
                 }
                 let mut sum = 0f32;
                 for s in &mut scores[..=i] {
-                    *s = (*s - max).exp();
+                    *s = exp_approx(*s - max);
                     sum += *s;
                 }
+                let inv = 1.0 / sum;
                 let o = &mut out[(r0 + i) * w + h * hd..][..hd];
                 o.fill(0.0);
                 for j in 0..=i {
-                    let p = scores[j] / sum;
+                    let p = scores[j] * inv;
                     let v = &qkv[(r0 + j) * 3 * w + 2 * w + h * hd..][..hd];
                     for (a, b) in o.iter_mut().zip(v) {
                         *a += p * b;
@@ -644,16 +645,57 @@ pub(crate) fn gelu(x: &mut [f32], quick: bool) {
     }
 }
 
-/// erf to |error| < 1.5e-7 (Abramowitz & Stegun 7.1.26, evaluated in f64).
+/// erf to |error| < 5e-7: Abramowitz & Stegun 7.1.26 in f32, branch-free so the GELU loop
+/// vectorises.
+#[inline(always)]
 fn erf(x: f32) -> f32 {
-    let z = (x as f64).abs();
+    let z = x.abs();
     let t = 1.0 / (1.0 + 0.327_591_1 * z);
     let poly = t
-        * (0.254_829_592
-            + t * (-0.284_496_736
-                + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
-    let y = 1.0 - poly * (-z * z).exp();
-    (if x < 0.0 { -y } else { y }) as f32
+        * (0.254_829_6
+            + t * (-0.284_496_74 + t * (1.421_413_8 + t * (-1.453_152 + t * 1.061_405_4))));
+    let y = 1.0 - poly * exp_approx(-z * z);
+    if x < 0.0 {
+        -y
+    } else {
+        y
+    }
+}
+
+/// e^x for x ≤ 0 (flushes below −87) to a few ulp: n = round(x·log₂e) by the 1.5·2²³ trick,
+/// r = x − n·ln2 (Cody–Waite), e^r by a degree-7 Taylor polynomial, 2ⁿ via exponent bits.
+/// Plain arithmetic, so loops over it vectorise without a libm call per element.
+#[inline(always)]
+fn exp_approx(x: f32) -> f32 {
+    let x = x.max(-87.0);
+    let n = (x * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0;
+    // Cody–Waite: ln 2 split so n·C1 is exact and r keeps its low bits.
+    let r = (x - n * 0.693_359_4) - n * -2.121_944_4e-4;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0
+                    + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r / 5040.0))))));
+    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+/// `Σ a·b` in eight lanes (vectorisable, unlike a sequential sum).
+#[inline(always)]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for l in 0..8 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
 }
 
 /// The textbook forward with ijk loops over the PyTorch-layout weights: the baseline the
@@ -709,4 +751,50 @@ pub fn forward_naive(raw: &RawWeights, ids: &[u32]) -> Vec<f32> {
     }
     let norm = y.iter().map(|v| v * v).sum::<f32>().sqrt();
     y.iter().map(|v| v / norm).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn erf_and_exp_are_accurate() {
+        for i in -4000i32..=4000 {
+            let x = i as f32 * 0.002;
+            let want = libm_erf(x as f64);
+            assert!(
+                (erf(x) as f64 - want).abs() < 5e-7,
+                "erf({x}): {} vs {want}",
+                erf(x)
+            );
+            let y = -(i.abs() as f32) * 0.02;
+            let e = (y as f64).exp();
+            assert!(
+                ((exp_approx(y) as f64) - e).abs() <= 3e-7 * e + 1e-38,
+                "exp({y})"
+            );
+        }
+    }
+
+    /// erf by its Taylor series for |x| ≤ 3, by erfc's asymptotic series beyond (both far
+    /// inside the tolerance in f64).
+    fn libm_erf(x: f64) -> f64 {
+        if x.abs() > 3.0 {
+            let z = x.abs();
+            let (mut term, mut sum) = (1.0, 1.0);
+            for k in 1..8 {
+                term *= -(2.0 * k as f64 - 1.0) / (2.0 * z * z);
+                sum += term;
+            }
+            let erfc = (-z * z).exp() / (z * std::f64::consts::PI.sqrt()) * sum;
+            return x.signum() * (1.0 - erfc);
+        }
+        let (mut term, mut sum, mut n) = (x, x, 0.0);
+        while term.abs() > 1e-17 * sum.abs().max(1e-300) {
+            n += 1.0;
+            term *= -x * x / n;
+            sum += term / (2.0 * n + 1.0);
+        }
+        sum * 2.0 / std::f64::consts::PI.sqrt()
+    }
 }
