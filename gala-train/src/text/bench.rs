@@ -33,12 +33,16 @@ fn flops_weights(cfg: &TextConfig) -> f64 {
     cfg.layers as f64 * (4.0 * w * w + 2.0 * w * m) + w * cfg.embed_dim as f64
 }
 
-/// Floating-point operations of one forward over `n` tokens (matrix products, attention).
+/// Floating-point operations of one forward over `n` tokens as run (matrix products,
+/// attention; the last block past attention on the pooled row only).
 pub fn flops(cfg: &TextConfig, n: usize) -> f64 {
     let (w, m, l) = (cfg.width as f64, cfg.mlp as f64, cfg.layers as f64);
     let n = n as f64;
-    let per_layer = 2.0 * n * (4.0 * w * w + 2.0 * w * m) + 2.0 * n * (n + 1.0) * w;
-    l * per_layer + 2.0 * w * cfg.embed_dim as f64
+    let attn = 2.0 * n * (n + 1.0) * w;
+    let full = 2.0 * n * (4.0 * w * w + 2.0 * w * m) + attn;
+    // The last block finishes (out_proj, MLP) on the pooled row only.
+    let last = 2.0 * n * 3.0 * w * w + attn + 2.0 * (w * w + 2.0 * w * m);
+    (l - 1.0) * full + last + 2.0 * w * cfg.embed_dim as f64
 }
 
 fn best_ms(iters: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
@@ -63,13 +67,15 @@ pub fn run(
     let raw = RawWeights::random(&cfg, 7);
     let tower = TextTower::new(&raw);
     let simd = gala_infer::Simd::detect();
-    std::hint::black_box(simd.peak_probe(20_000_000));
-    let t = Instant::now();
-    let (ops2, _) = std::hint::black_box(simd.peak_probe(20_000_000));
-    let peak1 = ops2 as f64 / t.elapsed().as_secs_f64() / 1e9;
+    let mut peak1 = 0f64;
+    for _ in 0..5 {
+        let t = Instant::now();
+        let (ops, _) = std::hint::black_box(simd.peak_probe(20_000_000));
+        peak1 = peak1.max(ops as f64 / t.elapsed().as_secs_f64() / 1e9);
+    }
     let all = rayon::current_num_threads();
     let weight_bytes = 4.0 * flops_weights(&cfg);
-    let gbs = super::gemm::read_bandwidth(tower.kernel(), weight_bytes as usize, 3);
+    let gbs = super::gemm::read_bandwidth(tower.kernel(), weight_bytes as usize, 8);
     println!(
         "weights streamed per call: {:.0} MB; one-core read bandwidth {gbs:.1} GB/s",
         weight_bytes / 1e6

@@ -533,25 +533,34 @@ impl TextTower {
             r += n;
         }
         let k = self.kernel;
-        for b in &self.blocks {
+        let last = self.blocks.len() - 1;
+        for (li, b) in self.blocks.iter().enumerate() {
             layer_norm(&sc.x, &mut sc.h, w, &b.ln_1);
             gemm(k, &sc.h, rows, &b.qkv.w, &b.qkv.b, &mut sc.qkv);
             attention(&sc.qkv, &mut sc.att, &lens, w, c.heads, &mut sc.scores);
-            gemm(k, &sc.att, rows, &b.out.w, &b.out.b, &mut sc.h);
-            add(&mut sc.x, &sc.h);
-            layer_norm(&sc.x, &mut sc.h, w, &b.ln_2);
-            gemm(k, &sc.h, rows, &b.fc.w, &b.fc.b, &mut sc.mlp);
-            gelu(&mut sc.mlp, c.quick_gelu);
-            gemm(k, &sc.mlp, rows, &b.proj.w, &b.proj.b, &mut sc.h);
-            add(&mut sc.x, &sc.h);
+            let mut m = rows;
+            if li == last {
+                // After the last attention only each sequence's pooled (last) row matters:
+                // compact those rows to the front and finish the block on them alone.
+                let mut r = 0;
+                for (i, &n) in lens.iter().enumerate() {
+                    r += n;
+                    sc.x.copy_within((r - 1) * w..r * w, i * w);
+                    sc.att.copy_within((r - 1) * w..r * w, i * w);
+                }
+                m = seqs.len();
+            }
+            let (x, h) = (&mut sc.x[..m * w], &mut sc.h[..m * w]);
+            gemm(k, &sc.att, m, &b.out.w, &b.out.b, h);
+            add(x, h);
+            layer_norm(x, h, w, &b.ln_2);
+            let f = &mut sc.mlp[..m * c.mlp];
+            gemm(k, h, m, &b.fc.w, &b.fc.b, f);
+            gelu(f, c.quick_gelu);
+            gemm(k, f, m, &b.proj.w, &b.proj.b, h);
+            add(x, h);
         }
-        // Pooled rows (the last of each sequence), ln_final, projection.
-        let mut pooled = vec![0f32; seqs.len() * w];
-        let mut r = 0;
-        for (i, &n) in lens.iter().enumerate() {
-            r += n;
-            pooled[i * w..][..w].copy_from_slice(&sc.x[(r - 1) * w..][..w]);
-        }
+        let pooled = &sc.x[..seqs.len() * w];
         let mut normed = vec![0f32; seqs.len() * w];
         layer_norm(&pooled, &mut normed, w, &self.ln_final);
         gemm(
