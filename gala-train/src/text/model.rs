@@ -562,7 +562,7 @@ impl TextTower {
         }
         let pooled = &sc.x[..seqs.len() * w];
         let mut normed = vec![0f32; seqs.len() * w];
-        layer_norm(&pooled, &mut normed, w, &self.ln_final);
+        layer_norm(pooled, &mut normed, w, &self.ln_final);
         gemm(
             k,
             &normed,
