@@ -20,13 +20,13 @@ use crate::data::langsplat::{read_features, GALA_LEVEL};
 use crate::data::npy::{write_npy, NpyArray, NpyData};
 use crate::error::write_atomic;
 use crate::eval::lerf_ovs::{self, Metrics, Relevancy};
+use crate::fit::{fit_run, FitConfig};
 use crate::gpu::Context;
 use crate::model::eval::{evaluate, EvalOptions};
 use crate::model::ModelSpec;
 use crate::raster::pipeline::{encode_png, GpuRasterizer};
 use crate::raster::points::read_colmap_points;
 use crate::synth::{self, rng::Rng, SynthConfig};
-use crate::fit::{fit_run, FitConfig};
 use crate::train::stage1::config::Stage1Config;
 use crate::train::stage2::{head_to_safetensors, train_stage2, Stage2Config, Stage2View};
 use crate::{Camera, Error, Gaussians, Result};
@@ -222,7 +222,9 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
     let inst_losses = obs.instance;
     let g = crate::data::ply::read_ply(run.join("point_cloud.ply"))?;
     if g.feature_dim as usize != D_INS {
-        return Err(Error::invalid("demo: the baked run has no instance features"));
+        return Err(Error::invalid(
+            "demo: the baked run has no instance features",
+        ));
     }
     let mut gpu = GpuRasterizer::new(trainer.into_context());
     let device = gpu.ctx().info().name.clone();
@@ -605,7 +607,8 @@ struct DemoObserver {
 impl crate::fit::Observer for DemoObserver {
     fn step(&mut self, r: &crate::train::stage1::trainer::StepReport, _total: u32) {
         self.instance.push(r.instance as f64);
-        self.bar.set_message(format!("L1 {:.4} ins {:.1}", r.l1, r.instance));
+        self.bar
+            .set_message(format!("L1 {:.4} ins {:.1}", r.l1, r.instance));
         self.bar.inc(1);
     }
     fn note(&mut self, line: &str) {

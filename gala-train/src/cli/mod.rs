@@ -10,6 +10,7 @@ pub mod model;
 pub mod render;
 pub mod scene;
 pub mod synth;
+pub mod text;
 
 /// GALA: open-vocabulary Gaussian splatting — train, export, query, evaluate.
 #[derive(Parser, Debug)]
@@ -43,6 +44,9 @@ pub enum Command {
     Bench(bench::Command),
     /// The embedded default job, end to end on the CPU.
     Demo(demo::Args),
+    /// The native OpenCLIP text encoder: tokenize, embed.
+    #[command(subcommand)]
+    Text(text::Command),
 }
 
 /// Runs a parsed command line.
@@ -56,5 +60,6 @@ pub fn run(cli: Cli) -> crate::Result<()> {
         Command::Eval(c) => eval::run(c),
         Command::Bench(c) => bench::run(c),
         Command::Demo(a) => demo::run(a),
+        Command::Text(c) => text::run(c),
     }
 }
