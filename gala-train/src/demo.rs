@@ -27,7 +27,7 @@ use crate::model::ModelSpec;
 use crate::raster::pipeline::{encode_png, GpuRasterizer};
 use crate::raster::points::read_colmap_points;
 use crate::synth::{self, rng::Rng, SynthConfig};
-use crate::train::stage1::config::Stage1Config;
+use crate::train::stage1::config::{LearningRates, Stage1Config};
 use crate::train::stage2::{head_to_safetensors, train_stage2, Stage2Config, Stage2View};
 use crate::{Camera, Error, Gaussians, Result};
 use gala_formats::Precision;
@@ -49,6 +49,10 @@ pub struct DemoOptions {
     pub stage1_steps: u32,
     /// Pixels sampled per instance step (GALA: 8192).
     pub instance_pixels: u32,
+    /// Learning rate of the segmentation features and the instance decoder. GALA's 5e-5 /
+    /// 5e-4 are for 30k steps; the demo runs a few hundred, and Adam moves a parameter by
+    /// about its learning rate per step, so it uses a larger one.
+    pub instance_lr: f32,
     /// Stage-2 steps.
     pub stage2_steps: u32,
     /// Stage-2 pixels per step.
@@ -67,11 +71,12 @@ impl Default for DemoOptions {
             out: PathBuf::from("demo-out"),
             seed: 0,
             stage1_steps: 800,
+            instance_lr: 5e-3,
             instance_pixels: 8192,
             stage2_steps: 300,
             stage2_batch: 1024,
             stage2_lr: 5e-3,
-            points_per_view: 600,
+            points_per_view: 150,
             validate: false,
         }
     }
@@ -208,6 +213,11 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
         stage1: Stage1Config {
             iterations: opts.stage1_steps,
             instance_pixels: opts.instance_pixels,
+            lr: LearningRates {
+                seg: opts.instance_lr,
+                mlp_ins: opts.instance_lr,
+                ..Default::default()
+            },
             eval_every: (opts.stage1_steps / 4).max(1),
             checkpoint_every: 0,
             ..Default::default()
@@ -393,6 +403,16 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
             .map_err(|e| Error::invalid(e.to_string()))?
             .as_bytes(),
     )?;
+    if opts.validate {
+        let msgs = gpu.ctx().take_validation_messages();
+        if !msgs.is_empty() {
+            return Err(Error::Gpu(format!(
+                "{} Vulkan validation message(s), first: {}",
+                msgs.len(),
+                msgs[0]
+            )));
+        }
+    }
     Ok(report)
 }
 

@@ -1,5 +1,5 @@
-//! The demo pipeline end to end on a small budget: synth → instance field through the
-//! Vulkan rasterizer → stage 2 → .gala (f32, int8) → gala-infer queries → LERF-OVS 2D.
+//! The demo pipeline end to end on a small budget: synth → stage 1 (Scaffold-GS + instance
+//! field on Vulkan) → stage 2 → .gala (f32, int8) → gala-infer queries → LERF-OVS 2D/3D.
 //! Asserts that each stage learns and that quantization does not change the answers.
 
 use gala_train::demo::{run_demo, DemoOptions};
@@ -18,7 +18,7 @@ fn demo_pipeline_learns_and_quantizes() {
         instance_pixels: 4096,
         stage2_steps: 160,
         stage2_batch: 512,
-        points_per_view: 400,
+        points_per_view: 150,
         validate: true,
         ..Default::default()
     };
@@ -33,6 +33,17 @@ fn demo_pipeline_learns_and_quantizes() {
         r.stage2_loss.1 < 0.5 * r.stage2_loss.0,
         "stage-2 loss {:?}",
         r.stage2_loss
+    );
+    // Stage 1 reconstructs the held-out views and separates instances.
+    assert!(
+        r.stage1_psnr > 20.0,
+        "stage-1 held-out PSNR {}",
+        r.stage1_psnr
+    );
+    let (within, across) = r.instance_cos.expect("synthetic GT instances");
+    assert!(
+        within > across + 0.3,
+        "instance cosines {within} vs {across}"
     );
     // Far above a relevancy that knows nothing: uniform noise maps on the same labels.
     // (Measured at this budget: mIoU 0.18 (0.12–0.15 at 120 steps) across code changes that only reorder
