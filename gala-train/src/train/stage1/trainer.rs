@@ -420,25 +420,7 @@ impl Stage1Trainer {
         let stats = self.raster.forward(&self.work.scene, cam, background)?;
         lap(1, &mut clock);
         // Photometric loss on the device, its gradient straight into the rasterizer's input.
-        self.loss.prepare(self.raster.ctx(), w, h)?;
-        self.raster.color_grad_buffer()?;
-        {
-            let ctx = self.raster.ctx();
-            let mut rec = ctx.record()?;
-            self.loss.record(
-                &mut rec,
-                self.raster.color_image()?,
-                &self.targets[view],
-                self.masks[view].as_ref(),
-                w,
-                h,
-                self.cfg.lambda_dssim,
-                self.raster.color_grad()?,
-                &self.terms,
-            )?;
-            rec.submit_wait()?;
-        }
-        let terms = read_terms(self.raster.ctx(), &self.terms)?;
+        let terms = self.photometric(view, cam)?;
         lap(2, &mut clock);
         if !terms.total.is_finite() {
             return Err(Error::invalid(format!(
@@ -522,26 +504,8 @@ impl Stage1Trainer {
         let dims = self.dims();
         self.decode(cam)?;
         self.raster.forward(&self.work.scene, cam, background)?;
-        self.loss
-            .prepare(self.raster.ctx(), cam.width, cam.height)?;
-        self.raster.color_grad_buffer()?;
-        {
-            let ctx = self.raster.ctx();
-            let mut rec = ctx.record()?;
-            self.loss.record(
-                &mut rec,
-                self.raster.color_image()?,
-                &self.targets[view],
-                self.masks[view].as_ref(),
-                cam.width,
-                cam.height,
-                self.cfg.lambda_dssim,
-                self.raster.color_grad()?,
-                &self.terms,
-            )?;
-            rec.submit_wait()?;
-        }
-        let terms = read_terms(self.raster.ctx(), &self.terms)?;
+        // Photometric loss on the device, its gradient straight into the rasterizer's input.
+        let terms = self.photometric(view, cam)?;
         let og = OutputGrads {
             color: &[],
             features: &[],
@@ -580,24 +544,7 @@ impl Stage1Trainer {
         let cam = views[view].camera;
         self.decode(cam)?;
         self.raster.forward(&self.work.scene, cam, background)?;
-        self.loss
-            .prepare(self.raster.ctx(), cam.width, cam.height)?;
-        self.raster.color_grad_buffer()?;
-        let ctx = self.raster.ctx();
-        let mut rec = ctx.record()?;
-        self.loss.record(
-            &mut rec,
-            self.raster.color_image()?,
-            &self.targets[view],
-            self.masks[view].as_ref(),
-            cam.width,
-            cam.height,
-            self.cfg.lambda_dssim,
-            self.raster.color_grad()?,
-            &self.terms,
-        )?;
-        rec.submit_wait()?;
-        Ok(read_terms(ctx, &self.terms)?.total)
+        Ok(self.photometric(view, cam)?.total)
     }
 
     /// Adds `delta` to one decoder parameter (for gradient checks).
@@ -615,6 +562,33 @@ impl Stage1Trainer {
         let mut v = g.value.read_range(ctx, index, 1)?;
         v[0] += delta;
         g.value.write_at(ctx, index, &v)
+    }
+
+    /// L1 + D-SSIM of the last forward against view `view`'s photo, on the device; its
+    /// gradient goes straight into the rasterizer's ∂L/∂colour. Returns the terms.
+    fn photometric(
+        &mut self,
+        view: usize,
+        cam: &Camera,
+    ) -> Result<crate::train::loss::LossTerms<f32>> {
+        self.loss
+            .prepare(self.raster.ctx(), cam.width, cam.height)?;
+        self.raster.color_grad_buffer()?;
+        let ctx = self.raster.ctx();
+        let mut rec = ctx.record()?;
+        self.loss.record(
+            &mut rec,
+            self.raster.color_image()?,
+            &self.targets[view],
+            self.masks[view].as_ref(),
+            cam.width,
+            cam.height,
+            self.cfg.lambda_dssim,
+            self.raster.color_grad()?,
+            &self.terms,
+        )?;
+        rec.submit_wait()?;
+        read_terms(ctx, &self.terms)
     }
 
     fn backward(&mut self, cam: &Camera, dims: &DecodeDims, stats: bool) -> Result<()> {
