@@ -212,3 +212,45 @@ fn binning_matches_cpu_twin() {
     assert_eq!(ids.read(&ctx).unwrap(), want_ids);
     gpu::assert_clean(&ctx);
 }
+
+#[test]
+fn depth_first_binning_matches_sorted_twin() {
+    use gala_train::raster::depth_bin::depth_bin_gpu;
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let (w, h) = (333u32, 250u32);
+    let tiles = (w.div_ceil(16), h.div_ceil(16));
+    let mut r = Rng(23);
+    for n in [1usize, 77, 5_001] {
+        let mut means = vec![];
+        let mut radii = vec![];
+        let mut depths = vec![];
+        for i in 0..n {
+            let x = (r.next_u32() % 500) as f32 - 80.0 + if i % 7 == 0 { 0.0 } else { 0.37 };
+            let y = (r.next_u32() % 400) as f32 - 70.0;
+            let rad = if i % 11 == 5 {
+                [0, 0]
+            } else {
+                [
+                    (r.next_u32() % 40) as i32 + 1,
+                    (r.next_u32() % 40) as i32 + 1,
+                ]
+            };
+            means.push([x, y]);
+            radii.push(rad);
+            // Few distinct depths: many ties, which must keep Gaussian order.
+            depths.push(0.1 + (r.next_u32() % 300) as f32 * 0.01);
+        }
+        let (_, hi, lo, ids) = sort::bin_cpu(&means, &radii, &depths, tiles);
+        let (s_hi, _, s_ids) = sort::sort_pairs_cpu(&hi, &lo, &ids);
+        let want_ranges = sort::tile_ranges_cpu(&s_hi, (tiles.0 * tiles.1) as usize);
+        for run in [None, Some(1), Some(32), Some(1000)] {
+            let (got_ids, got_ranges) =
+                depth_bin_gpu(&ctx, &means, &radii, &depths, tiles, run).unwrap();
+            assert_eq!(got_ids, s_ids, "n {n} run {run:?}");
+            assert_eq!(got_ranges, want_ranges, "n {n} run {run:?}");
+        }
+    }
+    gpu::assert_clean(&ctx);
+}

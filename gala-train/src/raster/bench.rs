@@ -3,6 +3,7 @@
 
 use std::time::Instant;
 
+use super::depth_bin::BinVariant;
 use super::pipeline::GpuRasterizer;
 use super::reference::{self, CameraModel, GaussianParams, OutputGrads};
 use crate::{Camera, Gaussians, Result};
@@ -61,6 +62,10 @@ pub struct BenchRow {
     pub gpu_peak_bytes: u64,
     /// Scene bytes per Gaussian on the device.
     pub gpu_scene_bytes_per_gaussian: f64,
+    /// Best bin + sort + ranges time of the forwards, ms, with the device's binning variant.
+    pub gpu_bin_sort_best_ms: f64,
+    /// The same with the baseline variant ([`BinVariant::RadixAll`]) in the same run.
+    pub gpu_bin_sort_baseline_best_ms: f64,
 }
 
 /// A reproducible synthetic scene: `n` Gaussians in front of the camera, sizes shrinking
@@ -195,6 +200,8 @@ pub fn run_bench(gpu: Option<&mut GpuRasterizer>, cfg: &BenchConfig) -> Result<V
                     * 1e3,
                 gpu_peak_bytes: 0,
                 gpu_scene_bytes_per_gaussian: 0.0,
+                gpu_bin_sort_best_ms: f64::NAN,
+                gpu_bin_sort_baseline_best_ms: f64::NAN,
             };
             drop(fwd);
             if let Some(r) = gpu.as_deref_mut() {
@@ -230,8 +237,32 @@ pub fn run_bench(gpu: Option<&mut GpuRasterizer>, cfg: &BenchConfig) -> Result<V
                     row.gpu_fwd_bwd_ms = Some(median(ts));
                 }
                 row.gpu_peak_bytes = r.ctx().memory_used().1;
+                let bin_sort = |st: &super::pipeline::FrameStats| {
+                    st.timings.between("start", "ranges").unwrap_or(f64::NAN)
+                };
+                row.gpu_bin_sort_best_ms = samples
+                    .iter()
+                    .map(|s| bin_sort(&s.1))
+                    .fold(f64::INFINITY, f64::min);
+                // The baseline binning in the same run, for the before/after ratio.
+                r.set_bin_variant(BinVariant::RadixAll);
+                r.forward(&scene, &cam, bg)?;
+                let mut best = f64::INFINITY;
+                for _ in 0..iters {
+                    best = best.min(bin_sort(&r.forward(&scene, &cam, bg)?));
+                }
+                row.gpu_bin_sort_baseline_best_ms = best;
+                r.set_bin_variant(BinVariant::for_device(r.ctx().info()));
                 samples.sort_by(|a, b| a.0.total_cmp(&b.0));
                 let (ms, st) = &samples[samples.len() / 2];
+                if std::env::var_os("GALA_BENCH_MARKS").is_some() {
+                    let m = &st.timings.marks;
+                    let steps: Vec<String> = m
+                        .windows(2)
+                        .map(|w| format!("{} {:.2}", w[1].0, w[1].1 - w[0].1))
+                        .collect();
+                    eprintln!("marks (ms since the previous): {}", steps.join(", "));
+                }
                 row.gpu_forward_ms = *ms;
                 row.intersections = st.intersections;
                 let tm = &st.timings;
@@ -260,7 +291,8 @@ fn print_row(r: &BenchRow) {
         "N={:>8} {:>4}x{:<4} isect={:>9} pairs={:>6.1}M | gpu fwd {:>8.1} ms ({:>6.1} Mpairs/s; \
          proj {:.1} bin {:.1} sort {:.1} ranges {:.1} raster {:.1}) fwd+bwd {} ms | \
          cpu fwd {} ms fwd+bwd {} ms | gpu/cpu fwd {} fwd+bwd {} | flop bound {:.1} ms | \
-         gpu peak {:.1} MiB, {:.0} B/Gaussian",
+         gpu peak {:.1} MiB, {:.0} B/Gaussian | bin+sort best {:.1} ms (baseline {:.1} ms, \
+         {:.2}x)",
         r.n,
         r.width,
         r.height,
@@ -282,6 +314,9 @@ fn print_row(r: &BenchRow) {
         r.flop_bound_ms,
         r.gpu_peak_bytes as f64 / (1 << 20) as f64,
         r.gpu_scene_bytes_per_gaussian,
+        r.gpu_bin_sort_best_ms,
+        r.gpu_bin_sort_baseline_best_ms,
+        r.gpu_bin_sort_baseline_best_ms / r.gpu_bin_sort_best_ms,
     );
 }
 

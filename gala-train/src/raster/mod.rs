@@ -7,6 +7,7 @@
 
 pub mod backward;
 pub mod bench;
+pub mod depth_bin;
 pub mod forward;
 pub mod pipeline;
 pub mod points;

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use crate::gpu::{Buffer, Context, Timings};
 use crate::raster::backward::{self, ImageGradBuffers};
+use crate::raster::depth_bin::{self, BinVariant, DepthBinner};
 use crate::raster::forward::{self, ImageBuffers, RasterBuffers, RasterParams};
 use crate::raster::project::{
     self, GaussianBuffers, GaussianGradBuffers, ProjectParams, SplatBuffers,
@@ -295,6 +296,7 @@ struct Workspace {
     isect_lo: Grow<u32>,
     isect_ids: Grow<u32>,
     sort: Option<RadixSort>,
+    binner: Option<DepthBinner>,
     ranges: Grow<[u32; 2]>,
     img_color: Grow<f32>,
     img_features: Grow<f32>,
@@ -341,13 +343,13 @@ pub struct GpuRasterizer {
     ctx: Context,
     ws: Workspace,
     last: Option<LastFrame>,
+    bin_variant: BinVariant,
 }
 
 impl GpuRasterizer {
     /// A rasterizer on `ctx`.
     pub fn new(ctx: Context) -> GpuRasterizer {
         GpuRasterizer {
-            ctx,
             ws: Workspace {
                 means2d: Grow::new(),
                 radii: Grow::new(),
@@ -360,6 +362,7 @@ impl GpuRasterizer {
                 isect_lo: Grow::new(),
                 isect_ids: Grow::new(),
                 sort: None,
+                binner: None,
                 ranges: Grow::new(),
                 img_color: Grow::new(),
                 img_features: Grow::new(),
@@ -379,7 +382,14 @@ impl GpuRasterizer {
                 g_sh: Grow::new(),
             },
             last: None,
+            bin_variant: BinVariant::for_device(ctx.info()),
+            ctx,
         }
+    }
+
+    /// How intersections are binned and sorted (chosen per device; benches compare both).
+    pub fn set_bin_variant(&mut self, v: BinVariant) {
+        self.bin_variant = v;
     }
 
     /// The device context.
@@ -400,6 +410,7 @@ impl GpuRasterizer {
             + w.isect_lo.bytes()
             + w.isect_ids.bytes()
             + w.sort.as_ref().map_or(0, |s| s.device_bytes())
+            + w.binner.as_ref().map_or(0, |s| s.device_bytes())
             + w.ranges.bytes()
             + w.img_color.bytes()
             + w.img_features.bytes()
@@ -547,13 +558,22 @@ impl GpuRasterizer {
         }
         let total = ws.offsets.buf.as_ref().unwrap().read_range(ctx, n, 1)?[0];
         let m = total as usize;
-        ws.isect_hi.get(ctx, m)?;
-        ws.isect_lo.get(ctx, m)?;
+        let depth_first = self.bin_variant == BinVariant::DepthFirst;
         ws.isect_ids.get(ctx, m)?;
-        let cap = ws.isect_hi.buf.as_ref().unwrap().len() as u32;
-        if ws.sort.as_ref().is_none_or(|s| s.capacity() < total) {
-            ws.sort = None;
-            ws.sort = Some(RadixSort::new(ctx, cap)?);
+        if depth_first {
+            let hl = depth_bin::hist_len(scene.n, n_tiles, total);
+            if ws.binner.as_ref().is_none_or(|b| !b.fits(scene.n, hl)) {
+                ws.binner = None;
+                ws.binner = Some(DepthBinner::new(ctx, scene.n + scene.n / 2, hl + hl / 2)?);
+            }
+        } else {
+            ws.isect_hi.get(ctx, m)?;
+            ws.isect_lo.get(ctx, m)?;
+            let cap = ws.isect_hi.buf.as_ref().unwrap().len() as u32;
+            if ws.sort.as_ref().is_none_or(|s| s.capacity() < total) {
+                ws.sort = None;
+                ws.sort = Some(RadixSort::new(ctx, cap)?);
+            }
         }
         ws.ranges.get(ctx, n_tiles as usize)?;
         ws.img_color.get(ctx, pixels * 3)?;
@@ -570,32 +590,41 @@ impl GpuRasterizer {
             conic_opacity: ws.conic_opacity.buf.as_ref().unwrap(),
             colors: ws.colors.buf.as_ref().unwrap(),
         };
-        let isect = SortBuffers {
-            hi: ws.isect_hi.buf.as_ref().unwrap(),
-            lo: ws.isect_lo.buf.as_ref().unwrap(),
-            vals: ws.isect_ids.buf.as_ref().unwrap(),
-        };
+        let ids = ws.isect_ids.buf.as_ref().unwrap();
         let ranges = ws.ranges.buf.as_ref().unwrap();
         let mut rec = ctx.record()?;
         rec.timestamp("start");
-        sort::record_bin_emit(
-            &mut rec,
-            splats.refs(),
-            scene.n,
-            tiles,
-            ws.offsets.buf.as_ref().unwrap(),
-            &isect,
-        )?;
-        rec.timestamp("binned");
-        ws.sort.as_ref().unwrap().record(
-            &mut rec,
-            &isect,
-            total,
-            sort::bits_for(n_tiles.saturating_sub(1)),
-            32,
-        )?;
-        rec.timestamp("sorted");
-        sort::record_tile_ranges(&mut rec, isect.hi, total, ranges)?;
+        if let (true, Some(binner)) = (depth_first, ws.binner.as_ref()) {
+            // Depth sorted once per Gaussian, then a stable counting pass over tiles
+            // (raster/depth_bin.rs); its timestamps all land in "sorted".
+            rec.timestamp("binned");
+            binner.record(&mut rec, splats.refs(), scene.n, tiles, total, ids, ranges)?;
+            rec.timestamp("sorted");
+        } else {
+            let isect = SortBuffers {
+                hi: ws.isect_hi.buf.as_ref().unwrap(),
+                lo: ws.isect_lo.buf.as_ref().unwrap(),
+                vals: ids,
+            };
+            sort::record_bin_emit(
+                &mut rec,
+                splats.refs(),
+                scene.n,
+                tiles,
+                ws.offsets.buf.as_ref().unwrap(),
+                &isect,
+            )?;
+            rec.timestamp("binned");
+            ws.sort.as_ref().unwrap().record(
+                &mut rec,
+                &isect,
+                total,
+                sort::bits_for(n_tiles.saturating_sub(1)),
+                32,
+            )?;
+            rec.timestamp("sorted");
+            sort::record_tile_ranges(&mut rec, isect.hi, total, ranges)?;
+        }
         rec.timestamp("ranges");
         let rp = RasterParams {
             width: w,
@@ -609,7 +638,7 @@ impl GpuRasterizer {
         };
         let inp = RasterBuffers {
             ranges,
-            ids: isect.vals,
+            ids,
             colors: scene.colors_or(splats.colors),
             features: &scene.features,
         };

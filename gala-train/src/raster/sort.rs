@@ -68,6 +68,11 @@ impl Scan {
         self.capacity
     }
 
+    /// Device bytes of scratch.
+    pub fn device_bytes(&self) -> u64 {
+        self.levels.iter().map(|b| b.device_bytes()).sum()
+    }
+
     /// Records an in-place exclusive scan of `data[0..m]`.
     pub fn record<'a>(
         &'a self,

@@ -1,0 +1,307 @@
+//! Depth-first binning: Gaussians are sorted by depth **once per Gaussian** (a 32-bit LSD
+//! radix sort of N keys), then a stable counting pass over the tiles places every
+//! tile–Gaussian intersection directly at its final slot. It replaces "emit all
+//! intersections with 64-bit (tile, depth) keys, radix-sort them" ([`super::sort`], kept as
+//! the baseline variant [`BinVariant::RadixAll`]), and gives the same lists exactly.
+//!
+//! Steps (all deterministic, no atomics, no shared memory — lavapipe-first, DESIGN §7):
+//! 1. `bin_depth_keys`: key = f32 bits of the depth (culled: `0xffffffff`), value = index.
+//! 2. the depth sort: 8 passes of `sort_count` + scan + `sort_scatter_kv` (4-bit digits).
+//! 3. `bin_tile_count`: the sorted Gaussians in chunks of `run`; thread `r` counts its
+//!    chunk's intersections per tile into `hist[tile · chunks + r]`; one exclusive scan.
+//! 4. `bin_tile_emit`: the same walk writes each id at its slot (bumping it): within a tile
+//!    chunks come in order and each chunk in depth order, so each tile's list is sorted by
+//!    (depth, index) — the stable `(tile << 32 | depth)` order of the twin.
+//! 5. `bin_tile_ranges`: per-tile `[start, end)` read off the histogram (no ranges pass
+//!    over the intersections, no tile keys stored).
+//!
+//! Work: 8 passes over N keys plus two walks over the intersections, against 11 passes
+//! over all intersections (at 320×240) for the baseline; memory: 1 word per intersection
+//! plus `tiles · chunks` words, against 6.
+
+use super::sort::{Scan, SplatRefs};
+use crate::gpu::{self, Buffer, Context, Recorder};
+use crate::Result;
+
+/// Keys per thread of the depth sort (`RUN` of `sort_count`, 4-bit digits).
+const DEPTH_RUN: u32 = 64;
+
+/// How the pipeline bins and sorts intersections; both give identical lists.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BinVariant {
+    /// Baseline: every intersection with a 64-bit (tile, depth) key, LSD radix sort of all
+    /// of them (`sort_bin_emit` + [`super::sort::RadixSort`] + `sort_ranges`).
+    RadixAll,
+    /// [`DepthBinner`]: depth sorted once per Gaussian, then a stable counting pass over
+    /// tiles. On lavapipe (`gala-train bench raster`, 100k Gaussians, 320×240):
+    /// see docs/rasterizer.md.
+    DepthFirst,
+}
+
+impl BinVariant {
+    /// The variant for a device (`DepthFirst` everywhere until a device measures
+    /// otherwise); `GALA_BIN_VARIANT=radix|depth` overrides.
+    pub fn for_device(_info: &gpu::DeviceInfo) -> BinVariant {
+        match std::env::var("GALA_BIN_VARIANT").as_deref() {
+            Ok("radix") => BinVariant::RadixAll,
+            _ => BinVariant::DepthFirst,
+        }
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct BinParams {
+    n: u32,
+    tiles_x: u32,
+    tiles_y: u32,
+    run: u32,
+    chunks: u32,
+    pad: [u32; 3],
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct SortParams {
+    n: u32,
+    runs: u32,
+    shift: u32,
+    use_hi: u32,
+}
+
+/// Gaussians per chunk of the tile pass for `n` Gaussians, `n_tiles` tiles and `total`
+/// intersections: the histogram (`n_tiles · chunks` words) is kept near half the
+/// intersections, and chunks hold at least 32 Gaussians. `GALA_BIN_RUN` overrides.
+pub fn chunk_run(n: u32, n_tiles: u32, total: u32) -> u32 {
+    if let Some(r) = std::env::var("GALA_BIN_RUN")
+        .ok()
+        .and_then(|s| s.parse::<u32>().ok())
+    {
+        return r.max(1);
+    }
+    let want = (2 * n as u64 * n_tiles as u64).div_ceil(total.max(1) as u64);
+    want.clamp(32, n.max(32) as u64) as u32
+}
+
+/// Histogram words the tile pass needs.
+pub fn hist_len(n: u32, n_tiles: u32, total: u32) -> u32 {
+    n.max(1).div_ceil(chunk_run(n, n_tiles, total)) * n_tiles
+}
+
+/// Scratch for [`BinVariant::DepthFirst`] binning of up to `n_cap` Gaussians with a tile
+/// histogram of up to `hist_cap` words.
+pub struct DepthBinner {
+    keys: Buffer<u32>,
+    order: Buffer<u32>,
+    tmp_keys: Buffer<u32>,
+    tmp_order: Buffer<u32>,
+    depth_hist: Buffer<u32>,
+    hist: Buffer<u32>,
+    scan: Scan,
+    n_cap: u32,
+    hist_cap: u32,
+    run: Option<u32>,
+}
+
+impl DepthBinner {
+    /// Scratch for up to `n_cap` Gaussians and `hist_cap` histogram words.
+    pub fn new(ctx: &Context, n_cap: u32, hist_cap: u32) -> Result<DepthBinner> {
+        let n_cap = n_cap.max(1);
+        let hist_cap = hist_cap.max(1);
+        let dh = 16 * n_cap.div_ceil(DEPTH_RUN);
+        Ok(DepthBinner {
+            keys: ctx.buffer_uninit(n_cap as usize)?,
+            order: ctx.buffer_uninit(n_cap as usize)?,
+            tmp_keys: ctx.buffer_uninit(n_cap as usize)?,
+            tmp_order: ctx.buffer_uninit(n_cap as usize)?,
+            depth_hist: ctx.buffer_uninit(dh as usize)?,
+            hist: ctx.buffer_uninit(hist_cap as usize)?,
+            scan: Scan::new(ctx, dh.max(hist_cap))?,
+            n_cap,
+            hist_cap,
+            run: None,
+        })
+    }
+
+    /// Fixes the chunk length of the tile pass (tests: results must not depend on it).
+    pub fn with_run(mut self, run: u32) -> DepthBinner {
+        self.run = Some(run.max(1));
+        self
+    }
+
+    /// Whether this scratch handles `n` Gaussians with `hist` histogram words.
+    pub fn fits(&self, n: u32, hist: u32) -> bool {
+        n <= self.n_cap && hist <= self.hist_cap
+    }
+
+    /// Device bytes of scratch.
+    pub fn device_bytes(&self) -> u64 {
+        self.keys.device_bytes() * 4
+            + self.depth_hist.device_bytes()
+            + self.hist.device_bytes()
+            + self.scan.device_bytes()
+    }
+
+    /// Records the binning of the first `n` splats (`total` intersections, as
+    /// [`super::sort::record_bin_count`] counted them): the sorted splat ids into
+    /// `ids[0..total]` and per-tile `[start, end)` into `ranges` (`[tiles.0 · tiles.1]`).
+    pub fn record<'a>(
+        &'a self,
+        rec: &mut Recorder<'a>,
+        splats: SplatRefs<'a>,
+        n: u32,
+        tiles: (u32, u32),
+        total: u32,
+        ids: &'a Buffer<u32>,
+        ranges: &'a Buffer<[u32; 2]>,
+    ) -> Result<()> {
+        let n_tiles = tiles.0 * tiles.1;
+        let run = self.run.unwrap_or_else(|| chunk_run(n, n_tiles, total));
+        let chunks = n.max(1).div_ceil(run);
+        let hl = chunks * n_tiles;
+        if !self.fits(n, hl) || ids.len() < total as usize || ranges.len() < n_tiles as usize {
+            return Err(crate::Error::Gpu(format!(
+                "depth binning of {n} splats / {hl} histogram words exceeds its scratch \
+                 ({} / {}) or the output buffers",
+                self.n_cap, self.hist_cap
+            )));
+        }
+        if n_tiles == 0 {
+            return Ok(());
+        }
+        let ctx = rec.ctx();
+        let p = BinParams {
+            n,
+            tiles_x: tiles.0,
+            tiles_y: tiles.1,
+            run,
+            chunks,
+            pad: [0; 3],
+        };
+        if n > 0 {
+            let keys_k = ctx.kernel::<BinParams>(gpu::shaders::BIN_DEPTH_KEYS, "main", 4)?;
+            rec.dispatch(
+                &keys_k,
+                &[
+                    splats.radii.bind(),
+                    splats.depths.bind(),
+                    self.keys.bind(),
+                    self.order.bind(),
+                ],
+                &p,
+                gpu::groups_for(n, 64),
+            )?;
+            rec.timestamp("bin.keys");
+            self.record_depth_sort(rec, n)?;
+            rec.timestamp("bin.depth_sorted");
+        }
+        rec.fill(&self.hist, 0);
+        let count = ctx.kernel::<BinParams>(gpu::shaders::BIN_TILE_COUNT, "main", 4)?;
+        let emit = ctx.kernel::<BinParams>(gpu::shaders::BIN_TILE_EMIT, "main", 5)?;
+        let rk = ctx.kernel::<BinParams>(gpu::shaders::BIN_TILE_RANGES, "main", 2)?;
+        let walk = [
+            self.order.bind(),
+            splats.means2d.bind(),
+            splats.radii.bind(),
+            self.hist.bind(),
+        ];
+        rec.dispatch(&count, &walk, &p, gpu::groups_for(chunks, 64))?;
+        rec.timestamp("bin.counted");
+        self.scan.record(rec, &self.hist, hl)?;
+        rec.timestamp("bin.scanned");
+        let mut walk_emit = walk.to_vec();
+        walk_emit.push(ids.bind());
+        rec.dispatch(&emit, &walk_emit, &p, gpu::groups_for(chunks, 64))?;
+        rec.timestamp("bin.emitted");
+        rec.dispatch(
+            &rk,
+            &[self.hist.bind(), ranges.bind()],
+            &p,
+            gpu::groups_for(n_tiles, 64),
+        )
+    }
+
+    /// Stable sort of `keys[0..n]` with `order` as values (8 passes of 4 bits: an even
+    /// count, so the result ends in `keys`/`order`).
+    fn record_depth_sort<'a>(&'a self, rec: &mut Recorder<'a>, n: u32) -> Result<()> {
+        let ctx = rec.ctx();
+        let count = ctx.kernel::<SortParams>(gpu::shaders::SORT_COUNT, "main", 3)?;
+        let scatter = ctx.kernel::<SortParams>(gpu::shaders::SORT_SCATTER_KV, "main", 5)?;
+        let runs = n.div_ceil(DEPTH_RUN);
+        let groups = gpu::groups_for(runs, 64);
+        let primary = [&self.keys, &self.order];
+        let temp = [&self.tmp_keys, &self.tmp_order];
+        for pass in 0..8u32 {
+            let (src, dst) = if pass % 2 == 0 {
+                (primary, temp)
+            } else {
+                (temp, primary)
+            };
+            let p = SortParams {
+                n,
+                runs,
+                shift: 4 * pass,
+                use_hi: 0,
+            };
+            rec.dispatch(
+                &count,
+                &[src[0].bind(), src[0].bind(), self.depth_hist.bind()],
+                &p,
+                groups,
+            )?;
+            self.scan.record(rec, &self.depth_hist, 16 * runs)?;
+            rec.dispatch(
+                &scatter,
+                &[
+                    src[0].bind(),
+                    src[1].bind(),
+                    dst[0].bind(),
+                    dst[1].bind(),
+                    self.depth_hist.bind(),
+                ],
+                &p,
+                groups,
+            )?;
+        }
+        Ok(())
+    }
+}
+
+/// Binning on the GPU in one submission (for tests): returns `(ids, ranges)` of the first
+/// `n` splats with [`BinVariant::DepthFirst`] (`run`: chunk length, default chosen).
+pub fn depth_bin_gpu(
+    ctx: &Context,
+    means2d: &[[f32; 2]],
+    radii: &[[i32; 2]],
+    depths: &[f32],
+    tiles: (u32, u32),
+    run: Option<u32>,
+) -> Result<(Vec<u32>, Vec<[u32; 2]>)> {
+    let n = means2d.len() as u32;
+    let (m, r, d) = (ctx.upload(means2d)?, ctx.upload(radii)?, ctx.upload(depths)?);
+    let (_, _, _, ids_cpu) = super::sort::bin_cpu(means2d, radii, depths, tiles);
+    let total = ids_cpu.len() as u32;
+    let n_tiles = tiles.0 * tiles.1;
+    let hl = match run {
+        Some(r) => n.max(1).div_ceil(r.max(1)) * n_tiles,
+        None => hist_len(n, n_tiles, total),
+    };
+    let mut binner = DepthBinner::new(ctx, n, hl)?;
+    if let Some(r) = run {
+        binner = binner.with_run(r);
+    }
+    let ids = ctx.buffer::<u32>(total.max(1) as usize)?;
+    let ranges = ctx.buffer::<[u32; 2]>(n_tiles.max(1) as usize)?;
+    let mut rec = ctx.record()?;
+    let refs = SplatRefs {
+        means2d: &m,
+        radii: &r,
+        depths: &d,
+    };
+    binner.record(&mut rec, refs, n, tiles, total, &ids, &ranges)?;
+    rec.submit_wait()?;
+    Ok((
+        ids.read_range(ctx, 0, total as usize)?,
+        ranges.read_range(ctx, 0, n_tiles as usize)?,
+    ))
+}
