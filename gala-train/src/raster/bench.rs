@@ -66,6 +66,11 @@ pub struct BenchRow {
     pub gpu_bin_sort_best_ms: f64,
     /// The same with the baseline variant ([`BinVariant::RadixAll`]) in the same run.
     pub gpu_bin_sort_baseline_best_ms: f64,
+    /// Best GPU forward + backward, ms (NaN unless measured).
+    pub gpu_fwd_bwd_best_ms: f64,
+    /// Best forward + backward with the baseline binning ([`BinVariant::RadixAll`]) in
+    /// the same run, ms.
+    pub gpu_fwd_bwd_baseline_best_ms: f64,
 }
 
 /// A reproducible synthetic scene: `n` Gaussians in front of the camera, sizes shrinking
@@ -202,6 +207,8 @@ pub fn run_bench(gpu: Option<&mut GpuRasterizer>, cfg: &BenchConfig) -> Result<V
                 gpu_scene_bytes_per_gaussian: 0.0,
                 gpu_bin_sort_best_ms: f64::NAN,
                 gpu_bin_sort_baseline_best_ms: f64::NAN,
+                gpu_fwd_bwd_best_ms: f64::NAN,
+                gpu_fwd_bwd_baseline_best_ms: f64::NAN,
             };
             drop(fwd);
             if let Some(r) = gpu.as_deref_mut() {
@@ -234,7 +241,21 @@ pub fn run_bench(gpu: Option<&mut GpuRasterizer>, cfg: &BenchConfig) -> Result<V
                         std::hint::black_box(r.backward(&scene, &og, false)?);
                         ts.push(t.elapsed().as_secs_f64() * 1e3);
                     }
-                    row.gpu_fwd_bwd_ms = Some(median(ts));
+                    row.gpu_fwd_bwd_ms = Some(median(ts.clone()));
+                    row.gpu_fwd_bwd_best_ms = ts.iter().copied().fold(f64::INFINITY, f64::min);
+                    // The baseline binning in the same run.
+                    r.set_bin_variant(BinVariant::RadixAll);
+                    r.forward(&scene, &cam, bg)?;
+                    r.backward(&scene, &og, false)?;
+                    let mut best = f64::INFINITY;
+                    for _ in 0..iters {
+                        let t = Instant::now();
+                        r.forward(&scene, &cam, bg)?;
+                        std::hint::black_box(r.backward(&scene, &og, false)?);
+                        best = best.min(t.elapsed().as_secs_f64() * 1e3);
+                    }
+                    row.gpu_fwd_bwd_baseline_best_ms = best;
+                    r.set_bin_variant(BinVariant::for_device(r.ctx().info()));
                 }
                 row.gpu_peak_bytes = r.ctx().memory_used().1;
                 let bin_sort = |st: &super::pipeline::FrameStats| {
@@ -292,7 +313,7 @@ fn print_row(r: &BenchRow) {
          proj {:.1} bin {:.1} sort {:.1} ranges {:.1} raster {:.1}) fwd+bwd {} ms | \
          cpu fwd {} ms fwd+bwd {} ms | gpu/cpu fwd {} fwd+bwd {} | flop bound {:.1} ms | \
          gpu peak {:.1} MiB, {:.0} B/Gaussian | bin+sort best {:.1} ms (baseline {:.1} ms, \
-         {:.2}x)",
+         {:.2}x) | fwd+bwd best {:.1} ms (baseline {:.1} ms, {:.2}x)",
         r.n,
         r.width,
         r.height,
@@ -317,6 +338,9 @@ fn print_row(r: &BenchRow) {
         r.gpu_bin_sort_best_ms,
         r.gpu_bin_sort_baseline_best_ms,
         r.gpu_bin_sort_baseline_best_ms / r.gpu_bin_sort_best_ms,
+        r.gpu_fwd_bwd_best_ms,
+        r.gpu_fwd_bwd_baseline_best_ms,
+        r.gpu_fwd_bwd_baseline_best_ms / r.gpu_fwd_bwd_best_ms,
     );
 }
 

@@ -278,7 +278,11 @@ pub fn depth_bin_gpu(
     run: Option<u32>,
 ) -> Result<(Vec<u32>, Vec<[u32; 2]>)> {
     let n = means2d.len() as u32;
-    let (m, r, d) = (ctx.upload(means2d)?, ctx.upload(radii)?, ctx.upload(depths)?);
+    let (m, r, d) = (
+        ctx.upload(means2d)?,
+        ctx.upload(radii)?,
+        ctx.upload(depths)?,
+    );
     let (_, _, _, ids_cpu) = super::sort::bin_cpu(means2d, radii, depths, tiles);
     let total = ids_cpu.len() as u32;
     let n_tiles = tiles.0 * tiles.1;
