@@ -145,6 +145,7 @@ impl DepthBinner {
     /// Records the binning of the first `n` splats (`total` intersections, as
     /// [`super::sort::record_bin_count`] counted them): the sorted splat ids into
     /// `ids[0..total]` and per-tile `[start, end)` into `ranges` (`[tiles.0 · tiles.1]`).
+    #[allow(clippy::too_many_arguments)]
     pub fn record<'a>(
         &'a self,
         rec: &mut Recorder<'a>,
