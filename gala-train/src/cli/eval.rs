@@ -77,7 +77,7 @@ fn write_json(path: &Path, v: &impl serde::Serialize) -> Result<()> {
 }
 
 fn read_class_file(p: &Path) -> Result<scannet::ClassList> {
-    let b = std::fs::read(p).map_err(|e| Error::io(p, e))?;
+    let b = crate::data::safe_io::read_capped(p, crate::data::safe_io::Cap::Json)?;
     let v: serde_json::Value =
         serde_json::from_slice(&b).map_err(|e| Error::format(p, format!("bad JSON: {e}")))?;
     let arr = v

@@ -138,7 +138,7 @@ pub fn run(cmd: Command) -> Result<()> {
         }
         Command::Import(a) => {
             let precision = model::parse_precision(&a.precision)?;
-            let bytes = std::fs::read(&a.weights).map_err(|e| Error::io(&a.weights, e))?;
+            let bytes = crate::data::safe_io::read_capped(&a.weights, crate::data::safe_io::Cap::Bulk)?;
             let head = safetensors_io::import(&bytes, &a.weights)?;
             let (mut negatives, mut vocab) = (None, None);
             if let Some(p) = &a.embeddings {

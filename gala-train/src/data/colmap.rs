@@ -710,7 +710,7 @@ fn read_part(dir: &Path, stem: &str) -> Result<Option<(PathBuf, Vec<u8>, bool)>>
     for (ext, text) in [("bin", false), ("txt", true)] {
         let p = dir.join(format!("{stem}.{ext}"));
         if p.is_file() {
-            let b = std::fs::read(&p).map_err(|e| Error::io(&p, e))?;
+            let b = crate::data::safe_io::read_capped(&p, crate::data::safe_io::Cap::Bulk)?;
             return Ok(Some((p, b, text)));
         }
     }

@@ -76,7 +76,7 @@ impl Holdout {
     /// blank lines and lines starting with `#` are ignored.
     pub fn from_file(path: impl AsRef<Path>) -> Result<Holdout> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let text = crate::data::safe_io::read_text_capped(path, crate::data::safe_io::Cap::Json)?;
         Ok(Holdout::Names(
             text.lines()
                 .map(str::trim)
@@ -393,14 +393,14 @@ pub fn load_dataset(path: &Path, opts: &DatasetOptions) -> Result<Dataset> {
 /// Reads the points of a nerfstudio `transforms.json`'s `ply_file_path` (relative to the
 /// JSON's folder); none when the key is absent.
 fn read_ply_points(json: &Path) -> Result<Vec<([f32; 3], [f32; 3])>> {
-    let text = std::fs::read_to_string(json).map_err(|e| Error::io(json, e))?;
+    let text = crate::data::safe_io::read_text_capped(json, crate::data::safe_io::Cap::Json)?;
     let v: serde_json::Value =
         serde_json::from_str(&text).map_err(|e| Error::format(json, format!("bad JSON: {e}")))?;
     let Some(rel) = v.get("ply_file_path").and_then(serde_json::Value::as_str) else {
         return Ok(Vec::new());
     };
     let p = json.parent().unwrap_or(Path::new(".")).join(rel);
-    let bytes = std::fs::read(&p).map_err(|e| Error::io(&p, e))?;
+    let bytes = crate::data::safe_io::read_capped(&p, crate::data::safe_io::Cap::Bulk)?;
     let t = super::ply::parse_element(&bytes, "vertex").map_err(|m| Error::format(&p, m))?;
     let col = |n: &str| t.column(n).map(|c| t.column_values(c));
     let (Some(x), Some(y), Some(z)) = (col("x"), col("y"), col("z")) else {

@@ -34,7 +34,7 @@ impl Embeddings {
     /// Reads and validates `path`.
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let bytes = crate::data::safe_io::read_capped(path, crate::data::safe_io::Cap::Json)?;
         Self::parse(&bytes, path)
     }
 

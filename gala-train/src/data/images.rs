@@ -53,7 +53,7 @@ pub fn parse_image_size(b: &[u8], path: &Path) -> Result<(u32, u32)> {
 /// Width and height of a PNG or JPEG file (reads the whole file; images are small).
 pub fn image_size(path: impl AsRef<Path>) -> Result<(u32, u32)> {
     let path = path.as_ref();
-    let b = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let b = crate::data::safe_io::read_capped(path, crate::data::safe_io::Cap::Image)?;
     parse_image_size(&b, path)
 }
 
@@ -146,7 +146,7 @@ pub fn parse_image(b: &[u8], path: &Path) -> Result<Image> {
 /// Reads a PNG or JPEG image.
 pub fn read_image(path: impl AsRef<Path>) -> Result<Image> {
     let path = path.as_ref();
-    let b = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let b = crate::data::safe_io::read_capped(path, crate::data::safe_io::Cap::Image)?;
     parse_image(&b, path)
 }
 

@@ -70,9 +70,8 @@ impl LabelFrame {
 pub fn parse_label(text: &str, path: &Path) -> Result<LabelFrame> {
     let f: LabelFrame = serde_json::from_str(text)
         .map_err(|e| Error::format(path, format!("bad LERF label JSON: {e}")))?;
-    if f.info.width == 0 || f.info.height == 0 {
-        return Err(Error::format(path, "label image size is zero"));
-    }
+    crate::data::safe_io::check_image_size(f.info.width as u64, f.info.height as u64)
+        .map_err(|m| Error::format(path, format!("label {m}")))?;
     for o in &f.objects {
         if o.segmentation
             .iter()
@@ -89,7 +88,7 @@ pub fn parse_label(text: &str, path: &Path) -> Result<LabelFrame> {
 /// Reads one label file.
 pub fn read_label(path: impl AsRef<Path>) -> Result<LabelFrame> {
     let path = path.as_ref();
-    let t = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let t = crate::data::safe_io::read_text_capped(path, crate::data::safe_io::Cap::Json)?;
     parse_label(&t, path)
 }
 

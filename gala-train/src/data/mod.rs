@@ -11,6 +11,7 @@ pub mod langsplat;
 pub mod lerf;
 pub mod npy;
 pub mod ply;
+pub mod safe_io;
 pub mod scannet;
 pub mod scene;
 pub mod transforms;

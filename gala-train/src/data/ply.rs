@@ -488,7 +488,7 @@ pub fn parse_ply(bytes: &[u8], path: impl AsRef<Path>) -> Result<Gaussians> {
 /// bodies are accepted too.
 pub fn read_ply(path: impl AsRef<Path>) -> Result<Gaussians> {
     let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::data::safe_io::read_capped(path, crate::data::safe_io::Cap::Bulk)?;
     parse_ply(&bytes, path)
 }
 

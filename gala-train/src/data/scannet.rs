@@ -44,7 +44,7 @@ pub fn parse_labelled_ply(bytes: &[u8], path: &Path) -> Result<LabelledPoints> {
 /// Reads a labelled PLY.
 pub fn read_labelled_ply(path: impl AsRef<Path>) -> Result<LabelledPoints> {
     let path = path.as_ref();
-    let b = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let b = crate::data::safe_io::read_capped(path, crate::data::safe_io::Cap::Bulk)?;
     parse_labelled_ply(&b, path)
 }
 

@@ -42,7 +42,7 @@ pub fn read_transforms_with_distortion(
     path: impl AsRef<Path>,
 ) -> Result<(Vec<TransformsFrame>, usize)> {
     let path = path.as_ref();
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let text = crate::data::safe_io::read_text_capped(path, crate::data::safe_io::Cap::Json)?;
     parse(&text, path, true)
 }
 
@@ -184,7 +184,7 @@ fn parse(text: &str, path: &Path, lenient: bool) -> Result<(Vec<TransformsFrame>
 /// Reads a `transforms.json` file.
 pub fn read_transforms(path: impl AsRef<Path>) -> Result<Vec<TransformsFrame>> {
     let path = path.as_ref();
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let text = crate::data::safe_io::read_text_capped(path, crate::data::safe_io::Cap::Json)?;
     parse_transforms(&text, path)
 }
 

@@ -274,59 +274,82 @@ fn fill_edges(m: &mut Mask, mut edges: Vec<Edge>, color: u8, rule: FillRule) {
     let y_end = y_max.min(h);
     let mut y = edges[0].y0;
     while y < y_end {
-        let mut draw = false;
-        let clipline = y < 0;
-        let mut prelast = head;
-        let mut last = next[head];
-        loop {
-            let e_y0 = edges[i].y0;
-            if last.is_none() && e_y0 != y {
-                break;
+        // Rows above the image draw nothing: between events (an edge starting or ending)
+        // every active edge just moves by dx per row, so jump to the next event or row 0
+        // at once. A label vertex at -1e300 (saturated to -2^31) then costs its events,
+        // not two billion rows.
+        let mut skip = 0i64;
+        if y < 0 {
+            let mut target = edges[i].y0.min(0);
+            let mut a = next[head];
+            while let Some(l) = a {
+                target = target.min(edges[l].y1);
+                a = next[l];
             }
-            if let Some(l) = last {
-                if edges[l].y1 == y {
-                    next[prelast] = next[l];
-                    last = next[l];
-                    continue;
+            skip = (target - y).max(0);
+        }
+        if skip > 0 {
+            let mut a = next[head];
+            while let Some(l) = a {
+                edges[l].x += skip * edges[l].dx;
+                a = next[l];
+            }
+            y += skip - 1;
+        } else {
+            let mut draw = false;
+            let clipline = y < 0;
+            let mut prelast = head;
+            let mut last = next[head];
+            loop {
+                let e_y0 = edges[i].y0;
+                if last.is_none() && e_y0 != y {
+                    break;
                 }
-            }
-            let keep_prelast = prelast;
-            if let Some(l) = last.filter(|&l| e_y0 > y || edges[l].x < edges[i].x) {
-                prelast = l;
-                last = next[l];
-            } else if i < total {
-                next[prelast] = Some(i);
-                next[i] = last;
-                prelast = i;
-                i += 1;
-            } else {
-                break;
-            }
-            if draw {
-                if !clipline {
-                    // After the first step of a row `keep_prelast` is always an edge.
-                    let kx = edges[keep_prelast.min(total)].x;
-                    let px = edges[prelast].x;
-                    let (x1, x2) = if kx > px {
-                        ((px + delta) >> XY_SHIFT, kx >> XY_SHIFT)
-                    } else {
-                        ((kx + delta) >> XY_SHIFT, px >> XY_SHIFT)
-                    };
-                    if x1 < w && x2 >= 0 {
-                        let x1 = x1.max(0);
-                        let x2 = x2.min(w - 1);
-                        let row = (y * w) as usize;
-                        for x in x1..=x2 {
-                            m.data[row + x as usize] = color;
-                        }
+                if let Some(l) = last {
+                    if edges[l].y1 == y {
+                        next[prelast] = next[l];
+                        last = next[l];
+                        continue;
                     }
                 }
-                if keep_prelast != head {
-                    edges[keep_prelast].x += edges[keep_prelast].dx;
+                let keep_prelast = prelast;
+                if let Some(l) = last.filter(|&l| e_y0 > y || edges[l].x < edges[i].x) {
+                    prelast = l;
+                    last = next[l];
+                } else if i < total {
+                    next[prelast] = Some(i);
+                    next[i] = last;
+                    prelast = i;
+                    i += 1;
+                } else {
+                    break;
                 }
-                edges[prelast].x += edges[prelast].dx;
+                if draw {
+                    if !clipline {
+                        // After the first step of a row `keep_prelast` is always an edge.
+                        let kx = edges[keep_prelast.min(total)].x;
+                        let px = edges[prelast].x;
+                        let (x1, x2) = if kx > px {
+                            ((px + delta) >> XY_SHIFT, kx >> XY_SHIFT)
+                        } else {
+                            ((kx + delta) >> XY_SHIFT, px >> XY_SHIFT)
+                        };
+                        if x1 < w && x2 >= 0 {
+                            let x1 = x1.max(0);
+                            let x2 = x2.min(w - 1);
+                            let row = (y * w) as usize;
+                            for x in x1..=x2 {
+                                m.data[row + x as usize] = color;
+                            }
+                        }
+                    }
+                    if keep_prelast != head {
+                        edges[keep_prelast].x += edges[keep_prelast].dx;
+                    }
+                    edges[prelast].x += edges[prelast].dx;
+                }
+                draw = !draw;
             }
-            draw = !draw;
         }
         // Bubble sort of the active list by x (OpenCV's variant with last_exchange).
         let mut keep: Option<usize> = None;

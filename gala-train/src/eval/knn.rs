@@ -1,5 +1,10 @@
 //! A small static kd-tree over 3D points for k-nearest-neighbour and bounded-radius
-//! queries (the 3D protocols' smoothing and pseudo-GT voting).
+//! queries (the 3D protocols' smoothing and pseudo-GT voting, point-cloud scales).
+//!
+//! Coincident points are stored once with the ascending list of their indices, so
+//! duplicates (300,000 copies of one point) cost a query no more than one point does: a
+//! query stops at the first `k` indices of a position, which are exactly the ones the
+//! `(distance, index)` order prefers.
 
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
@@ -21,8 +26,13 @@ enum Node {
 
 /// A kd-tree; queries return indices into the points it was built from.
 pub struct KdTree {
+    /// Distinct finite positions.
     pts: Vec<[f32; 3]>,
+    /// Distinct positions in tree order.
     idx: Vec<u32>,
+    /// Position `u` holds the original indices `members[first[u]..first[u + 1]]`, ascending.
+    first: Vec<u32>,
+    members: Vec<u32>,
     nodes: Vec<Node>,
 }
 
@@ -48,16 +58,34 @@ fn d2(a: &[f32; 3], b: &[f32; 3]) -> f32 {
 impl KdTree {
     /// Builds the tree (O(n log² n)). Non-finite points are never returned.
     pub fn new(points: &[[f32; 3]]) -> Self {
-        let pts = points.to_vec();
-        let mut idx: Vec<u32> = (0..pts.len() as u32)
-            .filter(|&i| pts[i as usize].iter().all(|v| v.is_finite()))
+        // `+ 0.0` folds -0 into +0 so equal positions have equal bits.
+        let key = |i: u32| points[i as usize].map(|v| (v + 0.0).to_bits());
+        let mut members: Vec<u32> = (0..points.len() as u32)
+            .filter(|&i| points[i as usize].iter().all(|v| v.is_finite()))
             .collect();
+        members.sort_unstable_by_key(|&i| (key(i), i));
+        let mut pts: Vec<[f32; 3]> = Vec::new();
+        let mut first: Vec<u32> = Vec::new();
+        for (j, &i) in members.iter().enumerate() {
+            if j == 0 || key(members[j - 1]) != key(i) {
+                pts.push(points[i as usize]);
+                first.push(j as u32);
+            }
+        }
+        first.push(members.len() as u32);
+        let mut idx: Vec<u32> = (0..pts.len() as u32).collect();
         let mut nodes = Vec::new();
         let n = idx.len();
         if n > 0 {
             build(&pts, &mut idx, 0, n, &mut nodes);
         }
-        KdTree { pts, idx, nodes }
+        KdTree {
+            pts,
+            idx,
+            first,
+            members,
+            nodes,
+        }
     }
 
     /// The `k` nearest points to `q` with squared distance ≤ `max_d2`, nearest first
@@ -82,17 +110,23 @@ impl KdTree {
     ) {
         match self.nodes[node] {
             Node::Leaf { start, end } => {
-                for &i in &self.idx[start as usize..end as usize] {
-                    let d = d2(&self.pts[i as usize], q);
+                for &u in &self.idx[start as usize..end as usize] {
+                    let d = d2(&self.pts[u as usize], q);
                     if d > max_d2 {
                         continue;
                     }
-                    let c = Cand(d, i);
-                    if heap.len() < k {
-                        heap.push(c);
-                    } else if heap.peek().is_some_and(|t| c < *t) {
-                        heap.pop();
-                        heap.push(c);
+                    let (a, b) = (self.first[u as usize], self.first[u as usize + 1]);
+                    for &i in &self.members[a as usize..b as usize] {
+                        let c = Cand(d, i);
+                        if heap.len() < k {
+                            heap.push(c);
+                        } else if heap.peek().is_some_and(|t| c < *t) {
+                            heap.pop();
+                            heap.push(c);
+                        } else {
+                            // Later indices of this position only rank lower.
+                            break;
+                        }
                     }
                 }
             }
@@ -170,6 +204,23 @@ fn build(
 mod tests {
     use super::*;
     use crate::synth::rng::Rng;
+
+    #[test]
+    fn duplicates_rank_by_index_and_stay_fast() {
+        let mut pts = vec![[1.0f32, 2.0, 3.0]; 200_000];
+        pts.push([1.0, 2.0, 3.5]);
+        pts.push([-0.0, 0.0, 0.0]);
+        pts.push([0.0, 0.0, 0.0]);
+        let t = KdTree::new(&pts);
+        for i in 0..2000 {
+            let nn = t.nearest(pts[i], 4, f32::INFINITY);
+            assert_eq!(nn, vec![(0.0, 0), (0.0, 1), (0.0, 2), (0.0, 3)]);
+        }
+        let nn = t.nearest([0.0, 0.0, 0.0], 2, f32::INFINITY);
+        assert_eq!(nn, vec![(0.0, 200_001), (0.0, 200_002)]);
+        let nn = t.nearest([1.0, 2.0, 3.5], 2, f32::INFINITY);
+        assert_eq!(nn, vec![(0.0, 200_000), (0.25, 0)]);
+    }
 
     #[test]
     fn matches_brute_force() {

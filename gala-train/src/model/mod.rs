@@ -277,7 +277,7 @@ impl ModelSpec {
 
 /// Reads a model file's bytes (decode them with [`decode`]).
 pub fn read_model_bytes(path: &Path) -> Result<Vec<u8>> {
-    std::fs::read(path).map_err(|e| Error::io(path, e))
+    crate::data::safe_io::read_capped(path, crate::data::safe_io::Cap::Bulk)
 }
 
 /// Decodes model bytes read from `path`, naming the file in the error.

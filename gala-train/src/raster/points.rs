@@ -3,7 +3,6 @@
 //! `width`, `height`) become isotropic Gaussians sized by their neighbours, as 3DGS
 //! initialises them.
 
-use std::collections::HashMap;
 use std::path::Path;
 
 use glam::Mat4;
@@ -15,7 +14,7 @@ use crate::{Camera, Error, Gaussians, Result};
 /// Reads every array of an uncompressed `.npz` (`np.savez`): `(name without .npy, array)`.
 pub fn read_npz(path: impl AsRef<Path>) -> Result<Vec<(String, NpyArray)>> {
     let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::data::safe_io::read_capped(path, crate::data::safe_io::Cap::Bulk)?;
     parse_npz(&bytes, path)
 }
 
@@ -27,30 +26,45 @@ fn u32_at(b: &[u8], at: usize) -> Option<usize> {
 }
 
 /// Parses an uncompressed zip of `.npy` files from memory (`path` names it in errors).
+///
+/// Archive rules (issue 11): the directory's entries must fit in the file; each member's
+/// data range must lie inside the file and may not overlap another member's (so no byte
+/// is decoded twice and the arrays together never exceed the file's size); names are
+/// unique; compressed members are refused.
 pub fn parse_npz(b: &[u8], path: &Path) -> Result<Vec<(String, NpyArray)>> {
     let bad = |m: &str| Error::format(path, format!("not a readable .npz: {m}"));
+    let trunc = || bad("truncated");
+    if b.len() < 22 {
+        return Err(bad("no zip directory"));
+    }
     // End of central directory: the last "PK\x05\x06" within the final 64 KiB + 22 bytes.
     let lo = b.len().saturating_sub(65_557);
-    let eocd = (lo..b.len().saturating_sub(21))
+    let eocd = (lo..=b.len() - 22)
         .rev()
         .find(|&i| b[i..i + 4] == [0x50, 0x4b, 0x05, 0x06])
         .ok_or_else(|| bad("no zip directory"))?;
-    let count = u16_at(b, eocd + 10).ok_or_else(|| bad("truncated"))?;
-    let mut at = u32_at(b, eocd + 16).ok_or_else(|| bad("truncated"))?;
-    let mut out = Vec::with_capacity(count);
+    let count = u16_at(b, eocd + 10).ok_or_else(trunc)?;
+    let mut at = u32_at(b, eocd + 16).ok_or_else(trunc)?;
+    // Every central entry takes at least 46 bytes: a count the file cannot hold is corrupt.
+    if count.checked_mul(46).is_none_or(|n| n > b.len()) {
+        return Err(bad("more directory entries than the file can hold"));
+    }
+    let mut out: Vec<(String, NpyArray)> = Vec::with_capacity(count);
+    // Member spans [local header, end of data) by start, and the names seen.
+    let mut ranges: std::collections::BTreeMap<usize, (usize, String)> = Default::default();
+    let mut names: std::collections::HashSet<String> = Default::default();
     for _ in 0..count {
-        if b.get(at..at + 4) != Some(&[0x50, 0x4b, 0x01, 0x02]) {
+        let sig = at.checked_add(4).and_then(|e| b.get(at..e));
+        if sig != Some(&[0x50, 0x4b, 0x01, 0x02][..]) {
             return Err(bad("corrupt central directory"));
         }
-        let method = u16_at(b, at + 10).ok_or_else(|| bad("truncated"))?;
-        let csize = u32_at(b, at + 20).ok_or_else(|| bad("truncated"))?;
-        let name_len = u16_at(b, at + 28).ok_or_else(|| bad("truncated"))?;
-        let extra = u16_at(b, at + 30).ok_or_else(|| bad("truncated"))?;
-        let comment = u16_at(b, at + 32).ok_or_else(|| bad("truncated"))?;
-        let local = u32_at(b, at + 42).ok_or_else(|| bad("truncated"))?;
-        let name = b
-            .get(at + 46..at + 46 + name_len)
-            .ok_or_else(|| bad("truncated"))?;
+        let method = u16_at(b, at + 10).ok_or_else(trunc)?;
+        let csize = u32_at(b, at + 20).ok_or_else(trunc)?;
+        let name_len = u16_at(b, at + 28).ok_or_else(trunc)?;
+        let extra = u16_at(b, at + 30).ok_or_else(trunc)?;
+        let comment = u16_at(b, at + 32).ok_or_else(trunc)?;
+        let local = u32_at(b, at + 42).ok_or_else(trunc)?;
+        let name = b.get(at + 46..at + 46 + name_len).ok_or_else(trunc)?;
         let name = String::from_utf8_lossy(name).into_owned();
         at += 46 + name_len + extra + comment;
         if method != 0 {
@@ -58,13 +72,32 @@ pub fn parse_npz(b: &[u8], path: &Path) -> Result<Vec<(String, NpyArray)>> {
                 "{name} is compressed (method {method}); save with np.savez, not savez_compressed"
             )));
         }
-        let lname = u16_at(b, local + 26).ok_or_else(|| bad("truncated"))?;
-        let lextra = u16_at(b, local + 28).ok_or_else(|| bad("truncated"))?;
+        if local
+            .checked_add(4)
+            .and_then(|e| b.get(local..e))
+            .is_none_or(|s| s != [0x50, 0x4b, 0x03, 0x04])
+        {
+            return Err(bad(&format!("{name}: no local header where the directory says")));
+        }
+        let lname = u16_at(b, local + 26).ok_or_else(trunc)?;
+        let lextra = u16_at(b, local + 28).ok_or_else(trunc)?;
         let start = local + 30 + lname + lextra;
-        let data = b
-            .get(start..start + csize)
+        let end = start
+            .checked_add(csize)
+            .filter(|&e| e <= b.len())
             .ok_or_else(|| bad(&format!("{name} is truncated")))?;
-        let arr = parse_npy(data, path.join(&name))?;
+        if !names.insert(name.clone()) {
+            return Err(bad(&format!("member {name} is listed twice")));
+        }
+        // The member's header and data, [local, end), may not overlap another member's:
+        // the kept spans are disjoint, so the one starting last before `end` decides.
+        if let Some((_, (e, other))) = ranges.range(..end).next_back() {
+            if *e > local {
+                return Err(bad(&format!("members {other} and {name} overlap")));
+            }
+        }
+        ranges.insert(local, (end, name.clone()));
+        let arr = parse_npy(&b[start..end], path.join(&name))?;
         out.push((name.trim_end_matches(".npy").to_string(), arr));
     }
     Ok(out)
@@ -126,8 +159,12 @@ pub fn read_npz_scene(path: impl AsRef<Path>) -> Result<PointScene> {
         }
         let scalar = |a: &NpyArray| a.to_f32().first().copied().unwrap_or(0.0);
         let (w, h) = (scalar(w), scalar(h));
-        if !(w >= 1.0 && h >= 1.0 && w <= 65536.0 && h <= 65536.0) {
-            return Err(Error::format(path, "width/height out of range"));
+        let max = crate::data::safe_io::MAX_IMAGE_DIM as f32;
+        if !(w >= 1.0 && h >= 1.0 && w <= max && h <= max) {
+            return Err(Error::format(
+                path,
+                format!("width/height out of range 1..={max}"),
+            ));
         }
         let (vm, ks) = (v.to_f32(), k.to_f32());
         for c in 0..nc {
@@ -177,40 +214,15 @@ pub fn read_colmap_points(path: impl AsRef<Path>) -> Result<PointScene> {
     })
 }
 
-/// Mean distance to the 3 nearest neighbours of every point (approximate: neighbours are
-/// searched in a voxel grid of about 2 points per cell, widening until 3 are found).
+/// Mean distance to the 3 nearest neighbours of every point (exact, from a kd-tree that
+/// stores coincident points once, so duplicates and far outliers keep it near-linear).
+/// Non-finite points get 0.01 and are nobody's neighbour; a lone finite point gets 0.01.
 pub fn knn3_mean_distance(points: &[[f32; 3]]) -> Vec<f32> {
     let n = points.len();
     if n < 2 {
         return vec![0.01; n];
     }
-    let finite: Vec<&[f32; 3]> = points
-        .iter()
-        .filter(|p| p.iter().all(|v| v.is_finite()))
-        .collect();
-    let mut lo = [f32::MAX; 3];
-    let mut hi = [f32::MIN; 3];
-    for p in &finite {
-        for k in 0..3 {
-            lo[k] = lo[k].min(p[k]);
-            hi[k] = hi[k].max(p[k]);
-        }
-    }
-    // Robust cell size: the bounding box may be dominated by a few far points, so use the
-    // volume per point of the central 3 axes' spread, bounded below.
-    let ext: Vec<f32> = (0..3).map(|k| (hi[k] - lo[k]).max(1e-6)).collect();
-    let vol = ext[0] as f64 * ext[1] as f64 * ext[2] as f64;
-    let cell = ((vol / finite.len().max(1) as f64 * 2.0).cbrt() as f32).max(1e-6);
-    let key = |p: &[f32; 3]| -> (i32, i32, i32) {
-        let c = |k: usize| ((p[k] - lo[k]) / cell).floor().clamp(-1e9, 1e9) as i32;
-        (c(0), c(1), c(2))
-    };
-    let mut grid: HashMap<(i32, i32, i32), Vec<u32>> = HashMap::new();
-    for (i, p) in points.iter().enumerate() {
-        if p.iter().all(|v| v.is_finite()) {
-            grid.entry(key(p)).or_default().push(i as u32);
-        }
-    }
+    let tree = crate::eval::knn::KdTree::new(points);
     points
         .par_iter()
         .enumerate()
@@ -218,46 +230,18 @@ pub fn knn3_mean_distance(points: &[[f32; 3]]) -> Vec<f32> {
             if !p.iter().all(|v| v.is_finite()) {
                 return 0.01;
             }
-            let (cx, cy, cz) = key(p);
-            let mut best = [f32::MAX; 3];
-            for r in 1..=8i32 {
-                best = [f32::MAX; 3];
-                for x in cx - r..=cx + r {
-                    for y in cy - r..=cy + r {
-                        for z in cz - r..=cz + r {
-                            let Some(v) = grid.get(&(x, y, z)) else {
-                                continue;
-                            };
-                            for &j in v {
-                                if j as usize == i {
-                                    continue;
-                                }
-                                let q = &points[j as usize];
-                                let d = (p[0] - q[0]).powi(2)
-                                    + (p[1] - q[1]).powi(2)
-                                    + (p[2] - q[2]).powi(2);
-                                if d < best[2] {
-                                    best[2] = d;
-                                    best.sort_by(|a, b| a.total_cmp(b));
-                                }
-                            }
-                        }
-                    }
-                }
-                // Exact once the 3rd neighbour is within the searched radius.
-                if best[2] <= (r as f32 * cell).powi(2) {
-                    break;
-                }
-            }
-            let found: Vec<f32> = best
+            // Four so that the point itself can be dropped (when it is among them).
+            let nn = tree.nearest(*p, 4, f32::INFINITY);
+            let d: Vec<f32> = nn
                 .iter()
-                .filter(|d| **d < f32::MAX)
-                .map(|d| d.sqrt())
+                .filter(|c| c.1 as usize != i)
+                .take(3)
+                .map(|c| c.0.sqrt())
                 .collect();
-            if found.is_empty() {
-                cell
+            if d.is_empty() {
+                0.01
             } else {
-                found.iter().sum::<f32>() / found.len() as f32
+                d.iter().sum::<f32>() / d.len() as f32
             }
         })
         .collect()

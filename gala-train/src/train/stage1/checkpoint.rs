@@ -72,7 +72,7 @@ pub fn write(path: &Path, t: &mut Stage1Trainer) -> Result<()> {
 
 /// Reads a checkpoint written by [`write`].
 pub fn read(path: &Path) -> Result<TrainerState> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::data::safe_io::read_capped(path, crate::data::safe_io::Cap::Bulk)?;
     let corrupt = |m: String| Error::format(path, format!("not a stage-1 checkpoint: {m}"));
     let (_, meta) =
         safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| corrupt(e.to_string()))?;
