@@ -63,6 +63,12 @@ impl Features<'_> {
     }
 }
 
+/// The code id written for an item whose features hold a NaN or an infinity. It is never
+/// a real code (a model has at most `gala_formats::MAX_CODES` = 1024), so a caller cannot
+/// mistake such an item for code 0; that item's `probs` and `lang` rows are all NaN.
+/// [`Head::eval`] still returns `Ok`: the other items of the batch are valid.
+pub const INVALID_CODE: u16 = u16::MAX;
+
 /// Where results go; any may be `None`. Lengths: `lang` `N·d_lang`, `probs` `N·N_c`,
 /// `codes` `N` (see [`Head::output_sizes`]).
 #[derive(Debug, Default)]
@@ -540,7 +546,34 @@ impl<'a> Head<'a> {
         let sc = self.carve(scratch);
         self.simd
             .dispatch(|mm| self.eval_blocks(mm, mode, feats, items, sc, &mut out));
+        self.mark_non_finite(feats, items, &mut out);
         Ok(())
+    }
+
+    /// Items with a non-finite feature value get [`INVALID_CODE`] and NaN rows.
+    fn mark_non_finite(&self, feats: Features<'_>, items: usize, out: &mut Outputs<'_>) {
+        let (d, n, dl) = (self.d, self.n, self.d_lang);
+        for i in 0..items {
+            let finite = match feats {
+                Features::F32(f) => f[i * d..][..d].iter().all(|v| v.is_finite()),
+                // f16: exponent bits all ones is Inf or NaN.
+                Features::F16(f) => f[i * d..][..d]
+                    .iter()
+                    .all(|v| v.to_bits() & 0x7c00 != 0x7c00),
+            };
+            if finite {
+                continue;
+            }
+            if let Some(c) = out.codes.as_deref_mut() {
+                c[i] = INVALID_CODE;
+            }
+            if let Some(p) = out.probs.as_deref_mut() {
+                p[i * n..][..n].fill(f32::NAN);
+            }
+            if let Some(l) = out.lang.as_deref_mut() {
+                l[i * dl..][..dl].fill(f32::NAN);
+            }
+        }
     }
 
     #[inline(always)]

@@ -54,6 +54,57 @@ impl Gaussians {
             Err(crate::Error::invalid("Gaussian arrays disagree in length"))
         }
     }
+    /// Per Gaussian: does it carry a non-finite value (position, rotation, scale, opacity,
+    /// colour or feature) or a degenerate one (a zero quaternion, or a log scale above 80,
+    /// whose scale overflows f32 once squared)? Such a Gaussian cannot be drawn.
+    pub fn invalid_mask(&self) -> Vec<bool> {
+        let (k, d) = (self.sh_coeffs() * 3, self.feature_dim as usize);
+        (0..self.len())
+            .map(|i| {
+                let fin = |v: &[f32]| v.iter().all(|x| x.is_finite());
+                let q = self.rotations.get(i).copied().unwrap_or([0.0; 4]);
+                let s = self.log_scales.get(i).copied().unwrap_or([f32::NAN; 3]);
+                !(fin(&self.means[i])
+                    && fin(&q)
+                    && fin(&s)
+                    && self.opacity_logits.get(i).is_some_and(|o| o.is_finite())
+                    && self.sh.get(i * k..(i + 1) * k).is_some_and(fin)
+                    && self.features.get(i * d..(i + 1) * d).is_some_and(fin))
+                    || q.iter().map(|v| v * v).sum::<f32>() == 0.0
+                    || s.iter().any(|v| *v > 80.0)
+            })
+            .collect()
+    }
+
+    /// How many Gaussians [`Gaussians::invalid_mask`] refuses.
+    pub fn count_invalid(&self) -> usize {
+        self.invalid_mask().iter().filter(|b| **b).count()
+    }
+
+    /// The Gaussians without those [`Gaussians::invalid_mask`] refuses, and how many went.
+    pub fn without_invalid(&self) -> (Gaussians, usize) {
+        let bad = self.invalid_mask();
+        let dropped = bad.iter().filter(|b| **b).count();
+        if dropped == 0 {
+            return (self.clone(), 0);
+        }
+        let (k, d) = (self.sh_coeffs() * 3, self.feature_dim as usize);
+        let mut g = Gaussians {
+            sh_degree: self.sh_degree,
+            feature_dim: self.feature_dim,
+            ..Default::default()
+        };
+        for (i, _) in bad.iter().enumerate().filter(|(_, b)| !**b) {
+            g.means.push(self.means[i]);
+            g.rotations.push(self.rotations[i]);
+            g.log_scales.push(self.log_scales[i]);
+            g.opacity_logits.push(self.opacity_logits[i]);
+            g.sh.extend_from_slice(&self.sh[i * k..(i + 1) * k]);
+            g.features.extend_from_slice(&self.features[i * d..(i + 1) * d]);
+        }
+        (g, dropped)
+    }
+
     /// Gaussians with degree-0 colour from linear RGB in [0,1]: `f_dc = (rgb − 0.5)/SH_C0`.
     pub fn push_rgb(
         &mut self,

@@ -15,6 +15,7 @@ pub mod fit;
 pub mod gaussians;
 pub mod gpu;
 pub mod model;
+pub mod output_set;
 pub mod raster;
 pub mod synth;
 pub mod train;

@@ -3,7 +3,29 @@
 use clap::Parser;
 
 fn main() {
-    let cli = gala_train::cli::Cli::parse();
+    let cli = match gala_train::cli::Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            use clap::error::ErrorKind;
+            if matches!(
+                e.kind(),
+                ErrorKind::DisplayHelp
+                    | ErrorKind::DisplayVersion
+                    | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand
+            ) {
+                e.exit();
+            }
+            // Argument errors are one line too: clap's message without its usage hint.
+            let text = e.render().to_string();
+            let line = text
+                .lines()
+                .find(|l| !l.trim().is_empty())
+                .unwrap_or("bad arguments");
+            let line = line.trim().strip_prefix("error:").unwrap_or(line).trim();
+            eprintln!("error: {line} (see --help)");
+            std::process::exit(2);
+        }
+    };
     if let Err(e) = gala_train::cli::run(cli) {
         // One line, no backtrace: the user's input was wrong or the machine lacks something.
         eprintln!("error: {}", e.to_string().replace('\n', " "));

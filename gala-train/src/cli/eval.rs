@@ -20,8 +20,8 @@ pub enum Command {
         /// Metrics JSON to write.
         #[arg(long)]
         out: PathBuf,
-        /// Mask threshold.
-        #[arg(long, default_value_t = lerf_ovs::MASK_THRESH)]
+        /// Mask threshold, in [0, 1].
+        #[arg(long, default_value_t = lerf_ovs::MASK_THRESH, value_parser = crate::cli::unit_f32)]
         mask_thresh: f32,
         /// OpenCV fillPoly rule for the GT polygons: `4.7` (≤ 4.7, LangSplat's
         /// environment) or `4.8` (4.8 and later 4.x).
@@ -149,7 +149,10 @@ pub fn run(cmd: Command) -> Result<()> {
                 &g,
                 &cams,
                 &lab,
-                |c| Ok(npy::read_npy(scores.join(format!("{c}.npy")))?.to_f32()),
+                |c| {
+                    let p = crate::data::names::path_inside(&scores, c, ".npy")?;
+                    Ok(npy::read_npy(p)?.to_f32())
+                },
                 &lerf_ovs_3d::reference_alpha,
             )?;
             write_json(&out, &m)?;

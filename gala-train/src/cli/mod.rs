@@ -45,6 +45,43 @@ pub enum Command {
     Demo(demo::Args),
 }
 
+/// Numeric flag parsers (issue 11: every numeric flag is finite and in range).
+fn parse_finite(s: &str) -> std::result::Result<f32, String> {
+    let v: f32 = s.trim().parse().map_err(|e| format!("{s:?}: {e}"))?;
+    if v.is_finite() {
+        Ok(v)
+    } else {
+        Err(format!("{s:?} is not a finite number"))
+    }
+}
+
+/// A finite number in [0, 1] (thresholds, opacities).
+pub fn unit_f32(s: &str) -> std::result::Result<f32, String> {
+    let v = parse_finite(s)?;
+    if (0.0..=1.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("{v} is outside [0, 1]"))
+    }
+}
+
+/// A finite number greater than zero (scales, sizes).
+pub fn positive_f32(s: &str) -> std::result::Result<f32, String> {
+    let v = parse_finite(s)?;
+    if v > 0.0 {
+        Ok(v)
+    } else {
+        Err(format!("{v} must be greater than 0"))
+    }
+}
+
+/// Whether status lines (device, counts, progress) go to stderr: on a terminal, or when
+/// `--verbose` asked for them. Errors are printed regardless, as the only line on failure.
+pub fn status_wanted(verbose: bool) -> bool {
+    use std::io::IsTerminal;
+    verbose || std::io::stderr().is_terminal()
+}
+
 /// Runs a parsed command line.
 pub fn run(cli: Cli) -> crate::Result<()> {
     match cli.command {

@@ -99,6 +99,10 @@ pub struct EvalArgs {
     /// Use the portable kernels even where SIMD ones exist.
     #[arg(long)]
     pub portable: bool,
+    /// Refuse features with NaN or infinite values instead of marking those items
+    /// (code -1 in codes.npy, NaN rows in probs/lang/relevancy).
+    #[arg(long)]
+    pub strict: bool,
 }
 
 /// `model bench`.
@@ -279,7 +283,26 @@ fn run_eval(a: EvalArgs) -> Result<()> {
         },
     };
     let r = eval::evaluate(&m, &feats, &a.features, &opts)?;
-    eval::write_outputs(&a.out, &r)?;
+    let invalid = r
+        .codes
+        .iter()
+        .filter(|&&c| c == gala_infer::INVALID_CODE)
+        .count();
+    if invalid > 0 && a.strict {
+        return Err(Error::format(
+            &a.features,
+            format!("{invalid} items have non-finite features (--strict)"),
+        ));
+    }
+    // The outputs are a set: a failure leaves an earlier set in --out untouched.
+    let set = crate::output_set::OutputSet::begin(&a.out)?;
+    eval::write_outputs(set.dir(), &r)?;
+    set.commit()?;
+    if invalid > 0 {
+        eprintln!(
+            "warning: {invalid} items have non-finite features: code -1 and NaN rows for them"
+        );
+    }
     println!(
         "evaluated {} items ({:?}) → {}",
         r.codes.len(),

@@ -39,12 +39,33 @@ pub struct Args {
     /// Render only the first N cameras.
     #[arg(long)]
     pub max_views: Option<usize>,
-    /// With `--points`: Gaussian radius as a multiple of the mean distance to 3 neighbours.
-    #[arg(long, default_value_t = 0.5)]
+    /// With `--points`: Gaussian radius as a multiple of the mean distance to 3 neighbours
+    /// (finite, > 0).
+    #[arg(long, default_value_t = 0.5, value_parser = crate::cli::positive_f32)]
     pub point_scale: f32,
-    /// With `--points`: opacity of every point.
-    #[arg(long, default_value_t = 0.9)]
+    /// With `--points`: opacity of every point, in [0, 1].
+    #[arg(long, default_value_t = 0.9, value_parser = crate::cli::unit_f32)]
     pub point_opacity: f32,
+    /// Refuse Gaussians with non-finite or degenerate values instead of skipping them.
+    #[arg(long)]
+    pub strict: bool,
+    /// Print the device and count lines even when stderr is not a terminal.
+    #[arg(long, short)]
+    pub verbose: bool,
+}
+
+/// Bytes the CPU twin needs per pixel of one camera (colour, features, depth, alpha and
+/// per-pixel compositing state, with headroom).
+fn cpu_bytes_per_pixel(feature_dim: u32) -> u64 {
+    (3 + feature_dim as u64 + 2) * 4 * 3
+}
+
+/// Available memory from /proc/meminfo (`MemAvailable`), bytes; `None` when unknown.
+fn available_memory() -> Option<u64> {
+    let t = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = t.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    kb.checked_mul(1024)
 }
 
 fn parse_rgb(s: &str) -> std::result::Result<[f32; 3], String> {
@@ -73,6 +94,13 @@ pub fn run(args: Args) -> Result<()> {
         }
         _ => return Err(Error::invalid("give --ply FILE or --points FILE")),
     };
+    g.check()?;
+    let (g, skipped) = g.without_invalid();
+    if skipped > 0 && args.strict {
+        return Err(Error::invalid(format!(
+            "{skipped} Gaussians carry non-finite or degenerate values (--strict)"
+        )));
+    }
     let mut cams = match &args.cameras {
         Some(c) => crate::data::cameras::load_cameras(c)?,
         None if !stored_cams.is_empty() => stored_cams,
@@ -87,25 +115,59 @@ pub fn run(args: Args) -> Result<()> {
     if args.downscale > 1 {
         cams = cams.iter().map(|c| c.downscaled(args.downscale)).collect();
     }
+    for c in &cams {
+        pipeline::check_camera(c)?;
+    }
+    if args.cpu {
+        // The CPU twin holds whole-image buffers: refuse up front what cannot fit.
+        let per_px = cpu_bytes_per_pixel(g.feature_dim);
+        if let (Some(c), Some(avail)) = (
+            cams.iter().max_by_key(|c| c.width as u64 * c.height as u64),
+            available_memory(),
+        ) {
+            let need = c.width as u64 * c.height as u64 * per_px;
+            if need > avail {
+                return Err(Error::invalid(format!(
+                    "camera {:?} ({}×{}) needs about {} MiB to render with --cpu; {} MiB available",
+                    c.name,
+                    c.width,
+                    c.height,
+                    need >> 20,
+                    avail >> 20
+                )));
+            }
+        }
+    }
     let mut renderer = if args.cpu {
         Renderer::Cpu
     } else {
         Renderer::gpu()?
     };
-    eprintln!(
-        "rendering {} Gaussians for {} cameras on {}",
-        g.len(),
-        cams.len(),
-        renderer.name()
-    );
-    let files = pipeline::render_cameras(
+    let status = crate::cli::status_wanted(args.verbose);
+    if status {
+        eprintln!(
+            "rendering {} Gaussians for {} cameras on {}",
+            g.len(),
+            cams.len(),
+            renderer.name()
+        );
+    }
+    // The images are a set: staged beside --out, moved in only when all succeeded.
+    let set = crate::output_set::OutputSet::begin(&args.out)?;
+    pipeline::render_cameras(
         &mut renderer,
         &g,
         &cams,
-        &args.out,
+        set.dir(),
         args.format,
         args.background,
     )?;
-    eprintln!("wrote {} images to {}", files.len(), args.out.display());
+    let files = set.commit()?;
+    if status {
+        eprintln!("wrote {} images to {}", files.len(), args.out.display());
+    }
+    if skipped > 0 {
+        eprintln!("warning: skipped {skipped} Gaussians with non-finite or degenerate values");
+    }
     Ok(())
 }

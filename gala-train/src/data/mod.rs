@@ -9,6 +9,7 @@ pub mod fuzzing;
 pub mod images;
 pub mod langsplat;
 pub mod lerf;
+pub mod names;
 pub mod npy;
 pub mod ply;
 pub mod safe_io;

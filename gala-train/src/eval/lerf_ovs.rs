@@ -294,9 +294,12 @@ pub fn evaluate_with(
     })
 }
 
-/// Loads `dir/<frame>/<category>.npy` (`[H,W]` or `[L,H,W]`, any float dtype).
+/// Loads `dir/<frame>/<category>.npy` (`[H,W]` or `[L,H,W]`, any float dtype); the
+/// frame and category become file names through [`crate::data::names::file_name_for`],
+/// so a category such as `../../leak` can never reach outside `dir`.
 pub fn load_relevancy(dir: &Path, frame: &str, category: &str) -> Result<Relevancy> {
-    let p = dir.join(frame).join(format!("{category}.npy"));
+    use crate::data::names::path_inside;
+    let p = path_inside(&path_inside(dir, frame, "")?, category, ".npy")?;
     let a = crate::data::npy::read_npy(&p)?;
     let (l, h, w) = match a.shape.as_slice() {
         &[h, w] => (1, h, w),

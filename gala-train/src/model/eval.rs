@@ -147,7 +147,8 @@ pub fn evaluate(
 }
 
 /// Writes `lang.npy` (f32 `[.., d_lang]`), `probs.npy` (f32 `[.., N_c]`), `codes.npy`
-/// (int32 `[..]`) and, with a text, `relevancy.npy` (f32 `[..]`) into `dir`.
+/// (int32 `[..]`; -1 marks an item whose features were not finite, see
+/// [`gala_infer::INVALID_CODE`]) and, with a text, `relevancy.npy` (f32 `[..]`) into `dir`.
 pub fn write_outputs(dir: &Path, r: &EvalResult) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let with = |last: usize| {
@@ -157,7 +158,17 @@ pub fn write_outputs(dir: &Path, r: &EvalResult) -> Result<()> {
     };
     write_npy(dir.join("lang.npy"), &with(r.d_lang), &r.lang)?;
     write_npy(dir.join("probs.npy"), &with(r.n_codes), &r.probs)?;
-    let codes: Vec<i32> = r.codes.iter().map(|&c| c as i32).collect();
+    let codes: Vec<i32> = r
+        .codes
+        .iter()
+        .map(|&c| {
+            if c == gala_infer::INVALID_CODE {
+                -1
+            } else {
+                c as i32
+            }
+        })
+        .collect();
     write_npy(dir.join("codes.npy"), &r.lead, &codes)?;
     if let Some(rel) = &r.relevancy {
         write_npy(dir.join("relevancy.npy"), &r.lead, rel)?;

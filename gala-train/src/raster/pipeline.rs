@@ -56,7 +56,9 @@ impl Renderer {
     }
 }
 
-fn check_camera(cam: &Camera) -> Result<()> {
+/// Checks a camera before rendering: size in 1..=16384 per side, finite positive focal
+/// lengths, finite centre and pose.
+pub fn check_camera(cam: &Camera) -> Result<()> {
     let ok = cam.width > 0
         && cam.height > 0
         && cam.width <= 16384

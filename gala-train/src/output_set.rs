@@ -1,0 +1,116 @@
+//! The outputs of one command are written as a set (issue 11): everything goes to a
+//! temporary sibling folder first and is moved into the output folder only when the whole
+//! command has succeeded, so a failure leaves an earlier set of outputs untouched (never
+//! some files new and some old).
+//!
+//! ```text
+//! let set = OutputSet::begin(&out_dir)?;
+//! write_atomic(set.dir().join("a.npy"), ..)?;   // any number of files and subfolders
+//! let written = set.commit()?;                   // now they appear in out_dir
+//! ```
+//! Dropping the set without [`OutputSet::commit`] (an error on the way) deletes the staging
+//! folder. Files of `out_dir` that the set does not write are left as they were.
+
+use std::path::{Path, PathBuf};
+
+use crate::{Error, Result};
+
+/// A staging folder for the outputs of one command; see the module notes.
+#[derive(Debug)]
+pub struct OutputSet {
+    target: PathBuf,
+    staging: PathBuf,
+    committed: bool,
+}
+
+impl OutputSet {
+    /// Starts a set for `target` (created on commit): stages in `.<name>.partial-<pid>`
+    /// beside it (inside it when `target` has no file name, such as `.`), so the final
+    /// moves are renames on one file system.
+    pub fn begin(target: impl AsRef<Path>) -> Result<Self> {
+        let target = target.as_ref().to_path_buf();
+        if target.exists() && !target.is_dir() {
+            return Err(Error::invalid(format!(
+                "{}: exists and is not a folder",
+                target.display()
+            )));
+        }
+        let pid = std::process::id();
+        let staging = match target.file_name() {
+            Some(name) => {
+                let parent = target
+                    .parent()
+                    .filter(|p| !p.as_os_str().is_empty())
+                    .unwrap_or(Path::new("."));
+                parent.join(format!(".{}.partial-{pid}", name.to_string_lossy()))
+            }
+            None => target.join(format!(".partial-{pid}")),
+        };
+        if staging.exists() {
+            std::fs::remove_dir_all(&staging).map_err(|e| Error::io(&staging, e))?;
+        }
+        std::fs::create_dir_all(&staging).map_err(|e| Error::io(&staging, e))?;
+        Ok(OutputSet {
+            target,
+            staging,
+            committed: false,
+        })
+    }
+
+    /// The folder to write into now.
+    pub fn dir(&self) -> &Path {
+        &self.staging
+    }
+
+    /// Where a path written under [`OutputSet::dir`] will be after [`OutputSet::commit`].
+    pub fn final_path(&self, staged: &Path) -> PathBuf {
+        match staged.strip_prefix(&self.staging) {
+            Ok(rest) => self.target.join(rest),
+            Err(_) => staged.to_path_buf(),
+        }
+    }
+
+    /// Moves every staged file into the target folder (each checked to stay inside it)
+    /// and removes the staging folder; returns the final paths, sorted.
+    pub fn commit(mut self) -> Result<Vec<PathBuf>> {
+        let mut files = Vec::new();
+        collect(&self.staging, &mut files)?;
+        files.sort();
+        std::fs::create_dir_all(&self.target).map_err(|e| Error::io(&self.target, e))?;
+        let mut out = Vec::with_capacity(files.len());
+        for f in &files {
+            let dest = self.final_path(f);
+            crate::data::names::check_inside(&self.target, &dest)?;
+            if let Some(p) = dest.parent() {
+                std::fs::create_dir_all(p).map_err(|e| Error::io(p, e))?;
+            }
+            std::fs::rename(f, &dest).map_err(|e| Error::io(&dest, e))?;
+            out.push(dest);
+        }
+        std::fs::remove_dir_all(&self.staging).map_err(|e| Error::io(&self.staging, e))?;
+        self.committed = true;
+        Ok(out)
+    }
+}
+
+impl Drop for OutputSet {
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = std::fs::remove_dir_all(&self.staging);
+        }
+    }
+}
+
+fn collect(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+    for e in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
+        let e = e.map_err(|e| Error::io(dir, e))?;
+        let p = e.path();
+        let t = e.file_type().map_err(|e| Error::io(&p, e))?;
+        if t.is_dir() {
+            collect(&p, out)?;
+        } else {
+            out.push(p);
+        }
+    }
+    Ok(())
+}
