@@ -108,7 +108,8 @@ fn parse(text: &str, path: &Path, lenient: bool) -> Result<(Vec<TransformsFrame>
                 (w as f64, h as f64)
             }
         };
-        if !(w >= 1.0 && h >= 1.0 && w <= u32::MAX as f64 && h <= u32::MAX as f64)
+        let max = super::safe_io::MAX_IMAGE_DIM as f64;
+        if !(w >= 1.0 && h >= 1.0 && w <= max && h <= max)
             || w.fract() != 0.0
             || h.fract() != 0.0
         {

@@ -165,6 +165,10 @@ pub enum FillRule {
 
 /// [`fill_poly`] with an explicit OpenCV version rule.
 pub fn fill_poly_with(m: &mut Mask, pts: &[(i32, i32)], color: u8, rule: FillRule) {
+    fill_poly_impl(m, pts, color, rule, true)
+}
+
+fn fill_poly_impl(m: &mut Mask, pts: &[(i32, i32)], color: u8, rule: FillRule, skip: bool) {
     let n = pts.len();
     if n == 0 {
         return;
@@ -230,10 +234,12 @@ pub fn fill_poly_with(m: &mut Mask, pts: &[(i32, i32)], color: u8, rule: FillRul
         pt0 = pt1;
         pt0y = pt1y;
     }
-    fill_edges(m, edges, color, rule);
+    fill_edges(m, edges, color, rule, skip);
 }
 
-fn fill_edges(m: &mut Mask, mut edges: Vec<Edge>, color: u8, rule: FillRule) {
+/// `skip`: jump over rows above the image between events (always, except in the test
+/// that checks the jump against OpenCV's row-by-row walk).
+fn fill_edges(m: &mut Mask, mut edges: Vec<Edge>, color: u8, rule: FillRule, skip_above: bool) {
     // Left ends round up in ≤ 4.7, down (after the ½ offset) from 4.8 on.
     let delta = if rule == FillRule::OpenCv47 {
         XY_ONE - 1
@@ -279,7 +285,7 @@ fn fill_edges(m: &mut Mask, mut edges: Vec<Edge>, color: u8, rule: FillRule) {
         // at once. A label vertex at -1e300 (saturated to -2^31) then costs its events,
         // not two billion rows.
         let mut skip = 0i64;
-        if y < 0 {
+        if skip_above && y < 0 {
             let mut target = edges[i].y0.min(0);
             let mut a = next[head];
             while let Some(l) = a {
@@ -466,6 +472,34 @@ pub fn smooth_majority(m: &Mask) -> Mask {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn skipping_rows_above_the_image_matches_the_row_walk() {
+        use super::*;
+        let mut r = crate::synth::rng::Rng::new(11);
+        for case in 0..400 {
+            let n = 3 + case % 6;
+            let pts: Vec<(i32, i32)> = (0..n)
+                .map(|_| {
+                    let x = (r.f32() * 80.0 - 20.0) as i32;
+                    // Most vertices far above the image, some inside, some below.
+                    let y = match r.f32() {
+                        v if v < 0.5 => -(r.f32() * 200_000.0) as i32,
+                        v if v < 0.8 => (r.f32() * 30.0) as i32,
+                        _ => 30 + (r.f32() * 50.0) as i32,
+                    };
+                    (x, y)
+                })
+                .collect();
+            for rule in [FillRule::OpenCv47, FillRule::OpenCv48] {
+                let mut a = Mask::new(40, 30);
+                let mut b = Mask::new(40, 30);
+                fill_poly_impl(&mut a, &pts, 1, rule, true);
+                fill_poly_impl(&mut b, &pts, 1, rule, false);
+                assert_eq!(a.data, b.data, "{pts:?} {rule:?}");
+            }
+        }
+    }
+
     use super::*;
 
     fn show(m: &Mask) -> Vec<String> {

@@ -1,0 +1,404 @@
+//! Issue 11's findings, one regression test each (inputs made here, all small): FIFOs and
+//! devices refused before reading, bounded sizes, zip member rules, near-linear neighbour
+//! search and polygon fill on degenerate data, names that cannot choose where a file goes,
+//! non-finite data reported, outputs written as a set, one-line errors.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use gala_train::data::{lerf, names, npy, ply, safe_io, transforms};
+use gala_train::Gaussians;
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("gala-hostile-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn run(args: &[&str]) -> (i32, String, String) {
+    let o = Command::new(env!("CARGO_BIN_EXE_gala-train"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        o.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+/// Exit code 2 and exactly one stderr line, starting `error:`.
+fn assert_one_line_error(args: &[&str]) -> String {
+    let (code, _, err) = run(args);
+    assert_eq!(code, 2, "{args:?}: exit {code}, stderr {err:?}");
+    let lines: Vec<&str> = err.lines().collect();
+    assert_eq!(lines.len(), 1, "{args:?}: {err:?}");
+    assert!(lines[0].starts_with("error: "), "{args:?}: {err:?}");
+    lines[0].to_string()
+}
+
+fn mkfifo(p: &Path) {
+    let ok = Command::new("mkfifo").arg(p).status().unwrap().success();
+    assert!(ok, "mkfifo failed");
+}
+
+fn label_json(w: u64, h: u64, cat: &str, pts: &[[f64; 2]]) -> String {
+    serde_json::json!({
+        "info": {"name": "frame_00001.jpg", "width": w, "height": h},
+        "objects": [{"category": cat, "segmentation": pts, "bbox": [0, 0, 3, 3]}]
+    })
+    .to_string()
+}
+
+/// A camera looking down -z from z = 3 (OpenGL axes in transforms.json).
+fn transforms(dir: &Path, w: u32, h: u32, names: &[&str]) -> PathBuf {
+    let frames: Vec<serde_json::Value> = names
+        .iter()
+        .map(|n| {
+            serde_json::json!({"file_path": format!("images/{n}.png"), "transform_matrix":
+                [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 3.0], [0.0, 0.0, 0.0, 1.0]]})
+        })
+        .collect();
+    let j = serde_json::json!({"fl_x": w as f32, "fl_y": w as f32, "cx": w as f32 / 2.0,
+        "cy": h as f32 / 2.0, "w": w, "h": h, "frames": frames});
+    let p = dir.join("transforms.json");
+    std::fs::write(&p, j.to_string()).unwrap();
+    p
+}
+
+fn small_gaussians(n: usize) -> Gaussians {
+    let mut g = Gaussians::default();
+    for i in 0..n {
+        let x = i as f32 * 0.1 - 0.2;
+        g.push_rgb([x, 0.0, 0.0], [-2.0; 3], [1.0, 0.0, 0.0, 0.0], 2.0, [0.8, 0.2, 0.1]);
+    }
+    g
+}
+
+#[test]
+fn fifos_and_devices_are_refused_before_any_read() {
+    let d = tmp("fifo");
+    let f = d.join("in.fifo");
+    mkfifo(&f);
+    // Each of these blocked forever before (nobody writes to the FIFO).
+    assert!(ply::read_ply(&f).is_err());
+    assert!(npy::read_npy(&f).is_err());
+    assert!(lerf::read_label(&f).is_err());
+    assert!(transforms::read_transforms(&f).is_err());
+    assert!(gala_train::data::images::read_image(&f).is_err());
+    assert!(gala_train::raster::points::read_npz(&f).is_err());
+    let e = safe_io::read_capped(&f, safe_io::Cap::Bulk).unwrap_err();
+    assert!(e.to_string().contains("FIFO"), "{e}");
+    // /dev/zero used to be read until memory ran out.
+    let e = npy::read_npy("/dev/zero").unwrap_err();
+    assert!(e.to_string().contains("device"), "{e}");
+    assert!(safe_io::read_capped(&d, safe_io::Cap::Json).is_err());
+    let fs = f.to_str().unwrap();
+    let out = d.join("out");
+    assert_one_line_error(&["render", "--ply", fs, "--cameras", fs, "--out", out.to_str().unwrap(), "--cpu"]);
+    assert_one_line_error(&["model", "info", fs]);
+    assert_one_line_error(&["render", "--ply", "/dev/zero", "--cameras", fs, "--out", out.to_str().unwrap()]);
+}
+
+#[test]
+fn label_sizes_are_capped_before_allocating() {
+    let p = Path::new("frame_00001.json");
+    // 4294967295² panicked with `capacity overflow`; 70000² allocated 4.8 GB.
+    for (w, h) in [(4_294_967_295u64, 4_294_967_295u64), (70_000, 70_000), (0, 5), (16_385, 1)] {
+        let t = label_json(w, h, "mug", &[[0.0, 0.0], [3.0, 0.0], [3.0, 3.0]]);
+        let e = lerf::parse_label(&t, p);
+        assert!(e.is_err(), "{w}×{h} accepted");
+    }
+    assert!(lerf::parse_label(&label_json(16_384, 2, "mug", &[]), p).is_ok());
+}
+
+#[test]
+fn far_polygon_coordinates_fill_without_walking_every_row() {
+    // ±1e300 saturates to ±2^31: two billion rows above the image took 17 s per object.
+    let p = Path::new("frame_00001.json");
+    let t = label_json(
+        64,
+        48,
+        "mug",
+        &[[-1e300, -1e300], [1e300, -1e300], [1e300, 1e300], [-1e300, 20.0], [10.0, -1e300]],
+    );
+    let f = lerf::parse_label(&t, p).unwrap();
+    let gt = gala_train::eval::lerf_ovs::ground_truth(&f);
+    assert_eq!(gt.len(), 1);
+    assert_eq!((gt[0].mask.w, gt[0].mask.h), (64, 48));
+    // The jump over rows above the image is checked against OpenCV's row-by-row walk
+    // in `eval::cv`'s unit tests.
+    assert!(gt[0].mask.data.iter().any(|&v| v != 0));
+}
+
+/// An uncompressed zip (`np.savez` layout) of `members` = (name, npy bytes); `dir_extra`
+/// appends central-directory entries pointing at existing members (by index).
+fn npz(members: &[(&str, Vec<u8>)], dir_extra: &[usize]) -> Vec<u8> {
+    let mut b = Vec::new();
+    let mut central = Vec::new();
+    let mut offsets = Vec::new();
+    for (name, data) in members {
+        offsets.push(b.len() as u32);
+        b.extend_from_slice(&[0x50, 0x4b, 0x03, 0x04]);
+        b.extend_from_slice(&[0u8; 14]);
+        b.extend_from_slice(&(data.len() as u32).to_le_bytes());
+        b.extend_from_slice(&(data.len() as u32).to_le_bytes());
+        b.extend_from_slice(&(name.len() as u16).to_le_bytes());
+        b.extend_from_slice(&0u16.to_le_bytes());
+        b.extend_from_slice(name.as_bytes());
+        b.extend_from_slice(data);
+    }
+    let entry = |central: &mut Vec<u8>, i: usize| {
+        let (name, data) = &members[i];
+        central.extend_from_slice(&[0x50, 0x4b, 0x01, 0x02]);
+        central.extend_from_slice(&[0u8; 16]);
+        central.extend_from_slice(&(data.len() as u32).to_le_bytes());
+        central.extend_from_slice(&(data.len() as u32).to_le_bytes());
+        central.extend_from_slice(&(name.len() as u16).to_le_bytes());
+        central.extend_from_slice(&[0u8; 12]);
+        central.extend_from_slice(&offsets[i].to_le_bytes());
+        central.extend_from_slice(name.as_bytes());
+    };
+    for i in 0..members.len() {
+        entry(&mut central, i);
+    }
+    for &i in dir_extra {
+        entry(&mut central, i);
+    }
+    let at = b.len() as u32;
+    let n = (members.len() + dir_extra.len()) as u16;
+    b.extend_from_slice(&central);
+    b.extend_from_slice(&[0x50, 0x4b, 0x05, 0x06, 0, 0, 0, 0]);
+    b.extend_from_slice(&n.to_le_bytes());
+    b.extend_from_slice(&n.to_le_bytes());
+    b.extend_from_slice(&(central.len() as u32).to_le_bytes());
+    b.extend_from_slice(&at.to_le_bytes());
+    b.extend_from_slice(&0u16.to_le_bytes());
+    b
+}
+
+#[test]
+fn npz_members_are_read_once_and_never_overlap() {
+    let p = Path::new("x.npz");
+    let a = npy::encode_npy(&[2, 3], &[1f32, 2., 3., 4., 5., 6.]).unwrap();
+    let c = npy::encode_npy(&[2, 3], &[0f32; 6]).unwrap();
+    let good = npz(&[("means3d.npy", a.clone()), ("colors.npy", c.clone())], &[]);
+    let arrays = gala_train::raster::points::parse_npz(&good, p).unwrap();
+    assert_eq!(arrays.len(), 2);
+    // One member listed 2,000 times reached 2 GB (65,535 times: SIGABRT).
+    let repeated = npz(&[("means3d.npy", a.clone())], &vec![0; 2000]);
+    let e = gala_train::raster::points::parse_npz(&repeated, p).unwrap_err();
+    assert!(e.to_string().contains("twice"), "{e}");
+    // Same data under another name: overlapping members.
+    let mut overlap = npz(&[("means3d.npy", a.clone()), ("b.npy", a.clone())], &[]);
+    // Point the second central entry's local offset at the first member.
+    let cd = overlap.len() - 22 - (46 + 11) - (46 + 5);
+    let second = cd + 46 + 11;
+    overlap[second + 42..second + 46].copy_from_slice(&0u32.to_le_bytes());
+    // Its name in the local header differs, but the spans overlap: refused.
+    let e = gala_train::raster::points::parse_npz(&overlap, p).unwrap_err();
+    assert!(e.to_string().contains("overlap"), "{e}");
+    // An entry count the file cannot hold.
+    let mut big = good.clone();
+    let n = big.len();
+    big[n - 12..n - 10].copy_from_slice(&u16::MAX.to_le_bytes());
+    assert!(gala_train::raster::points::parse_npz(&big, p).is_err());
+    for cut in [0, 10, 21, good.len() / 2] {
+        assert!(gala_train::raster::points::parse_npz(&good[..cut], p).is_err());
+    }
+}
+
+#[test]
+fn duplicate_points_neighbour_search_is_near_linear() {
+    // 300,000 identical points never finished (the grid put them all in one cell).
+    let mut pts = vec![[0.5f32, -1.0, 2.0]; 300_000];
+    pts.push([0.5, -1.0, 3.0]);
+    pts.push([f32::NAN, 0.0, 0.0]);
+    let d = gala_train::raster::points::knn3_mean_distance(&pts);
+    assert_eq!(d.len(), pts.len());
+    assert!(d[..300_000].iter().all(|&v| v == 0.0));
+    assert_eq!(d[300_000], 1.0);
+    assert_eq!(d[300_001], 0.01);
+    // A far outlier made the grid's cells huge: same result as brute force.
+    let mut r = 1u32;
+    let mut next = || {
+        r ^= r << 13;
+        r ^= r >> 17;
+        r ^= r << 5;
+        r as f32 / u32::MAX as f32
+    };
+    let mut pts: Vec<[f32; 3]> = (0..2000).map(|_| [next(), next(), next() * 0.01]).collect();
+    pts.push([1e30, 0.0, 0.0]);
+    let d = gala_train::raster::points::knn3_mean_distance(&pts);
+    for i in (0..2000).step_by(97) {
+        let mut ds: Vec<f32> = pts
+            .iter()
+            .enumerate()
+            .filter(|(j, _)| *j != i)
+            .map(|(_, q)| ((pts[i][0] - q[0]).powi(2) + (pts[i][1] - q[1]).powi(2) + (pts[i][2] - q[2]).powi(2)).sqrt())
+            .collect();
+        ds.sort_by(|a, b| a.total_cmp(b));
+        let want = (ds[0] + ds[1] + ds[2]) / 3.0;
+        assert!((d[i] - want).abs() <= 1e-5 * want.max(1e-3), "{i}: {} vs {want}", d[i]);
+    }
+}
+
+#[test]
+fn names_never_choose_where_a_file_goes() {
+    // A category `../../leak` was joined into the relevancy path and read from outside.
+    let d = tmp("traversal");
+    let rel = d.join("rel");
+    let labels = d.join("labels");
+    std::fs::create_dir_all(rel.join("frame_00001")).unwrap();
+    std::fs::create_dir_all(&labels).unwrap();
+    npy::write_npy(d.join("leak.npy"), &[4, 4], &[0.5f32; 16]).unwrap();
+    std::fs::write(
+        labels.join("frame_00001.json"),
+        label_json(4, 4, "../../leak", &[[0.0, 0.0], [3.0, 0.0], [3.0, 3.0]]),
+    )
+    .unwrap();
+    let e = assert_one_line_error(&[
+        "eval", "lerf-ovs", "--relevancy", rel.to_str().unwrap(), "--labels",
+        labels.to_str().unwrap(), "--out", d.join("m.json").to_str().unwrap(),
+    ]);
+    assert!(e.contains("%2F"), "{e}");
+    assert!(!d.join("m.json").exists());
+    // The escape stays inside and is the name the file would have had for plain phrases.
+    let p = names::path_inside(&rel, "../../leak", ".npy").unwrap();
+    assert!(p.starts_with(&rel) && p.parent() == Some(rel.as_path()));
+    assert_eq!(names::path_inside(&rel, "coffee mug", ".npy").unwrap(), rel.join("coffee mug.npy"));
+    assert_ne!(names::file_name_for("a/b").unwrap(), names::file_name_for("a%2Fb").unwrap());
+}
+
+#[test]
+fn render_skips_non_finite_gaussians_with_one_warning() {
+    let d = tmp("nonfinite");
+    let mut g = small_gaussians(5);
+    g.means[1][0] = f32::NAN; // NaN position
+    g.opacity_logits[2] = f32::NAN; // NaN opacity
+    g.log_scales[3] = [f32::INFINITY; 3]; // +Inf scale
+    g.rotations[4] = [0.0; 4]; // zero quaternion
+    assert_eq!(g.count_invalid(), 4);
+    let plyp = d.join("g.ply");
+    ply::write_ply(&plyp, &g).unwrap();
+    let cams = transforms(&d, 16, 12, &["a"]);
+    let out = d.join("out");
+    let (s, c, o) = (plyp.to_str().unwrap(), cams.to_str().unwrap(), out.to_str().unwrap());
+    let (code, _, err) = run(&["render", "--ply", s, "--cameras", c, "--out", o, "--cpu"]);
+    assert_eq!(code, 0, "{err}");
+    let lines: Vec<&str> = err.lines().collect();
+    assert_eq!(lines.len(), 1, "{err:?}");
+    assert!(lines[0].contains("non-finite") && lines[0].contains('4'), "{err:?}");
+    assert!(out.join("a.png").is_file());
+    let e = assert_one_line_error(&["render", "--ply", s, "--cameras", c, "--out", o, "--cpu", "--strict"]);
+    assert!(e.contains("non-finite") && e.contains('4'), "{e}");
+    // --verbose brings the status lines back.
+    let (code, _, err) = run(&["render", "--ply", s, "--cameras", c, "--out", o, "--cpu", "-v"]);
+    assert_eq!(code, 0);
+    assert!(err.lines().count() >= 3, "{err:?}");
+}
+
+#[test]
+fn numeric_and_argument_errors_are_one_line() {
+    let d = tmp("flags");
+    let p = d.join("pts.npz");
+    let a = npy::encode_npy(&[3, 3], &[0f32, 0., 0., 1., 0., 0., 0., 1., 0.]).unwrap();
+    std::fs::write(&p, npz(&[("means3d.npy", a)], &[])).unwrap();
+    let cams = transforms(&d, 8, 8, &["a"]);
+    let (s, c) = (p.to_str().unwrap(), cams.to_str().unwrap());
+    let o = d.join("out");
+    let o = o.to_str().unwrap();
+    for flag in [["--point-scale", "-1"], ["--point-scale", "NaN"], ["--point-scale", "inf"], ["--point-opacity", "NaN"], ["--point-opacity", "2"]] {
+        let mut args = vec!["render", "--points", s, "--cameras", c, "--out", o, "--cpu"];
+        args.extend_from_slice(&flag);
+        assert_one_line_error(&args);
+    }
+    for t in ["NaN", "inf", "-1", "1.5"] {
+        assert_one_line_error(&["eval", "lerf-ovs", "--relevancy", o, "--labels", o, "--out", o, "--mask-thresh", t]);
+    }
+    // clap's usage hint made these three lines.
+    assert_one_line_error(&["render", "--bogus"]);
+    assert_one_line_error(&["render"]);
+    assert_one_line_error(&["nosuchcommand"]);
+}
+
+#[test]
+fn a_failing_render_leaves_the_earlier_set_untouched() {
+    let d = tmp("set");
+    let plyp = d.join("g.ply");
+    ply::write_ply(&plyp, &small_gaussians(3)).unwrap();
+    let cams = transforms(&d, 16, 12, &["a", "b"]);
+    let out = d.join("out");
+    let (s, c, o) = (plyp.to_str().unwrap(), cams.to_str().unwrap(), out.to_str().unwrap());
+    let (code, _, err) = run(&["render", "--ply", s, "--cameras", c, "--out", o, "--cpu"]);
+    assert_eq!(code, 0, "{err}");
+    let before: Vec<Vec<u8>> = ["a.png", "b.png"].iter().map(|f| std::fs::read(out.join(f)).unwrap()).collect();
+    // Second run: the second camera cannot be rendered (its size is out of range).
+    let j = serde_json::json!({"fl_x": 16.0, "fl_y": 16.0, "cx": 8.0, "cy": 6.0, "frames": [
+        {"file_path": "images/a.png", "w": 32, "h": 24, "transform_matrix": [[1,0,0,0],[0,1,0,0],[0,0,1,3],[0,0,0,1]]},
+        {"file_path": "images/b.png", "w": 20000, "h": 24, "transform_matrix": [[1,0,0,0],[0,1,0,0],[0,0,1,3],[0,0,0,1]]}]});
+    let bad = d.join("bad.json");
+    std::fs::write(&bad, j.to_string()).unwrap();
+    assert_one_line_error(&["render", "--ply", s, "--cameras", bad.to_str().unwrap(), "--out", o, "--cpu"]);
+    for (f, b) in ["a.png", "b.png"].iter().zip(&before) {
+        assert_eq!(&std::fs::read(out.join(f)).unwrap(), b, "{f} changed");
+    }
+    // No staging folder is left behind.
+    let left: Vec<_> = std::fs::read_dir(&d).unwrap().filter_map(|e| e.ok()).map(|e| e.file_name()).collect();
+    assert!(left.iter().all(|n| !n.to_string_lossy().contains("partial")), "{left:?}");
+    // The library's set: an uncommitted set changes nothing.
+    let set = gala_train::output_set::OutputSet::begin(&out).unwrap();
+    std::fs::write(set.dir().join("a.png"), b"new").unwrap();
+    drop(set);
+    assert_eq!(std::fs::read(out.join("a.png")).unwrap(), before[0]);
+    let set = gala_train::output_set::OutputSet::begin(&out).unwrap();
+    std::fs::create_dir_all(set.dir().join("view")).unwrap();
+    std::fs::write(set.dir().join("view/x.npy"), b"x").unwrap();
+    let files = set.commit().unwrap();
+    assert_eq!(files, vec![out.join("view/x.npy")]);
+}
+
+#[test]
+fn model_eval_marks_non_finite_items() {
+    use gala_train::model::{eval, synthetic, ModelSpec};
+    let spec = ModelSpec {
+        head: synthetic::random_head(3, 8, 16, &synthetic::DEFAULT_WIDTHS),
+        negatives: None,
+        vocab: None,
+        scene: "t".into(),
+        source: "test".into(),
+    };
+    let bytes = spec.encode(gala_formats::Precision::F32).unwrap();
+    let m = gala_train::model::decode(&bytes, Path::new("m.gala")).unwrap();
+    let mut f = vec![0.25f32; 3 * 8];
+    f[8] = f32::NAN;
+    f[16 + 3] = f32::INFINITY;
+    let feats = npy::parse_npy(&npy::encode_npy(&[3, 8], &f).unwrap(), "f.npy").unwrap();
+    let opts = eval::EvalOptions {
+        mode: gala_infer::Mode::Exact,
+        text: None,
+        negatives: None,
+        simd: gala_infer::Simd::portable(),
+    };
+    let r = eval::evaluate(&m, &feats, Path::new("f.npy"), &opts).unwrap();
+    assert_ne!(r.codes[0], gala_infer::INVALID_CODE);
+    assert_eq!(&r.codes[1..], &[gala_infer::INVALID_CODE; 2]);
+    assert!(r.probs[..16].iter().all(|p| p.is_finite()));
+    assert!(r.probs[16..].iter().all(|p| p.is_nan()));
+    // On disk: code -1, and --strict makes it an error.
+    let d = tmp("meval");
+    let (mp, fp) = (d.join("m.gala"), d.join("f.npy"));
+    std::fs::write(&mp, &bytes).unwrap();
+    npy::write_npy(&fp, &[3, 8], &f).unwrap();
+    let out = d.join("out");
+    let args = ["model", "eval", "--model", mp.to_str().unwrap(), "--features", fp.to_str().unwrap(), "--out", out.to_str().unwrap()];
+    let (code, _, err) = run(&args);
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains("non-finite"), "{err}");
+    let codes = npy::read_npy(out.join("codes.npy")).unwrap().to_f32();
+    assert_eq!(&codes[1..], &[-1.0, -1.0]);
+    let mut strict = args.to_vec();
+    strict.push("--strict");
+    assert_one_line_error(&strict);
+}
