@@ -1,4 +1,5 @@
-//! Replays the seed corpora of the data fuzz targets (`fuzz/corpus/{colmap_bin,npy,ply}`)
+//! Replays the seed corpora of the data fuzz targets
+//! (`fuzz/corpus/{colmap_bin,npy,ply,label_json,transforms_json,npz}`)
 //! through the same entry points the targets call, plus every truncation of each seed:
 //! none may panic, and the seeds themselves must decode (except `crash-*`, inputs that
 //! once broke a target, kept as regressions).
@@ -75,5 +76,35 @@ fn ply_seeds() {
         let ok = gala_train::data::ply::parse_ply(&b, p).is_ok()
             || gala_train::data::scannet::parse_labelled_ply(&b, p).is_ok();
         assert!(ok || name.starts_with("crash-"), "seed {name} must decode");
+    }
+}
+
+#[test]
+fn label_json_seeds() {
+    replay("label_json", gala_train::data::fuzzing::label_json);
+    for (name, b) in seeds("label_json") {
+        let t = std::str::from_utf8(&b).unwrap();
+        let ok = gala_train::data::lerf::parse_label(t, Path::new(&name)).is_ok();
+        assert!(ok || name.starts_with("crash-"), "seed {name} does not parse");
+    }
+}
+
+#[test]
+fn transforms_json_seeds() {
+    replay("transforms_json", gala_train::data::fuzzing::transforms_json);
+    for (name, b) in seeds("transforms_json") {
+        let t = std::str::from_utf8(&b).unwrap();
+        let ok = gala_train::data::transforms::parse_transforms(t, Path::new("/x/transforms.json"))
+            .is_ok();
+        assert!(ok || name.starts_with("crash-"), "seed {name} does not parse");
+    }
+}
+
+#[test]
+fn npz_seeds() {
+    replay("npz", gala_train::data::fuzzing::npz);
+    for (name, b) in seeds("npz") {
+        let ok = gala_train::raster::points::parse_npz(&b, Path::new(&name)).is_ok();
+        assert!(ok || name.starts_with("crash-"), "seed {name} does not parse");
     }
 }

@@ -1,4 +1,4 @@
-//! Entry points shared by the cargo-fuzz targets (`fuzz/fuzz_targets/{colmap_bin,npy,ply}.rs`)
+//! Entry points shared by the cargo-fuzz targets (`fuzz/fuzz_targets/{colmap_bin,npy,ply,label_json,transforms_json,npz}.rs`)
 //! and the seed-replay test, so both exercise exactly the same code. Each must return
 //! (never panic) on any input; what decodes must re-encode to something that decodes to
 //! the same value.
@@ -70,4 +70,58 @@ pub fn ply(data: &[u8]) {
         assert_eq!(bits(&back), bits(&g));
     }
     let _ = super::scannet::parse_labelled_ply(data, p);
+}
+
+/// LERF label JSON: parsing never panics; a parsed label's size is within the image bound
+/// and, when small enough to rasterise quickly here, its ground truth is built (polygon
+/// fill on any coordinates) and re-serialising the label parses back to the same frame.
+pub fn label_json(data: &[u8]) {
+    let p = Path::new("frame_00001.json");
+    let Ok(text) = std::str::from_utf8(data) else {
+        return;
+    };
+    if let Ok(f) = super::lerf::parse_label(text, p) {
+        let max = super::safe_io::MAX_IMAGE_DIM;
+        assert!(f.info.width >= 1 && f.info.height >= 1);
+        assert!(f.info.width <= max && f.info.height <= max);
+        if (f.info.width as u64) * (f.info.height as u64) <= 1 << 16 && f.objects.len() <= 64 {
+            let gt = crate::eval::lerf_ovs::ground_truth(&f);
+            assert_eq!(gt.len(), f.categories().len());
+        }
+        let s = serde_json::to_string(&f).expect("a parsed label serialises");
+        let back = super::lerf::parse_label(&s, p).expect("a serialised label parses");
+        assert_eq!(back, f);
+    }
+}
+
+/// `transforms.json`: parsing never panics; every camera it yields has a size within the
+/// image bound and finite intrinsics and pose.
+pub fn transforms_json(data: &[u8]) {
+    let p = Path::new("/nonexistent-fuzz/transforms.json");
+    let Ok(text) = std::str::from_utf8(data) else {
+        return;
+    };
+    if let Ok(frames) = super::transforms::parse_transforms(text, p) {
+        let max = super::safe_io::MAX_IMAGE_DIM;
+        for f in &frames {
+            let c = &f.camera;
+            assert!(c.width >= 1 && c.height >= 1 && c.width <= max && c.height <= max);
+            assert!([c.fx, c.fy, c.cx, c.cy].iter().all(|v| v.is_finite()));
+            assert!(c.world_to_camera.is_finite());
+        }
+    }
+}
+
+/// `.npz` (zip) reading: never a panic, members never overlap, and the decoded arrays
+/// together never hold more bytes than the archive (each byte is decoded at most once).
+pub fn npz(data: &[u8]) {
+    if let Ok(arrays) = crate::raster::points::parse_npz(data, Path::new("fuzz.npz")) {
+        let total: usize = arrays.iter().map(|(_, a)| a.len()).sum();
+        assert!(total <= data.len(), "{total} elements from {} bytes", data.len());
+        let mut names: Vec<&str> = arrays.iter().map(|(n, _)| n.as_str()).collect();
+        names.sort_unstable();
+        let n = names.len();
+        names.dedup();
+        assert_eq!(names.len(), n, "a member decoded twice");
+    }
 }

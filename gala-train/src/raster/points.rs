@@ -86,7 +86,8 @@ pub fn parse_npz(b: &[u8], path: &Path) -> Result<Vec<(String, NpyArray)>> {
             .checked_add(csize)
             .filter(|&e| e <= b.len())
             .ok_or_else(|| bad(&format!("{name} is truncated")))?;
-        if !names.insert(name.clone()) {
+        // `a` and `a.npy` would both be array `a`: names are compared as arrays.
+        if !names.insert(name.trim_end_matches(".npy").to_string()) {
             return Err(bad(&format!("member {name} is listed twice")));
         }
         // The member's header and data, [local, end), may not overlap another member's:
