@@ -402,3 +402,34 @@ fn model_eval_marks_non_finite_items() {
     strict.push("--strict");
     assert_one_line_error(&strict);
 }
+
+#[test]
+fn scene_info_counts_degenerate_cameras_images_and_points() {
+    use gala_train::data::colmap::*;
+    use std::collections::BTreeMap;
+    let d = tmp("sceneinfo");
+    let sp = d.join("sparse/0");
+    std::fs::create_dir_all(&sp).unwrap();
+    let mut cams = BTreeMap::new();
+    for (id, w) in [(1u32, 0u64), (2, u64::MAX), (3, 64)] {
+        let params = vec![50.0, 50.0, 32.0, 24.0];
+        cams.insert(id, ColmapCamera { id, model: "PINHOLE".into(), width: w, height: 48, params });
+    }
+    let mut imgs = BTreeMap::new();
+    for (id, q, name) in [(1u32, [0.0; 4], "a.png"), (2, [1.0, 0.0, 0.0, 0.0], ""), (3, [1.0, 0.0, 0.0, 0.0], "c.png")] {
+        imgs.insert(id, ColmapImage { id, qvec: q, tvec: [0.0; 3], camera_id: 3, name: name.into(), points2d: vec![] });
+    }
+    // (A NaN point position is already refused by the points3D reader.)
+    let pts = vec![ColmapPoint { id: 2, xyz: [0.0; 3], rgb: [0; 3], error: 0.0, track: vec![] }];
+    std::fs::write(sp.join("cameras.bin"), encode_cameras_bin(&cams).unwrap()).unwrap();
+    std::fs::write(sp.join("images.bin"), encode_images_bin(&imgs)).unwrap();
+    std::fs::write(sp.join("points3D.bin"), encode_points_bin(&pts)).unwrap();
+    let info = gala_train::data::scene::scene_info(&d).unwrap();
+    assert_eq!((info.invalid.cameras, info.invalid.images, info.invalid.points), (2, 2, 0));
+    let (code, out, _) = run(&["scene", "info", "--scene", d.to_str().unwrap()]);
+    assert_eq!(code, 0);
+    assert!(out.contains("2 cameras, 2 images, 0 points"), "{out}");
+    // Loading them as cameras for rendering refuses the zero quaternion in one line.
+    let e = gala_train::data::cameras::load_cameras(&d).unwrap_err().to_string();
+    assert!(e.contains("rotation"), "{e}");
+}

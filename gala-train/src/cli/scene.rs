@@ -56,6 +56,13 @@ pub fn run(cmd: Command) -> crate::Result<()> {
                 );
             }
             println!("points: {}", info.points);
+            if !info.invalid.is_empty() {
+                let v = &info.invalid;
+                println!(
+                    "invalid (non-finite or degenerate): {} cameras, {} images, {} points",
+                    v.cameras, v.images, v.points
+                );
+            }
             match &info.language_features {
                 Some(f) => println!(
                     "language features: {} of {} images ({})",

@@ -78,6 +78,15 @@ impl ColmapImage {
         DMat3::from_quat(DQuat::from_xyzw(x, y, z, w).normalize())
     }
     /// World→camera 4×4 transform (computed in f64, stored in f32).
+    /// True when the pose cannot be used: a zero or non-finite quaternion (its rotation
+    /// would be NaN), a non-finite translation, or an empty name.
+    pub fn is_degenerate(&self) -> bool {
+        let q2: f64 = self.qvec.iter().map(|v| v * v).sum();
+        !(q2.is_finite() && q2 > 1e-20)
+            || !self.tvec.iter().all(|v| v.is_finite())
+            || self.name.is_empty()
+    }
+    /// World→camera 4×4 transform (computed in f64, stored in f32).
     pub fn world_to_camera(&self) -> Mat4 {
         let r = self.rotation();
         let t = self.tvec;
@@ -657,13 +666,20 @@ impl ColmapModel {
                     )))
                 }
             };
+            if img.is_degenerate() {
+                return Err(Error::invalid(format!(
+                    "image {:?}: zero or non-finite rotation, non-finite translation or empty name",
+                    img.name
+                )));
+            }
+            let max = crate::data::safe_io::MAX_IMAGE_DIM;
             let width = u32::try_from(c.width)
                 .ok()
-                .filter(|&w| w > 0)
+                .filter(|&w| w > 0 && w <= max)
                 .ok_or_else(|| Error::invalid(format!("camera {}: bad width {}", c.id, c.width)))?;
             let height = u32::try_from(c.height)
                 .ok()
-                .filter(|&h| h > 0)
+                .filter(|&h| h > 0 && h <= max)
                 .ok_or_else(|| {
                     Error::invalid(format!("camera {}: bad height {}", c.id, c.height))
                 })?;

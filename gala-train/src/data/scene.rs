@@ -187,6 +187,26 @@ pub struct SceneInfo {
     pub language_features: Option<FeaturesInfo>,
     /// Labels, when a `label/` folder with `frame_*.json` exists (directly or one level down).
     pub labels: Option<LabelsInfo>,
+    /// How many cameras, images and points carry non-finite or degenerate values.
+    pub invalid: InvalidCounts,
+}
+
+/// Counts of unusable entries (issue 11: readers say how many, never print them silently).
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct InvalidCounts {
+    /// Cameras whose size is outside 1..=16384 or whose parameters are non-finite.
+    pub cameras: usize,
+    /// Images with a zero or non-finite rotation, a non-finite translation or no name.
+    pub images: usize,
+    /// Points with a non-finite position.
+    pub points: usize,
+}
+
+impl InvalidCounts {
+    /// True when nothing is invalid.
+    pub fn is_empty(&self) -> bool {
+        self.cameras + self.images + self.points == 0
+    }
 }
 
 fn rows(m: glam::Mat4) -> [[f64; 4]; 4] {
@@ -219,9 +239,26 @@ fn frames_in(dir: &Path) -> Vec<String> {
 pub fn scene_info(path: impl AsRef<Path>) -> Result<SceneInfo> {
     let src = locate(&path)?;
     let root = scene_root(&src);
+    let mut invalid = InvalidCounts::default();
     let (cameras, images, points, stems) = match &src {
         CameraSource::Colmap(d) => {
             let m = super::colmap::read_model(d)?;
+            let max = super::safe_io::MAX_IMAGE_DIM as u64;
+            invalid.cameras = m
+                .cameras
+                .values()
+                .filter(|c| {
+                    !(1..=max).contains(&c.width)
+                        || !(1..=max).contains(&c.height)
+                        || !c.params.iter().all(|v| v.is_finite())
+                })
+                .count();
+            invalid.images = m.images.values().filter(|i| i.is_degenerate()).count();
+            invalid.points = m
+                .points
+                .iter()
+                .filter(|p| !p.xyz.iter().all(|v| v.is_finite()))
+                .count();
             let cams = m
                 .cameras
                 .values()
@@ -331,5 +368,6 @@ pub fn scene_info(path: impl AsRef<Path>) -> Result<SceneInfo> {
         points,
         language_features,
         labels,
+        invalid,
     })
 }
