@@ -100,7 +100,8 @@ impl Gaussians {
             g.log_scales.push(self.log_scales[i]);
             g.opacity_logits.push(self.opacity_logits[i]);
             g.sh.extend_from_slice(&self.sh[i * k..(i + 1) * k]);
-            g.features.extend_from_slice(&self.features[i * d..(i + 1) * d]);
+            g.features
+                .extend_from_slice(&self.features[i * d..(i + 1) * d]);
         }
         (g, dropped)
     }

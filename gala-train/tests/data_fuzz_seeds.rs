@@ -85,18 +85,27 @@ fn label_json_seeds() {
     for (name, b) in seeds("label_json") {
         let t = std::str::from_utf8(&b).unwrap();
         let ok = gala_train::data::lerf::parse_label(t, Path::new(&name)).is_ok();
-        assert!(ok || name.starts_with("crash-"), "seed {name} does not parse");
+        assert!(
+            ok || name.starts_with("crash-"),
+            "seed {name} does not parse"
+        );
     }
 }
 
 #[test]
 fn transforms_json_seeds() {
-    replay("transforms_json", gala_train::data::fuzzing::transforms_json);
+    replay(
+        "transforms_json",
+        gala_train::data::fuzzing::transforms_json,
+    );
     for (name, b) in seeds("transforms_json") {
         let t = std::str::from_utf8(&b).unwrap();
         let ok = gala_train::data::transforms::parse_transforms(t, Path::new("/x/transforms.json"))
             .is_ok();
-        assert!(ok || name.starts_with("crash-"), "seed {name} does not parse");
+        assert!(
+            ok || name.starts_with("crash-"),
+            "seed {name} does not parse"
+        );
     }
 }
 
@@ -105,6 +114,9 @@ fn npz_seeds() {
     replay("npz", gala_train::data::fuzzing::npz);
     for (name, b) in seeds("npz") {
         let ok = gala_train::raster::points::parse_npz(&b, Path::new(&name)).is_ok();
-        assert!(ok || name.starts_with("crash-"), "seed {name} does not parse");
+        assert!(
+            ok || name.starts_with("crash-"),
+            "seed {name} does not parse"
+        );
     }
 }

@@ -71,7 +71,13 @@ fn small_gaussians(n: usize) -> Gaussians {
     let mut g = Gaussians::default();
     for i in 0..n {
         let x = i as f32 * 0.1 - 0.2;
-        g.push_rgb([x, 0.0, 0.0], [-2.0; 3], [1.0, 0.0, 0.0, 0.0], 2.0, [0.8, 0.2, 0.1]);
+        g.push_rgb(
+            [x, 0.0, 0.0],
+            [-2.0; 3],
+            [1.0, 0.0, 0.0, 0.0],
+            2.0,
+            [0.8, 0.2, 0.1],
+        );
     }
     g
 }
@@ -96,16 +102,38 @@ fn fifos_and_devices_are_refused_before_any_read() {
     assert!(safe_io::read_capped(&d, safe_io::Cap::Json).is_err());
     let fs = f.to_str().unwrap();
     let out = d.join("out");
-    assert_one_line_error(&["render", "--ply", fs, "--cameras", fs, "--out", out.to_str().unwrap(), "--cpu"]);
+    assert_one_line_error(&[
+        "render",
+        "--ply",
+        fs,
+        "--cameras",
+        fs,
+        "--out",
+        out.to_str().unwrap(),
+        "--cpu",
+    ]);
     assert_one_line_error(&["model", "info", fs]);
-    assert_one_line_error(&["render", "--ply", "/dev/zero", "--cameras", fs, "--out", out.to_str().unwrap()]);
+    assert_one_line_error(&[
+        "render",
+        "--ply",
+        "/dev/zero",
+        "--cameras",
+        fs,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
 }
 
 #[test]
 fn label_sizes_are_capped_before_allocating() {
     let p = Path::new("frame_00001.json");
     // 4294967295² panicked with `capacity overflow`; 70000² allocated 4.8 GB.
-    for (w, h) in [(4_294_967_295u64, 4_294_967_295u64), (70_000, 70_000), (0, 5), (16_385, 1)] {
+    for (w, h) in [
+        (4_294_967_295u64, 4_294_967_295u64),
+        (70_000, 70_000),
+        (0, 5),
+        (16_385, 1),
+    ] {
         let t = label_json(w, h, "mug", &[[0.0, 0.0], [3.0, 0.0], [3.0, 3.0]]);
         let e = lerf::parse_label(&t, p);
         assert!(e.is_err(), "{w}×{h} accepted");
@@ -121,7 +149,13 @@ fn far_polygon_coordinates_fill_without_walking_every_row() {
         64,
         48,
         "mug",
-        &[[-1e300, -1e300], [1e300, -1e300], [1e300, 1e300], [-1e300, 20.0], [10.0, -1e300]],
+        &[
+            [-1e300, -1e300],
+            [1e300, -1e300],
+            [1e300, 1e300],
+            [-1e300, 20.0],
+            [10.0, -1e300],
+        ],
     );
     let f = lerf::parse_label(&t, p).unwrap();
     let gt = gala_train::eval::lerf_ovs::ground_truth(&f);
@@ -183,7 +217,10 @@ fn npz_members_are_read_once_and_never_overlap() {
     let p = Path::new("x.npz");
     let a = npy::encode_npy(&[2, 3], &[1f32, 2., 3., 4., 5., 6.]).unwrap();
     let c = npy::encode_npy(&[2, 3], &[0f32; 6]).unwrap();
-    let good = npz(&[("means3d.npy", a.clone()), ("colors.npy", c.clone())], &[]);
+    let good = npz(
+        &[("means3d.npy", a.clone()), ("colors.npy", c.clone())],
+        &[],
+    );
     let arrays = gala_train::raster::points::parse_npz(&good, p).unwrap();
     assert_eq!(arrays.len(), 2);
     // One member listed 2,000 times reached 2 GB (65,535 times: SIGABRT).
@@ -236,11 +273,20 @@ fn duplicate_points_neighbour_search_is_near_linear() {
             .iter()
             .enumerate()
             .filter(|(j, _)| *j != i)
-            .map(|(_, q)| ((pts[i][0] - q[0]).powi(2) + (pts[i][1] - q[1]).powi(2) + (pts[i][2] - q[2]).powi(2)).sqrt())
+            .map(|(_, q)| {
+                ((pts[i][0] - q[0]).powi(2)
+                    + (pts[i][1] - q[1]).powi(2)
+                    + (pts[i][2] - q[2]).powi(2))
+                .sqrt()
+            })
             .collect();
         ds.sort_by(|a, b| a.total_cmp(b));
         let want = (ds[0] + ds[1] + ds[2]) / 3.0;
-        assert!((d[i] - want).abs() <= 1e-5 * want.max(1e-3), "{i}: {} vs {want}", d[i]);
+        assert!(
+            (d[i] - want).abs() <= 1e-5 * want.max(1e-3),
+            "{i}: {} vs {want}",
+            d[i]
+        );
     }
 }
 
@@ -259,16 +305,28 @@ fn names_never_choose_where_a_file_goes() {
     )
     .unwrap();
     let e = assert_one_line_error(&[
-        "eval", "lerf-ovs", "--relevancy", rel.to_str().unwrap(), "--labels",
-        labels.to_str().unwrap(), "--out", d.join("m.json").to_str().unwrap(),
+        "eval",
+        "lerf-ovs",
+        "--relevancy",
+        rel.to_str().unwrap(),
+        "--labels",
+        labels.to_str().unwrap(),
+        "--out",
+        d.join("m.json").to_str().unwrap(),
     ]);
     assert!(e.contains("%2F"), "{e}");
     assert!(!d.join("m.json").exists());
     // The escape stays inside and is the name the file would have had for plain phrases.
     let p = names::path_inside(&rel, "../../leak", ".npy").unwrap();
     assert!(p.starts_with(&rel) && p.parent() == Some(rel.as_path()));
-    assert_eq!(names::path_inside(&rel, "coffee mug", ".npy").unwrap(), rel.join("coffee mug.npy"));
-    assert_ne!(names::file_name_for("a/b").unwrap(), names::file_name_for("a%2Fb").unwrap());
+    assert_eq!(
+        names::path_inside(&rel, "coffee mug", ".npy").unwrap(),
+        rel.join("coffee mug.npy")
+    );
+    assert_ne!(
+        names::file_name_for("a/b").unwrap(),
+        names::file_name_for("a%2Fb").unwrap()
+    );
 }
 
 #[test]
@@ -284,17 +342,44 @@ fn render_skips_non_finite_gaussians_with_one_warning() {
     ply::write_ply(&plyp, &g).unwrap();
     let cams = transforms(&d, 16, 12, &["a"]);
     let out = d.join("out");
-    let (s, c, o) = (plyp.to_str().unwrap(), cams.to_str().unwrap(), out.to_str().unwrap());
+    let (s, c, o) = (
+        plyp.to_str().unwrap(),
+        cams.to_str().unwrap(),
+        out.to_str().unwrap(),
+    );
     let (code, _, err) = run(&["render", "--ply", s, "--cameras", c, "--out", o, "--cpu"]);
     assert_eq!(code, 0, "{err}");
     let lines: Vec<&str> = err.lines().collect();
     assert_eq!(lines.len(), 1, "{err:?}");
-    assert!(lines[0].contains("non-finite") && lines[0].contains('4'), "{err:?}");
+    assert!(
+        lines[0].contains("non-finite") && lines[0].contains('4'),
+        "{err:?}"
+    );
     assert!(out.join("a.png").is_file());
-    let e = assert_one_line_error(&["render", "--ply", s, "--cameras", c, "--out", o, "--cpu", "--strict"]);
+    let e = assert_one_line_error(&[
+        "render",
+        "--ply",
+        s,
+        "--cameras",
+        c,
+        "--out",
+        o,
+        "--cpu",
+        "--strict",
+    ]);
     assert!(e.contains("non-finite") && e.contains('4'), "{e}");
     // --verbose brings the status lines back.
-    let (code, _, err) = run(&["render", "--ply", s, "--cameras", c, "--out", o, "--cpu", "-v"]);
+    let (code, _, err) = run(&[
+        "render",
+        "--ply",
+        s,
+        "--cameras",
+        c,
+        "--out",
+        o,
+        "--cpu",
+        "-v",
+    ]);
     assert_eq!(code, 0);
     assert!(err.lines().count() >= 3, "{err:?}");
 }
@@ -309,13 +394,30 @@ fn numeric_and_argument_errors_are_one_line() {
     let (s, c) = (p.to_str().unwrap(), cams.to_str().unwrap());
     let o = d.join("out");
     let o = o.to_str().unwrap();
-    for flag in [["--point-scale", "-1"], ["--point-scale", "NaN"], ["--point-scale", "inf"], ["--point-opacity", "NaN"], ["--point-opacity", "2"]] {
+    for flag in [
+        ["--point-scale", "-1"],
+        ["--point-scale", "NaN"],
+        ["--point-scale", "inf"],
+        ["--point-opacity", "NaN"],
+        ["--point-opacity", "2"],
+    ] {
         let mut args = vec!["render", "--points", s, "--cameras", c, "--out", o, "--cpu"];
         args.extend_from_slice(&flag);
         assert_one_line_error(&args);
     }
     for t in ["NaN", "inf", "-1", "1.5"] {
-        assert_one_line_error(&["eval", "lerf-ovs", "--relevancy", o, "--labels", o, "--out", o, "--mask-thresh", t]);
+        assert_one_line_error(&[
+            "eval",
+            "lerf-ovs",
+            "--relevancy",
+            o,
+            "--labels",
+            o,
+            "--out",
+            o,
+            "--mask-thresh",
+            t,
+        ]);
     }
     // clap's usage hint made these three lines.
     assert_one_line_error(&["render", "--bogus"]);
@@ -330,23 +432,47 @@ fn a_failing_render_leaves_the_earlier_set_untouched() {
     ply::write_ply(&plyp, &small_gaussians(3)).unwrap();
     let cams = transforms(&d, 16, 12, &["a", "b"]);
     let out = d.join("out");
-    let (s, c, o) = (plyp.to_str().unwrap(), cams.to_str().unwrap(), out.to_str().unwrap());
+    let (s, c, o) = (
+        plyp.to_str().unwrap(),
+        cams.to_str().unwrap(),
+        out.to_str().unwrap(),
+    );
     let (code, _, err) = run(&["render", "--ply", s, "--cameras", c, "--out", o, "--cpu"]);
     assert_eq!(code, 0, "{err}");
-    let before: Vec<Vec<u8>> = ["a.png", "b.png"].iter().map(|f| std::fs::read(out.join(f)).unwrap()).collect();
+    let before: Vec<Vec<u8>> = ["a.png", "b.png"]
+        .iter()
+        .map(|f| std::fs::read(out.join(f)).unwrap())
+        .collect();
     // Second run: the second camera cannot be rendered (its size is out of range).
     let j = serde_json::json!({"fl_x": 16.0, "fl_y": 16.0, "cx": 8.0, "cy": 6.0, "frames": [
         {"file_path": "images/a.png", "w": 32, "h": 24, "transform_matrix": [[1,0,0,0],[0,1,0,0],[0,0,1,3],[0,0,0,1]]},
         {"file_path": "images/b.png", "w": 20000, "h": 24, "transform_matrix": [[1,0,0,0],[0,1,0,0],[0,0,1,3],[0,0,0,1]]}]});
     let bad = d.join("bad.json");
     std::fs::write(&bad, j.to_string()).unwrap();
-    assert_one_line_error(&["render", "--ply", s, "--cameras", bad.to_str().unwrap(), "--out", o, "--cpu"]);
+    assert_one_line_error(&[
+        "render",
+        "--ply",
+        s,
+        "--cameras",
+        bad.to_str().unwrap(),
+        "--out",
+        o,
+        "--cpu",
+    ]);
     for (f, b) in ["a.png", "b.png"].iter().zip(&before) {
         assert_eq!(&std::fs::read(out.join(f)).unwrap(), b, "{f} changed");
     }
     // No staging folder is left behind.
-    let left: Vec<_> = std::fs::read_dir(&d).unwrap().filter_map(|e| e.ok()).map(|e| e.file_name()).collect();
-    assert!(left.iter().all(|n| !n.to_string_lossy().contains("partial")), "{left:?}");
+    let left: Vec<_> = std::fs::read_dir(&d)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name())
+        .collect();
+    assert!(
+        left.iter()
+            .all(|n| !n.to_string_lossy().contains("partial")),
+        "{left:?}"
+    );
     // The library's set: an uncommitted set changes nothing.
     let set = gala_train::output_set::OutputSet::begin(&out).unwrap();
     std::fs::write(set.dir().join("a.png"), b"new").unwrap();
@@ -392,7 +518,16 @@ fn model_eval_marks_non_finite_items() {
     std::fs::write(&mp, &bytes).unwrap();
     npy::write_npy(&fp, &[3, 8], &f).unwrap();
     let out = d.join("out");
-    let args = ["model", "eval", "--model", mp.to_str().unwrap(), "--features", fp.to_str().unwrap(), "--out", out.to_str().unwrap()];
+    let args = [
+        "model",
+        "eval",
+        "--model",
+        mp.to_str().unwrap(),
+        "--features",
+        fp.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
     let (code, _, err) = run(&args);
     assert_eq!(code, 0, "{err}");
     assert!(err.contains("non-finite"), "{err}");
@@ -413,23 +548,61 @@ fn scene_info_counts_degenerate_cameras_images_and_points() {
     let mut cams = BTreeMap::new();
     for (id, w) in [(1u32, 0u64), (2, u64::MAX), (3, 64)] {
         let params = vec![50.0, 50.0, 32.0, 24.0];
-        cams.insert(id, ColmapCamera { id, model: "PINHOLE".into(), width: w, height: 48, params });
+        cams.insert(
+            id,
+            ColmapCamera {
+                id,
+                model: "PINHOLE".into(),
+                width: w,
+                height: 48,
+                params,
+            },
+        );
     }
     let mut imgs = BTreeMap::new();
-    for (id, q, name) in [(1u32, [0.0; 4], "a.png"), (2, [1.0, 0.0, 0.0, 0.0], ""), (3, [1.0, 0.0, 0.0, 0.0], "c.png")] {
-        imgs.insert(id, ColmapImage { id, qvec: q, tvec: [0.0; 3], camera_id: 3, name: name.into(), points2d: vec![] });
+    for (id, q, name) in [
+        (1u32, [0.0; 4], "a.png"),
+        (2, [1.0, 0.0, 0.0, 0.0], ""),
+        (3, [1.0, 0.0, 0.0, 0.0], "c.png"),
+    ] {
+        imgs.insert(
+            id,
+            ColmapImage {
+                id,
+                qvec: q,
+                tvec: [0.0; 3],
+                camera_id: 3,
+                name: name.into(),
+                points2d: vec![],
+            },
+        );
     }
     // (A NaN point position is already refused by the points3D reader.)
-    let pts = vec![ColmapPoint { id: 2, xyz: [0.0; 3], rgb: [0; 3], error: 0.0, track: vec![] }];
+    let pts = vec![ColmapPoint {
+        id: 2,
+        xyz: [0.0; 3],
+        rgb: [0; 3],
+        error: 0.0,
+        track: vec![],
+    }];
     std::fs::write(sp.join("cameras.bin"), encode_cameras_bin(&cams).unwrap()).unwrap();
     std::fs::write(sp.join("images.bin"), encode_images_bin(&imgs)).unwrap();
     std::fs::write(sp.join("points3D.bin"), encode_points_bin(&pts)).unwrap();
     let info = gala_train::data::scene::scene_info(&d).unwrap();
-    assert_eq!((info.invalid.cameras, info.invalid.images, info.invalid.points), (2, 2, 0));
+    assert_eq!(
+        (
+            info.invalid.cameras,
+            info.invalid.images,
+            info.invalid.points
+        ),
+        (2, 2, 0)
+    );
     let (code, out, _) = run(&["scene", "info", "--scene", d.to_str().unwrap()]);
     assert_eq!(code, 0);
     assert!(out.contains("2 cameras, 2 images, 0 points"), "{out}");
     // Loading them as cameras for rendering refuses the zero quaternion in one line.
-    let e = gala_train::data::cameras::load_cameras(&d).unwrap_err().to_string();
+    let e = gala_train::data::cameras::load_cameras(&d)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("rotation"), "{e}");
 }

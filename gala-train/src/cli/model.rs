@@ -142,7 +142,8 @@ pub fn run(cmd: Command) -> Result<()> {
         }
         Command::Import(a) => {
             let precision = model::parse_precision(&a.precision)?;
-            let bytes = crate::data::safe_io::read_capped(&a.weights, crate::data::safe_io::Cap::Bulk)?;
+            let bytes =
+                crate::data::safe_io::read_capped(&a.weights, crate::data::safe_io::Cap::Bulk)?;
             let head = safetensors_io::import(&bytes, &a.weights)?;
             let (mut negatives, mut vocab) = (None, None);
             if let Some(p) = &a.embeddings {

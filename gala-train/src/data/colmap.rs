@@ -82,8 +82,7 @@ impl ColmapImage {
     /// would be NaN), a non-finite translation, or an empty name.
     pub fn is_degenerate(&self) -> bool {
         let q2: f64 = self.qvec.iter().map(|v| v * v).sum();
-        !(q2.is_finite() && q2 > 1e-20)
-            || !self.tvec.iter().all(|v| v.is_finite())
+        !(q2.is_finite() && q2 > 1e-20 && self.tvec.iter().all(|v| v.is_finite()))
             || self.name.is_empty()
     }
     /// World→camera 4×4 transform (computed in f64, stored in f32).

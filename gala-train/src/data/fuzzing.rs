@@ -117,7 +117,11 @@ pub fn transforms_json(data: &[u8]) {
 pub fn npz(data: &[u8]) {
     if let Ok(arrays) = crate::raster::points::parse_npz(data, Path::new("fuzz.npz")) {
         let total: usize = arrays.iter().map(|(_, a)| a.len()).sum();
-        assert!(total <= data.len(), "{total} elements from {} bytes", data.len());
+        assert!(
+            total <= data.len(),
+            "{total} elements from {} bytes",
+            data.len()
+        );
         let mut names: Vec<&str> = arrays.iter().map(|(n, _)| n.as_str()).collect();
         names.sort_unstable();
         let n = names.len();

@@ -119,7 +119,9 @@ mod tests {
 
     #[test]
     fn escape_is_injective_and_reversible() {
-        let names = ["a/b", "a%2Fb", "a%b", "a%25b", ".x", "%2Ex", "x", "a\\b", "a b", "a\u{0}b"];
+        let names = [
+            "a/b", "a%2Fb", "a%b", "a%25b", ".x", "%2Ex", "x", "a\\b", "a b", "a\u{0}b",
+        ];
         let mut seen = std::collections::HashSet::new();
         for n in names {
             let f = file_name_for(n).unwrap();

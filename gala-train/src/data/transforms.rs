@@ -109,10 +109,7 @@ fn parse(text: &str, path: &Path, lenient: bool) -> Result<(Vec<TransformsFrame>
             }
         };
         let max = super::safe_io::MAX_IMAGE_DIM as f64;
-        if !(w >= 1.0 && h >= 1.0 && w <= max && h <= max)
-            || w.fract() != 0.0
-            || h.fract() != 0.0
-        {
+        if !(w >= 1.0 && h >= 1.0 && w <= max && h <= max) || w.fract() != 0.0 || h.fract() != 0.0 {
             return Err(err(format!("bad image size {w}×{h}")));
         }
         let fx = match (val("fl_x"), val("camera_angle_x")) {

@@ -77,7 +77,9 @@ pub fn parse_npz(b: &[u8], path: &Path) -> Result<Vec<(String, NpyArray)>> {
             .and_then(|e| b.get(local..e))
             .is_none_or(|s| s != [0x50, 0x4b, 0x03, 0x04])
         {
-            return Err(bad(&format!("{name}: no local header where the directory says")));
+            return Err(bad(&format!(
+                "{name}: no local header where the directory says"
+            )));
         }
         let lname = u16_at(b, local + 26).ok_or_else(trunc)?;
         let lextra = u16_at(b, local + 28).ok_or_else(trunc)?;
