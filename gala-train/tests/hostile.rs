@@ -606,3 +606,16 @@ fn scene_info_counts_degenerate_cameras_images_and_points() {
         .to_string();
     assert!(e.contains("rotation"), "{e}");
 }
+
+#[test]
+fn image_headers_beyond_the_size_bound_are_refused_before_decoding() {
+    use gala_train::data::images;
+    let png = images::encode_png(20_000, 1, 3, &vec![7u8; 60_000]).unwrap();
+    let e = images::parse_image(&png, Path::new("big.png")).unwrap_err();
+    assert!(e.to_string().contains("16384"), "{e}");
+    let ok = images::encode_png(4, 2, 3, &[9u8; 24]).unwrap();
+    assert_eq!(
+        images::parse_image(&ok, Path::new("ok.png")).unwrap().width,
+        4
+    );
+}

@@ -65,6 +65,10 @@ pub fn parse_image(b: &[u8], path: &Path) -> Result<Image> {
         let mut r = d
             .read_info()
             .map_err(|e| Error::format(path, format!("bad PNG: {e}")))?;
+        // The header's size is checked before the pixel buffer is allocated.
+        let (hw, hh) = (r.info().width, r.info().height);
+        crate::data::safe_io::check_image_size(hw as u64, hh as u64)
+            .map_err(|m| Error::format(path, m))?;
         let size = r
             .output_buffer_size()
             .ok_or_else(|| Error::format(path, "PNG too large"))?;
@@ -77,8 +81,8 @@ pub fn parse_image(b: &[u8], path: &Path) -> Result<Image> {
         let sixteen = info.bit_depth == png::BitDepth::Sixteen;
         let bps = if sixteen { 2 } else { 1 };
         let stride = info.line_size;
-        let mut rgb = Vec::with_capacity((w * h * 3) as usize);
-        let mut alpha = (ch == 2 || ch == 4).then(|| Vec::with_capacity((w * h) as usize));
+        let mut rgb = Vec::with_capacity(w as usize * h as usize * 3);
+        let mut alpha = (ch == 2 || ch == 4).then(|| Vec::with_capacity(w as usize * h as usize));
         for y in 0..h as usize {
             let row = &buf[y * stride..];
             for x in 0..w as usize {
@@ -107,6 +111,12 @@ pub fn parse_image(b: &[u8], path: &Path) -> Result<Image> {
         })
     } else if is_jpeg(b) {
         let mut d = jpeg_decoder::Decoder::new(Cursor::new(b));
+        d.read_info()
+            .map_err(|e| Error::format(path, format!("bad JPEG: {e}")))?;
+        if let Some(i) = d.info() {
+            crate::data::safe_io::check_image_size(i.width as u64, i.height as u64)
+                .map_err(|m| Error::format(path, m))?;
+        }
         let px = d
             .decode()
             .map_err(|e| Error::format(path, format!("bad JPEG: {e}")))?;
