@@ -619,3 +619,24 @@ fn image_headers_beyond_the_size_bound_are_refused_before_decoding() {
         4
     );
 }
+
+#[test]
+fn two_cameras_never_write_the_same_file() {
+    let d = tmp("collide");
+    let plyp = d.join("g.ply");
+    ply::write_ply(&plyp, &small_gaussians(2)).unwrap();
+    let cams = transforms(&d, 8, 8, &["a/x", "b/x"]);
+    let out = d.join("out");
+    let e = assert_one_line_error(&[
+        "render",
+        "--ply",
+        plyp.to_str().unwrap(),
+        "--cameras",
+        cams.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--cpu",
+    ]);
+    assert!(e.contains("x.png"), "{e}");
+    assert!(!out.exists());
+}

@@ -115,8 +115,21 @@ pub fn run(args: Args) -> Result<()> {
     if args.downscale > 1 {
         cams = cams.iter().map(|c| c.downscaled(args.downscale)).collect();
     }
+    // Every camera must be renderable, and no two may write the same file (`a/x.png` and
+    // `b/x.png` both become `x.png`): both are refused before anything is written.
+    let mut stems = std::collections::HashSet::new();
     for c in &cams {
         pipeline::check_camera(c)?;
+        let stem = std::path::Path::new(&c.name)
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| c.name.clone());
+        if !stems.insert(stem.clone()) {
+            return Err(Error::invalid(format!(
+                "two cameras would both write {stem}.{}: rename the images",
+                args.format.extension()
+            )));
+        }
     }
     if args.cpu {
         // The CPU twin holds whole-image buffers: refuse up front what cannot fit.
