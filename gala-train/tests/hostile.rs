@@ -640,3 +640,14 @@ fn two_cameras_never_write_the_same_file() {
     assert!(e.contains("x.png"), "{e}");
     assert!(!out.exists());
 }
+
+#[test]
+fn camera_values_that_overflow_f32_are_refused() {
+    // Found by the transforms_json fuzz target: cx = 3e100 is finite in f64, infinite in f32.
+    let j = r#"{"fl_x": 100, "cx": 3e100, "cy": 23, "w": 64, "h": 48, "frames": [
+        {"file_path": "a.png", "transform_matrix": [[1,0,0,0],[0,1,0,0],[0,0,1,3],[0,0,0,1]]}]}"#;
+    assert!(transforms::parse_transforms(j, Path::new("/x/transforms.json")).is_err());
+    let j = r#"{"fl_x": 100, "w": 64, "h": 48, "frames": [
+        {"file_path": "a.png", "transform_matrix": [[1,0,0,1e300],[0,1,0,0],[0,0,1,3],[0,0,0,1]]}]}"#;
+    assert!(transforms::parse_transforms(j, Path::new("/x/transforms.json")).is_err());
+}

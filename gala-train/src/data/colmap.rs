@@ -682,13 +682,15 @@ impl ColmapModel {
                 .ok_or_else(|| {
                     Error::invalid(format!("camera {}: bad height {}", c.id, c.height))
                 })?;
-            if !(fx > 0.0 && fy > 0.0 && fx.is_finite() && fy.is_finite()) {
+            // Finite once stored as f32 (1e300 is a finite f64 but an infinite f32).
+            let fin32 = |v: f64| (v as f32).is_finite();
+            if !(fx > 0.0 && fy > 0.0 && fin32(fx) && fin32(fy)) {
                 return Err(Error::invalid(format!(
                     "camera {}: focal lengths must be positive",
                     c.id
                 )));
             }
-            if !(cx.is_finite() && cy.is_finite() && dist.is_finite()) {
+            if !(fin32(cx) && fin32(cy) && dist.is_finite() && img.world_to_camera().is_finite()) {
                 return Err(Error::invalid(format!(
                     "camera {}: non-finite parameters",
                     c.id

@@ -124,8 +124,10 @@ fn parse(text: &str, path: &Path, lenient: bool) -> Result<(Vec<TransformsFrame>
         };
         let cx = val("cx").unwrap_or(0.5 * w);
         let cy = val("cy").unwrap_or(0.5 * h);
-        let ok = fx.is_finite() && fy.is_finite() && fx > 0.0 && fy > 0.0;
-        if !ok || !cx.is_finite() || !cy.is_finite() {
+        // Finite once stored as f32 (3e100 is a finite f64 but an infinite f32).
+        let fin32 = |v: f64| (v as f32).is_finite();
+        let ok = fin32(fx) && fin32(fy) && fx > 0.0 && fy > 0.0;
+        if !ok || !fin32(cx) || !fin32(cy) {
             return Err(err("bad intrinsics".into()));
         }
         let m = fr
@@ -161,6 +163,11 @@ fn parse(text: &str, path: &Path, lenient: bool) -> Result<(Vec<TransformsFrame>
         // OpenGL camera (x right, y up, z back) → OpenCV (x right, y down, z forward).
         let flip = DMat4::from_diagonal(DVec4::new(1.0, -1.0, -1.0, 1.0));
         let w2c = (c2w * flip).inverse().as_mat4();
+        if !w2c.is_finite() {
+            return Err(err(
+                "transform_matrix does not fit in f32 or cannot be inverted".into(),
+            ));
+        }
         out.push(TransformsFrame {
             camera: Camera {
                 name: super::colmap::image_stem(fp),
