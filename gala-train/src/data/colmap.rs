@@ -78,6 +78,14 @@ impl ColmapImage {
         DMat3::from_quat(DQuat::from_xyzw(x, y, z, w).normalize())
     }
     /// World→camera 4×4 transform (computed in f64, stored in f32).
+    /// True when the pose cannot be used: a zero or non-finite quaternion (its rotation
+    /// would be NaN), a non-finite translation, or an empty name.
+    pub fn is_degenerate(&self) -> bool {
+        let q2: f64 = self.qvec.iter().map(|v| v * v).sum();
+        !(q2.is_finite() && q2 > 1e-20 && self.tvec.iter().all(|v| v.is_finite()))
+            || self.name.is_empty()
+    }
+    /// World→camera 4×4 transform (computed in f64, stored in f32).
     pub fn world_to_camera(&self) -> Mat4 {
         let r = self.rotation();
         let t = self.tvec;
@@ -657,23 +665,32 @@ impl ColmapModel {
                     )))
                 }
             };
+            if img.is_degenerate() {
+                return Err(Error::invalid(format!(
+                    "image {:?}: zero or non-finite rotation, non-finite translation or empty name",
+                    img.name
+                )));
+            }
+            let max = crate::data::safe_io::MAX_IMAGE_DIM;
             let width = u32::try_from(c.width)
                 .ok()
-                .filter(|&w| w > 0)
+                .filter(|&w| w > 0 && w <= max)
                 .ok_or_else(|| Error::invalid(format!("camera {}: bad width {}", c.id, c.width)))?;
             let height = u32::try_from(c.height)
                 .ok()
-                .filter(|&h| h > 0)
+                .filter(|&h| h > 0 && h <= max)
                 .ok_or_else(|| {
                     Error::invalid(format!("camera {}: bad height {}", c.id, c.height))
                 })?;
-            if !(fx > 0.0 && fy > 0.0 && fx.is_finite() && fy.is_finite()) {
+            // Finite once stored as f32 (1e300 is a finite f64 but an infinite f32).
+            let fin32 = |v: f64| (v as f32).is_finite();
+            if !(fx > 0.0 && fy > 0.0 && fin32(fx) && fin32(fy)) {
                 return Err(Error::invalid(format!(
                     "camera {}: focal lengths must be positive",
                     c.id
                 )));
             }
-            if !(cx.is_finite() && cy.is_finite() && dist.is_finite()) {
+            if !(fin32(cx) && fin32(cy) && dist.is_finite() && img.world_to_camera().is_finite()) {
                 return Err(Error::invalid(format!(
                     "camera {}: non-finite parameters",
                     c.id
@@ -710,7 +727,7 @@ fn read_part(dir: &Path, stem: &str) -> Result<Option<(PathBuf, Vec<u8>, bool)>>
     for (ext, text) in [("bin", false), ("txt", true)] {
         let p = dir.join(format!("{stem}.{ext}"));
         if p.is_file() {
-            let b = std::fs::read(&p).map_err(|e| Error::io(&p, e))?;
+            let b = crate::data::safe_io::read_capped(&p, crate::data::safe_io::Cap::Bulk)?;
             return Ok(Some((p, b, text)));
         }
     }

@@ -42,7 +42,7 @@ pub fn read_transforms_with_distortion(
     path: impl AsRef<Path>,
 ) -> Result<(Vec<TransformsFrame>, usize)> {
     let path = path.as_ref();
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let text = crate::data::safe_io::read_text_capped(path, crate::data::safe_io::Cap::Json)?;
     parse(&text, path, true)
 }
 
@@ -108,10 +108,8 @@ fn parse(text: &str, path: &Path, lenient: bool) -> Result<(Vec<TransformsFrame>
                 (w as f64, h as f64)
             }
         };
-        if !(w >= 1.0 && h >= 1.0 && w <= u32::MAX as f64 && h <= u32::MAX as f64)
-            || w.fract() != 0.0
-            || h.fract() != 0.0
-        {
+        let max = super::safe_io::MAX_IMAGE_DIM as f64;
+        if !(w >= 1.0 && h >= 1.0 && w <= max && h <= max) || w.fract() != 0.0 || h.fract() != 0.0 {
             return Err(err(format!("bad image size {w}×{h}")));
         }
         let fx = match (val("fl_x"), val("camera_angle_x")) {
@@ -126,8 +124,10 @@ fn parse(text: &str, path: &Path, lenient: bool) -> Result<(Vec<TransformsFrame>
         };
         let cx = val("cx").unwrap_or(0.5 * w);
         let cy = val("cy").unwrap_or(0.5 * h);
-        let ok = fx.is_finite() && fy.is_finite() && fx > 0.0 && fy > 0.0;
-        if !ok || !cx.is_finite() || !cy.is_finite() {
+        // Finite once stored as f32 (3e100 is a finite f64 but an infinite f32).
+        let fin32 = |v: f64| (v as f32).is_finite();
+        let ok = fin32(fx) && fin32(fy) && fx > 0.0 && fy > 0.0;
+        if !ok || !fin32(cx) || !fin32(cy) {
             return Err(err("bad intrinsics".into()));
         }
         let m = fr
@@ -163,6 +163,11 @@ fn parse(text: &str, path: &Path, lenient: bool) -> Result<(Vec<TransformsFrame>
         // OpenGL camera (x right, y up, z back) → OpenCV (x right, y down, z forward).
         let flip = DMat4::from_diagonal(DVec4::new(1.0, -1.0, -1.0, 1.0));
         let w2c = (c2w * flip).inverse().as_mat4();
+        if !w2c.is_finite() {
+            return Err(err(
+                "transform_matrix does not fit in f32 or cannot be inverted".into(),
+            ));
+        }
         out.push(TransformsFrame {
             camera: Camera {
                 name: super::colmap::image_stem(fp),
@@ -184,7 +189,7 @@ fn parse(text: &str, path: &Path, lenient: bool) -> Result<(Vec<TransformsFrame>
 /// Reads a `transforms.json` file.
 pub fn read_transforms(path: impl AsRef<Path>) -> Result<Vec<TransformsFrame>> {
     let path = path.as_ref();
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let text = crate::data::safe_io::read_text_capped(path, crate::data::safe_io::Cap::Json)?;
     parse_transforms(&text, path)
 }
 
