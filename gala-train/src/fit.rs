@@ -494,8 +494,14 @@ pub fn load_run(run: &Path, ctx: Context) -> Result<(FitConfig, Stage1Trainer)> 
     let dir = RunDir {
         root: run.to_path_buf(),
     };
-    let text = std::fs::read_to_string(dir.config())
-        .map_err(|_| Error::invalid(format!("{} is not a run (no config.json)", run.display())))?;
+    if !dir.config().exists() {
+        return Err(Error::invalid(format!(
+            "{} is not a run (no config.json)",
+            run.display()
+        )));
+    }
+    let text =
+        crate::data::safe_io::read_text_capped(dir.config(), crate::data::safe_io::Cap::Json)?;
     let cfg: FitConfig = serde_json::from_str(&text)
         .map_err(|e| Error::format(dir.config(), format!("not a fit configuration: {e}")))?;
     if !dir.checkpoint().is_file() {

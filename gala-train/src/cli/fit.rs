@@ -68,7 +68,8 @@ pub fn run(args: Args) -> Result<()> {
     let mut cfg = args.cfg;
     if args.resume {
         let path = cfg.out.join("config.json");
-        let text = std::fs::read_to_string(&path).map_err(|_| {
+        let text = crate::data::safe_io::read_text_capped(&path, crate::data::safe_io::Cap::Json)
+            .map_err(|_| {
             Error::invalid(format!(
                 "--resume: {} is not a run (no config.json)",
                 cfg.out.display()
@@ -79,7 +80,7 @@ pub fn run(args: Args) -> Result<()> {
         saved.out = cfg.out.clone();
         cfg = saved;
     } else if let Some(path) = &args.config {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let text = crate::data::safe_io::read_text_capped(path, crate::data::safe_io::Cap::Json)?;
         let mut from: FitConfig = serde_json::from_str(&text)
             .map_err(|e| Error::format(path, format!("not a fit configuration: {e}")))?;
         from.scene = cfg.scene.clone();

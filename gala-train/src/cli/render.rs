@@ -207,7 +207,11 @@ fn run_cameras(args: &Args) -> Result<Vec<crate::Camera>> {
     let src = match (&args.cameras, &args.run) {
         (Some(c), _) => c.clone(),
         (None, Some(run)) => {
-            let text = std::fs::read_to_string(run.join("config.json")).map_err(|_| {
+            let text = crate::data::safe_io::read_text_capped(
+                run.join("config.json"),
+                crate::data::safe_io::Cap::Json,
+            )
+            .map_err(|_| {
                 Error::invalid(format!("{} is not a run (no config.json)", run.display()))
             })?;
             let cfg: crate::fit::FitConfig = serde_json::from_str(&text)
