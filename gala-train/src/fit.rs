@@ -299,11 +299,11 @@ pub fn fit_run(
         let s = t.step();
         (t, s)
     } else {
-        let points = if data.points.is_empty() {
+        let cams: Vec<crate::Camera> = data.cameras().cloned().collect();
+        let mut points = if data.points.is_empty() {
             obs.note(
                 "the scene has no points: anchors start from random points in the cameras' bounds",
             );
-            let cams: Vec<crate::Camera> = data.cameras().cloned().collect();
             dataset::random_points_in_camera_bounds(&cams, 100_000, cfg.seed)
         } else {
             data.points.clone()
@@ -312,6 +312,17 @@ pub fn fit_run(
             Some(v) => v,
             None => median_nn_distance(&points)?,
         };
+        // SfM leaves textureless or rarely seen surfaces without points, and Scaffold-GS
+        // only grows anchors near existing ones: seed extra random anchors in the cameras'
+        // bounds (pruning removes those that never matter).
+        let extra = (cfg.stage1.random_anchors as f64 * data.points.len() as f64) as usize;
+        if extra > 0 {
+            points.extend(dataset::random_points_in_camera_bounds(
+                &cams,
+                extra,
+                cfg.seed ^ 0x5eed,
+            ));
+        }
         let s = &cfg.stage1;
         let anchors = init_anchors(&points, voxel, s.k, s.feat_dim, s.seg_dim, cfg.seed)?;
         obs.note(&format!(

@@ -14,6 +14,9 @@ pub struct Stage1Config {
     /// Voxel size of the anchor grid (default: median nearest-neighbour distance of the points).
     #[arg(long)]
     pub voxel: Option<f32>,
+    /// Extra random anchors in the cameras' bounds, as a fraction of the SfM points.
+    #[arg(long, default_value_t = 0.0)]
+    pub random_anchors: f32,
     /// Neural Gaussians per anchor K.
     #[arg(long = "offsets", default_value_t = 3)]
     pub k: usize,
@@ -130,6 +133,7 @@ impl Default for Stage1Config {
         Stage1Config {
             iterations: 30_000,
             voxel: None,
+            random_anchors: 0.0,
             k: 3,
             feat_dim: 16,
             seg_dim: 16,
@@ -187,6 +191,12 @@ impl Stage1Config {
         }
         if self.k == 0 || self.k > 64 {
             return bad(format!("--offsets must be in 1..=64, got {}", self.k));
+        }
+        if !(self.random_anchors.is_finite() && (0.0..=100.0).contains(&self.random_anchors)) {
+            return bad(format!(
+                "--random-anchors must be in [0, 100], got {}",
+                self.random_anchors
+            ));
         }
         if let Some(v) = self.voxel {
             if !(v.is_finite() && v > 0.0) {
