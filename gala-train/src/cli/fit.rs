@@ -53,7 +53,10 @@ impl Observer for Bar {
         self.bar.set_position(r.step as u64 + 1);
     }
     fn note(&mut self, line: &str) {
-        self.bar.suspend(|| eprintln!("{line}"));
+        // Warnings always; progress notes only where someone watches (issue 11's rule).
+        if line.starts_with("warning") || super::status_wanted(false) {
+            self.bar.suspend(|| eprintln!("{line}"));
+        }
     }
     fn psnr(&mut self, db: f64) {
         self.psnr = Some(db);

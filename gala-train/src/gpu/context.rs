@@ -185,9 +185,14 @@ impl Context {
     /// A context on the preferred device (discrete > integrated > CPU; `GALA_VK_DEVICE`
     /// chooses by name). Validation is on when `GALA_VK_VALIDATION=1`.
     pub fn new() -> Result<Context> {
+        use std::io::IsTerminal;
         let validation = std::env::var("GALA_VK_VALIDATION").is_ok_and(|v| v == "1");
+        // The device line is a status line: only on a terminal (or GALA_VERBOSE=1), so a
+        // failing command's error stays its only line.
+        let verbose = std::env::var("GALA_VERBOSE").is_ok_and(|v| v == "1");
         Context::with_options(&ContextOptions {
             validation,
+            quiet: !(verbose || std::io::stderr().is_terminal()),
             ..Default::default()
         })
     }
