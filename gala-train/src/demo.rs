@@ -204,7 +204,6 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
     let fit_cfg = FitConfig {
         scene: scene_dir.clone(),
         out: run.clone(),
-        stage1_only: true,
         holdout_every: None,
         holdout: Some(holdout),
         images_scale: 1,
@@ -638,6 +637,7 @@ impl crate::fit::Observer for DemoObserver {
     }
 }
 
+/// Colour renders of the baked stage-1 Gaussians for every sixth view (`<view>_rgb.png`).
 fn write_rgb_renders(
     gpu: &mut GpuRasterizer,
     g: &Gaussians,
@@ -648,7 +648,7 @@ fn write_rgb_renders(
     for v in views.iter().step_by(6) {
         let img = gpu.render(&scene, &v.cam, [0.0; 3])?;
         write_atomic(
-            dir.join(format!("{}_rgb_init.png", v.cam.name)),
+            dir.join(format!("{}_rgb.png", v.cam.name)),
             &encode_png(v.cam.width, v.cam.height, &img.color)?,
         )?;
     }

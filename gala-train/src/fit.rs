@@ -1,4 +1,5 @@
-//! `gala-train fit`: a scene directory → a run directory (DESIGN §5).
+//! `gala-train fit`: a scene directory → a run directory (DESIGN §5). Today `fit` trains
+//! stage 1; stage 2 (and with it `--stage1-only`, `--stage2-only`) joins with issue 8.
 //!
 //! `RUN/config.json` (the resolved [`FitConfig`], written before step 0),
 //! `RUN/checkpoints/stage1.safetensors` (atomic), `RUN/log.jsonl` (one line per logged
@@ -28,10 +29,6 @@ pub struct FitConfig {
     /// Run directory to write.
     #[arg(long)]
     pub out: PathBuf,
-    /// Train stage 1 only.
-    #[arg(long)]
-    #[serde(default)]
-    pub stage1_only: bool,
     /// Hold out views `i % N == 0` of the sorted image names (3DGS's llffhold).
     #[arg(long, conflicts_with = "holdout")]
     #[serde(default)]
@@ -46,7 +43,7 @@ pub struct FitConfig {
     pub images_scale: u32,
     /// Background colour R,G,B in [0, 1] (RGBA images are composited over it; the renderer
     /// fills empty pixels with it).
-    #[arg(long, value_parser = parse_rgb, default_value = "0,0,0")]
+    #[arg(long, value_parser = crate::cli::parse_rgb, default_value = "0,0,0")]
     #[serde(default)]
     pub background: [f32; 3],
     /// Seed of every random choice.
@@ -61,18 +58,6 @@ pub struct FitConfig {
 
 fn one() -> u32 {
     1
-}
-
-/// Parses `R,G,B` (three finite numbers).
-pub fn parse_rgb(s: &str) -> std::result::Result<[f32; 3], String> {
-    let v: Vec<f32> = s
-        .split(',')
-        .map(|x| x.trim().parse::<f32>().map_err(|e| format!("{x:?}: {e}")))
-        .collect::<std::result::Result<_, _>>()?;
-    match v[..] {
-        [r, g, b] if v.iter().all(|x| x.is_finite()) => Ok([r, g, b]),
-        _ => Err("expected three finite numbers R,G,B".into()),
-    }
 }
 
 impl FitConfig {
@@ -133,11 +118,13 @@ pub struct FitMetrics {
     pub train_seconds: f64,
 }
 
-fn train_views(d: &Dataset) -> Vec<TrainView<'_>> {
+/// The training views of `d` as the trainer reads them (borrowed).
+pub fn train_views(d: &Dataset) -> Vec<TrainView<'_>> {
     d.train.iter().map(train_view).collect()
 }
 
-fn train_view(v: &View) -> TrainView<'_> {
+/// One loaded view as the trainer reads it (borrowed).
+pub fn train_view(v: &View) -> TrainView<'_> {
     TrainView {
         camera: &v.camera,
         rgb: &v.rgb,
@@ -165,20 +152,9 @@ pub fn image_quality(
     w: u32,
     h: u32,
 ) -> Result<(f64, f64)> {
+    let psnr = psnr(rendered, photo, valid);
     let clamp: Vec<f64> = rendered.iter().map(|v| v.clamp(0.0, 1.0) as f64).collect();
     let photo64: Vec<f64> = photo.iter().map(|&v| v as f64).collect();
-    let mut se = 0.0;
-    let mut n = 0.0;
-    for p in 0..(w * h) as usize {
-        let m = valid.map_or(1.0, |v| v[p] as f64);
-        for c in 0..3 {
-            let d = clamp[p * 3 + c] - photo64[p * 3 + c];
-            se += m * d * d;
-            n += m;
-        }
-    }
-    let mse = se / n.max(1.0);
-    let psnr = -10.0 * mse.max(1e-20).log10();
     let mask64: Option<Vec<f64>> = valid.map(|v| v.iter().map(|&x| x as f64).collect());
     let (terms, _) = crate::train::loss::reference::photometric_loss(
         &clamp,
@@ -189,6 +165,25 @@ pub fn image_quality(
         1.0,
     )?;
     Ok((psnr, terms.ssim))
+}
+
+/// PSNR (dB) of `rendered` clamped to [0, 1] against `photo` (`[H·W][3]`) over `valid`
+/// pixels (`[H·W]` weights, all when `None`).
+pub fn psnr(rendered: &[f32], photo: &[f32], valid: Option<&[f32]>) -> f64 {
+    let (mut se, mut n) = (0.0, 0.0);
+    for (p, (r, t)) in rendered
+        .chunks_exact(3)
+        .zip(photo.chunks_exact(3))
+        .enumerate()
+    {
+        let m = valid.map_or(1.0, |v| v[p] as f64);
+        for c in 0..3 {
+            let d = r[c].clamp(0.0, 1.0) as f64 - t[c] as f64;
+            se += m * d * d;
+            n += m;
+        }
+    }
+    -10.0 * (se / f64::max(n, 1.0)).max(1e-20).log10()
 }
 
 /// What `fit` reports as it goes (the CLI draws bars from it).
@@ -389,7 +384,7 @@ pub fn fit_run(
     checkpoint::write(&run.checkpoint(), &mut trainer)?;
     let metrics = evaluate_views(&mut trainer, &data, &run, cfg.background, train_seconds)?;
     write_json_atomic(&run.metrics(), &metrics)?;
-    let ply = crate::train::stage1::bake::bake(&mut trainer, &views, cfg.background)?;
+    let ply = crate::train::stage1::bake::bake(&mut trainer, &views)?;
     crate::data::ply::write_ply(run.ply(), &ply)?;
     Ok((metrics, trainer))
 }
@@ -405,18 +400,7 @@ fn curve_psnr(t: &mut Stage1Trainer, data: &Dataset, background: [f32; 3]) -> Re
     let mut sum = 0.0;
     for v in &list {
         let out = t.render(&v.camera, background)?;
-        let (w, h) = (v.camera.width, v.camera.height);
-        let clamp: Vec<f64> = out.color.iter().map(|x| x.clamp(0.0, 1.0) as f64).collect();
-        let (mut se, mut n) = (0.0, 0.0);
-        for p in 0..(w * h) as usize {
-            let m = v.valid.as_ref().map_or(1.0, |m| m[p] as f64);
-            for c in 0..3 {
-                let d = clamp[p * 3 + c] - v.rgb[p * 3 + c] as f64;
-                se += m * d * d;
-                n += m;
-            }
-        }
-        sum += -10.0 * (se / n.max(1.0)).max(1e-20).log10();
+        sum += psnr(&out.color, &v.rgb, v.valid.as_deref());
     }
     Ok(sum / list.len().max(1) as f64)
 }
@@ -500,8 +484,15 @@ fn evaluate_views(
     })
 }
 
-/// A trained run loaded for rendering: its configuration and the model of its checkpoint.
-pub fn load_run(run: &Path, ctx: Context) -> Result<(FitConfig, Stage1Trainer)> {
+/// Reads a configuration file (a `RUN/config.json` or `fit --config FILE`).
+pub fn read_config(path: &Path) -> Result<FitConfig> {
+    let text = crate::data::safe_io::read_text_capped(path, crate::data::safe_io::Cap::Json)?;
+    serde_json::from_str(&text)
+        .map_err(|e| Error::format(path, format!("not a fit configuration: {e}")))
+}
+
+/// The configuration of the run in `run` (one clear error when it is not a run).
+pub fn read_run_config(run: &Path) -> Result<FitConfig> {
     let dir = RunDir {
         root: run.to_path_buf(),
     };
@@ -511,10 +502,15 @@ pub fn load_run(run: &Path, ctx: Context) -> Result<(FitConfig, Stage1Trainer)> 
             run.display()
         )));
     }
-    let text =
-        crate::data::safe_io::read_text_capped(dir.config(), crate::data::safe_io::Cap::Json)?;
-    let cfg: FitConfig = serde_json::from_str(&text)
-        .map_err(|e| Error::format(dir.config(), format!("not a fit configuration: {e}")))?;
+    read_config(&dir.config())
+}
+
+/// A trained run loaded for rendering: its configuration and the model of its checkpoint.
+pub fn load_run(run: &Path, ctx: Context) -> Result<(FitConfig, Stage1Trainer)> {
+    let dir = RunDir {
+        root: run.to_path_buf(),
+    };
+    let cfg = read_run_config(run)?;
     if !dir.checkpoint().is_file() {
         return Err(Error::invalid(format!(
             "{} has no checkpoint yet ({})",

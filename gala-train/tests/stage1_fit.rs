@@ -5,12 +5,12 @@
 //! that bad input is one clear error.
 
 use gala_train::data::dataset::{load_dataset, DatasetOptions, Holdout};
-use gala_train::fit::{fit, image_quality, FitConfig, Observer, Quiet};
+use gala_train::fit::{fit, image_quality, train_views, FitConfig, Observer, Quiet};
 use gala_train::gpu;
 use gala_train::synth::{generate, SynthConfig};
 use gala_train::train::stage1::anchors::{init_anchors, median_nn_distance};
 use gala_train::train::stage1::config::Stage1Config;
-use gala_train::train::stage1::trainer::{Stage1Trainer, TrainView};
+use gala_train::train::stage1::trainer::Stage1Trainer;
 use std::path::{Path, PathBuf};
 
 fn scene(dir: &Path) -> PathBuf {
@@ -48,16 +48,7 @@ fn stage1_gradient_matches_finite_differences() {
     };
     let dir = tmp("fd");
     let data = load_dataset(&scene(&dir), &DatasetOptions::default()).unwrap();
-    let views: Vec<TrainView> = data
-        .train
-        .iter()
-        .map(|v| TrainView {
-            camera: &v.camera,
-            rgb: &v.rgb,
-            valid: None,
-            sam: None,
-        })
-        .collect();
+    let views = train_views(&data);
     // No volume regulariser: `loss_at` is the photometric loss alone.
     let cfg = Stage1Config {
         lambda_dssim: 1.0,
@@ -140,7 +131,6 @@ fn fit_learns_resumes_and_rejects_bad_input() {
     let base = FitConfig {
         scene: scene.clone(),
         out: dir.join("run"),
-        stage1_only: true,
         holdout_every: Some(4),
         holdout: None,
         images_scale: 1,
@@ -164,16 +154,7 @@ fn fit_learns_resumes_and_rejects_bad_input() {
     .unwrap();
     let m = fit(&base, false, ctx, &mut Quiet).unwrap();
     let ctx = gpu::test_context().unwrap();
-    let views: Vec<TrainView> = data
-        .train
-        .iter()
-        .map(|v| TrainView {
-            camera: &v.camera,
-            rgb: &v.rgb,
-            valid: None,
-            sam: None,
-        })
-        .collect();
+    let views = train_views(&data);
     let voxel = median_nn_distance(&data.points).unwrap();
     let a = init_anchors(&data.points, voxel, 3, 16, 16, 7).unwrap();
     let mut t0 = Stage1Trainer::new(ctx, &base.stage1, a, &views, voxel, 1.0, 7).unwrap();

@@ -320,22 +320,3 @@ fn gpu_is_deterministic_and_rejects_bad_buffers() {
     drop(rec);
     gpu::assert_clean(&ctx);
 }
-
-/// Forward + backward at 320×240 and 640×480: GPU (wall time of one submission, best of
-/// 5) vs the f32 CPU twin. `cargo test --release --test train_loss -- --ignored --nocapture`.
-#[test]
-#[ignore]
-fn bench_photometric() {
-    let Some(ctx) = gpu::test_context() else {
-        return;
-    };
-    for &(w, h) in &[(320u32, 240u32), (640, 480)] {
-        let b = gala_train::train::loss::photometric::bench(&ctx, w, h, 5).unwrap();
-        eprintln!(
-            "{w}x{h}: gpu {:.2} ms, cpu twin {:.2} ms, cpu/gpu {:.2}",
-            b.gpu_ms,
-            b.cpu_ms,
-            b.cpu_ms / b.gpu_ms
-        );
-    }
-}

@@ -563,15 +563,3 @@ fn expon_lr_endpoints_and_midpoint() {
     ));
     assert_eq!(expon_lr(10, 0.0, 0.0, 0.01, 100, 30000), 0.0);
 }
-
-/// Timing of forward + backward, B = 100k, 20→16→16, GPU vs the f32 twin (not a test of
-/// correctness: `cargo test --release --test train_ops -- --ignored --nocapture`).
-#[test]
-#[ignore]
-fn bench_mlp_100k() {
-    let Ok(ctx) = Context::new() else {
-        eprintln!("no Vulkan device");
-        return;
-    };
-    gala_train::train::ops::bench::bench_mlp(&ctx, &[20, 16, 16], 100_000, 5).unwrap();
-}

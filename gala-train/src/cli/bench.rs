@@ -16,9 +16,38 @@ pub enum Command {
     Sort(SortArgs),
     /// One stage-1 training iteration on a scene, split by phase, and device memory.
     Train(TrainArgs),
+    /// The photometric loss (L1 + D-SSIM, forward + backward) on the GPU vs its CPU twin.
+    Loss(LossArgs),
+    /// A decoder MLP's forward + backward on the GPU vs its CPU twin.
+    Mlp(MlpArgs),
     /// The native CLIP text tower at ViT-B-16's shape: ms per phrase, one and all threads,
     /// vs the naive forward and the FLOP bound.
     Text(TextArgs),
+}
+
+/// Flags of `gala-train bench loss`.
+#[derive(clap::Args, Debug)]
+pub struct LossArgs {
+    /// Image sizes WxH (comma-separated).
+    #[arg(long, default_value = "320x240,640x480", value_delimiter = ',', value_parser = parse_res)]
+    pub resolutions: Vec<(u32, u32)>,
+    /// Repetitions (the best is reported).
+    #[arg(long, default_value_t = 5)]
+    pub iters: usize,
+}
+
+/// Flags of `gala-train bench mlp`.
+#[derive(clap::Args, Debug)]
+pub struct MlpArgs {
+    /// Layer widths, input first (ReLU hidden layers, identity output).
+    #[arg(long, default_value = "20,16,16", value_delimiter = ',')]
+    pub dims: Vec<u32>,
+    /// Rows (anchors).
+    #[arg(long, default_value = "100k", value_parser = parse_count)]
+    pub batch: usize,
+    /// Repetitions (the best is reported).
+    #[arg(long, default_value_t = 5)]
+    pub iters: u32,
 }
 
 /// Flags of `gala-train bench train`.
@@ -41,7 +70,7 @@ fn bench_train(a: TrainArgs) -> Result<()> {
     use crate::data::dataset::{load_dataset, DatasetOptions};
     use crate::train::stage1::anchors::{init_anchors, median_nn_distance};
     use crate::train::stage1::config::Stage1Config;
-    use crate::train::stage1::trainer::{Stage1Trainer, TrainView};
+    use crate::train::stage1::trainer::Stage1Trainer;
     let data = load_dataset(
         &a.scene,
         &DatasetOptions {
@@ -49,16 +78,7 @@ fn bench_train(a: TrainArgs) -> Result<()> {
             ..Default::default()
         },
     )?;
-    let views: Vec<TrainView> = data
-        .train
-        .iter()
-        .map(|v| TrainView {
-            camera: &v.camera,
-            rgb: &v.rgb,
-            valid: v.valid.as_deref(),
-            sam: v.sam.as_deref(),
-        })
-        .collect();
+    let views = crate::fit::train_views(&data);
     let cfg = Stage1Config::default();
     let voxel = median_nn_distance(&data.points)?;
     let anchors = init_anchors(&data.points, voxel, cfg.k, cfg.feat_dim, cfg.seg_dim, 0)?;
@@ -204,6 +224,25 @@ fn parse_res(s: &str) -> std::result::Result<(u32, u32), String> {
 pub fn run(cmd: Command) -> Result<()> {
     match cmd {
         Command::Train(a) => bench_train(a),
+        Command::Loss(a) => {
+            let ctx = crate::gpu::Context::new()?;
+            for &(w, h) in &a.resolutions {
+                let b = crate::train::loss::photometric::bench(&ctx, w, h, a.iters)?;
+                println!(
+                    "photometric loss {w}x{h}: GPU {:.2} ms, CPU twin {:.2} ms, CPU/GPU {:.2}",
+                    b.gpu_ms,
+                    b.cpu_ms,
+                    b.cpu_ms / b.gpu_ms
+                );
+            }
+            Ok(())
+        }
+        Command::Mlp(a) => {
+            let batch = u32::try_from(a.batch).map_err(|_| Error::invalid("--batch too large"))?;
+            let ctx = crate::gpu::Context::new()?;
+            crate::train::ops::bench::bench_mlp(&ctx, &a.dims, batch, a.iters)?;
+            Ok(())
+        }
         Command::Text(a) => {
             let rows = crate::text::bench::run(&a.tokens, a.batch, a.iters, !a.no_naive)?;
             if let Some(p) = a.json {

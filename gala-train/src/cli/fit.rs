@@ -2,7 +2,7 @@
 
 use crate::fit::{fit, FitConfig, Observer};
 use crate::train::stage1::trainer::StepReport;
-use crate::{Error, Result};
+use crate::Result;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
 
@@ -70,22 +70,11 @@ impl Observer for Bar {
 pub fn run(args: Args) -> Result<()> {
     let mut cfg = args.cfg;
     if args.resume {
-        let path = cfg.out.join("config.json");
-        let text = crate::data::safe_io::read_text_capped(&path, crate::data::safe_io::Cap::Json)
-            .map_err(|_| {
-            Error::invalid(format!(
-                "--resume: {} is not a run (no config.json)",
-                cfg.out.display()
-            ))
-        })?;
-        let mut saved: FitConfig = serde_json::from_str(&text)
-            .map_err(|e| Error::format(&path, format!("not a fit configuration: {e}")))?;
+        let mut saved = crate::fit::read_run_config(&cfg.out)?;
         saved.out = cfg.out.clone();
         cfg = saved;
     } else if let Some(path) = &args.config {
-        let text = crate::data::safe_io::read_text_capped(path, crate::data::safe_io::Cap::Json)?;
-        let mut from: FitConfig = serde_json::from_str(&text)
-            .map_err(|e| Error::format(path, format!("not a fit configuration: {e}")))?;
+        let mut from = crate::fit::read_config(path)?;
         from.scene = cfg.scene.clone();
         from.out = cfg.out.clone();
         cfg = from;

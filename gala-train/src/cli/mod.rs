@@ -86,6 +86,18 @@ pub fn status_wanted(verbose: bool) -> bool {
     verbose || std::io::stderr().is_terminal()
 }
 
+/// Parses `R,G,B` (three finite numbers), for `--background`.
+pub fn parse_rgb(s: &str) -> std::result::Result<[f32; 3], String> {
+    let v: Vec<f32> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f32>().map_err(|e| format!("{x:?}: {e}")))
+        .collect::<std::result::Result<_, _>>()?;
+    match v[..] {
+        [r, g, b] if v.iter().all(|x| x.is_finite()) => Ok([r, g, b]),
+        _ => Err("expected three finite numbers R,G,B".into()),
+    }
+}
+
 /// Runs a parsed command line.
 pub fn run(cli: Cli) -> crate::Result<()> {
     match cli.command {

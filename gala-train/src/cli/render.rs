@@ -32,7 +32,7 @@ pub struct Args {
     #[arg(long, value_enum, default_value_t = ImageFormat::Png)]
     pub format: ImageFormat,
     /// Background colour, linear RGB in [0, 1], e.g. `1,1,1`.
-    #[arg(long, default_value = "0,0,0", value_parser = parse_rgb)]
+    #[arg(long, default_value = "0,0,0", value_parser = super::parse_rgb)]
     pub background: [f32; 3],
     /// Render with the CPU twin instead of the GPU.
     #[arg(long)]
@@ -70,17 +70,6 @@ fn available_memory() -> Option<u64> {
     let line = t.lines().find(|l| l.starts_with("MemAvailable:"))?;
     let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
     kb.checked_mul(1024)
-}
-
-fn parse_rgb(s: &str) -> std::result::Result<[f32; 3], String> {
-    let v: Vec<f32> = s
-        .split(',')
-        .map(|x| x.trim().parse::<f32>().map_err(|e| format!("{x:?}: {e}")))
-        .collect::<std::result::Result<_, _>>()?;
-    match v[..] {
-        [r, g, b] if v.iter().all(|x| x.is_finite()) => Ok([r, g, b]),
-        _ => Err("expected three finite numbers R,G,B".into()),
-    }
 }
 
 /// Runs `gala-train render`.
@@ -206,18 +195,7 @@ pub fn run(args: Args) -> Result<()> {
 fn run_cameras(args: &Args) -> Result<Vec<crate::Camera>> {
     let src = match (&args.cameras, &args.run) {
         (Some(c), _) => c.clone(),
-        (None, Some(run)) => {
-            let text = crate::data::safe_io::read_text_capped(
-                run.join("config.json"),
-                crate::data::safe_io::Cap::Json,
-            )
-            .map_err(|_| {
-                Error::invalid(format!("{} is not a run (no config.json)", run.display()))
-            })?;
-            let cfg: crate::fit::FitConfig = serde_json::from_str(&text)
-                .map_err(|e| Error::invalid(format!("{}: {e}", run.display())))?;
-            cfg.scene
-        }
+        (None, Some(run)) => crate::fit::read_run_config(run)?.scene,
         _ => return Err(Error::invalid("no cameras: give --cameras")),
     };
     let mut cams = crate::data::cameras::load_cameras(&src)?;

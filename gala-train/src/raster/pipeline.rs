@@ -711,6 +711,16 @@ impl GpuRasterizer {
         })
     }
 
+    /// The feature image `[H][W][feature_dim]` of the last forward alone (the instance
+    /// loss reads only this each step).
+    pub fn read_features(&self, width: u32, height: u32, feature_dim: u32) -> Result<Vec<f32>> {
+        let len = (width * height * feature_dim) as usize;
+        match &self.ws.img_features.buf {
+            Some(b) if self.last.is_some() && b.len() >= len => b.read_range(&self.ctx, 0, len),
+            _ => Err(Error::invalid("read_features before forward")),
+        }
+    }
+
     /// Forward pass and readback.
     pub fn render(
         &mut self,
@@ -750,21 +760,21 @@ impl GpuRasterizer {
     /// Sizes the buffer ∂L/∂colour `[H][W][3]` is read from when
     /// [`GpuRasterizer::backward_with`] is told the colour gradient is on the device (a
     /// loss kernel writes it there); sized for the last forward's image.
-    pub fn color_grad_buffer(&mut self) -> Result<()> {
+    pub fn prepare_color_grad(&mut self) -> Result<()> {
         let last = self
             .last
-            .ok_or_else(|| Error::invalid("color_grad_buffer before forward"))?;
+            .ok_or_else(|| Error::invalid("prepare_color_grad before forward"))?;
         self.ws
             .d_color
             .get(&self.ctx, (last.width * last.height) as usize * 3)?;
         Ok(())
     }
 
-    /// The buffer sized by [`GpuRasterizer::color_grad_buffer`].
+    /// The buffer sized by [`GpuRasterizer::prepare_color_grad`].
     pub fn color_grad(&self) -> Result<&Buffer<f32>> {
         match (&self.last, &self.ws.d_color.buf) {
             (Some(l), Some(b)) if b.len() >= (l.width * l.height) as usize * 3 => Ok(b),
-            _ => Err(Error::invalid("color_grad before color_grad_buffer")),
+            _ => Err(Error::invalid("color_grad before prepare_color_grad")),
         }
     }
 
@@ -786,7 +796,7 @@ impl GpuRasterizer {
 
     /// [`GpuRasterizer::backward_on_device`]; with `color_on_device`, ∂L/∂colour is not
     /// uploaded from `grads.color` (which must be empty) but read from
-    /// [`GpuRasterizer::color_grad_buffer`] as a kernel left it.
+    /// [`GpuRasterizer::prepare_color_grad`] as a kernel left it.
     pub fn backward_with(
         &mut self,
         scene: &GpuScene,

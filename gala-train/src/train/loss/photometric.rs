@@ -48,8 +48,7 @@
 //! ([`PhotometricLoss::prepare`]).
 //!
 //! # Measured (lavapipe, Mesa 25.0.7, 2-core EPYC shared with other jobs)
-//! [`bench`] (forward + backward, best of 5; `cargo test --release --test train_loss --
-//! --ignored --nocapture bench`): 320×240 GPU 33 ms vs the f32 CPU twin (one thread) 38 ms;
+//! [`bench`] (forward + backward, best of 5; `gala-train bench loss`): 320×240 GPU 33 ms vs the f32 CPU twin (one thread) 38 ms;
 //! 640×480 GPU 130 ms vs 150 ms. History at 320×240: 58 ms with a workgroup tree reduction
 //! in pass 2, 39 ms with the barrier-free summing pass, 33 ms with vec4 maps.
 //!

@@ -1,5 +1,5 @@
-//! Timing of the MLP ops against their CPU twin (not a test: call [`bench_mlp`] from a
-//! bench binary or an ignored test and read the printed line).
+//! Timing of the MLP ops against their CPU twin (`gala-train bench mlp`; a benchmark, not a
+//! test: it prints one line with the ratio).
 
 use super::mlp::{Activation, Mlp, MlpWorkspace};
 use super::reference;

@@ -14,7 +14,7 @@ use crate::{Gaussians, Result};
 const SH_C1: f64 = 0.488_602_511_902_919_9;
 
 /// Bakes `t` over the cameras of `views`.
-pub fn bake(t: &mut Stage1Trainer, views: &[TrainView<'_>], _bg: [f32; 3]) -> Result<Gaussians> {
+pub fn bake(t: &mut Stage1Trainer, views: &[TrainView<'_>]) -> Result<Gaussians> {
     let d = t.config().ins_dim;
     let mut sum_op: Vec<f64> = Vec::new();
     let mut sum_sc: Vec<f64> = Vec::new();

@@ -390,8 +390,6 @@ impl Stage1Trainer {
         background: [f32; 3],
     ) -> Result<crate::raster::reference::RenderOutput<f32>> {
         self.decode(cam)?;
-        let d = self.cfg.ins_dim as u32;
-        let _ = d;
         self.raster.render(&self.work.scene, cam, background)
     }
 
@@ -433,10 +431,10 @@ impl Stage1Trainer {
         let mut ins_loss = 0.0;
         let mut feat_grad = Vec::new();
         if let (Some(sam), true) = (v.sam, self.cfg.lambda_ins > 0.0 && d > 0) {
-            let img = self.raster.read_output(w, h, d as u32)?;
+            let features = self.raster.read_features(w, h, d as u32)?;
             let mut rng = Rng::fork(self.seed, 0x1a5 ^ self.step as u64);
             let (loss, mut g) = instance_image_grad(
-                &img.features,
+                &features,
                 sam,
                 d,
                 self.cfg.instance_pixels as usize,
@@ -573,7 +571,7 @@ impl Stage1Trainer {
     ) -> Result<crate::train::loss::LossTerms<f32>> {
         self.loss
             .prepare(self.raster.ctx(), cam.width, cam.height)?;
-        self.raster.color_grad_buffer()?;
+        self.raster.prepare_color_grad()?;
         let ctx = self.raster.ctx();
         let mut rec = ctx.record()?;
         self.loss.record(
