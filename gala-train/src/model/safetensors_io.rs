@@ -1,7 +1,7 @@
 //! Head weights as a safetensors file with PyTorch state-dict names (`weight` is
 //! `[out, in]`): `q_proj.weight [d,d]`, `q_proj.bias [d]`, `q_norm|k_norm|v_norm.weight|bias
 //! [d]`, `codebook_ins [N_c,d]`, `codebook_lang [N_c,d_c]`, `lift.{i}.weight|bias` and the
-//! optional `code_lang [N_c,d_lang]`. F32 or F16 on input; F32 on output.
+//! optional `code_lang [N_c,d_lang]`. F32, F16 or BF16 on input; F32 on output.
 
 use super::{HeadWeights, LinearF32};
 use crate::{Error, Result};
@@ -21,54 +21,70 @@ impl Reader<'_> {
 
     /// Tensor `name` as f32 with the given shape (`None` entries: any size, returned).
     fn get(&self, name: &str, shape: &[Option<usize>]) -> Result<(Vec<usize>, Vec<f32>)> {
-        let t = self
-            .st
-            .tensor(name)
-            .map_err(|_| Error::format(self.path, format!("missing tensor {name}")))?;
-        let got = t.shape().to_vec();
-        let ok = got.len() == shape.len()
-            && got
-                .iter()
-                .zip(shape)
-                .all(|(g, s)| s.is_none_or(|s| s == *g));
-        if !ok {
-            let want: Vec<String> = shape
-                .iter()
-                .map(|s| s.map_or("?".into(), |v| v.to_string()))
-                .collect();
-            return Err(Error::format(
-                self.path,
-                format!(
-                    "tensor {name} has shape {got:?}, expected [{}]",
-                    want.join(", ")
-                ),
-            ));
-        }
-        let data = t.data();
-        let v: Vec<f32> = match t.dtype() {
-            Dtype::F32 => data
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect(),
-            Dtype::F16 => data
-                .chunks_exact(2)
-                .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
-                .collect(),
-            other => {
-                return Err(Error::format(
-                    self.path,
-                    format!("tensor {name} has dtype {other:?}; F32 or F16 expected"),
-                ))
-            }
-        };
-        if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-            return Err(Error::format(
-                self.path,
-                format!("tensor {name} has a non-finite value at element {i}"),
-            ));
-        }
-        Ok((got, v))
+        tensor_f32(&self.st, name, shape, self.path)
     }
+}
+
+/// Tensor `name` of `st` (read from `path`, named in errors) as f32, checked against
+/// `shape` (`None` entries: any size; the actual shape is returned): F32, F16 or BF16
+/// storage, every value finite. Shared by every safetensors reader (head import, the CLIP
+/// text tower, stage-1 checkpoints).
+pub(crate) fn tensor_f32(
+    st: &SafeTensors<'_>,
+    name: &str,
+    shape: &[Option<usize>],
+    path: &Path,
+) -> Result<(Vec<usize>, Vec<f32>)> {
+    let t = st
+        .tensor(name)
+        .map_err(|_| Error::format(path, format!("missing tensor {name}")))?;
+    let got = t.shape().to_vec();
+    let ok = got.len() == shape.len()
+        && got
+            .iter()
+            .zip(shape)
+            .all(|(g, s)| s.is_none_or(|s| s == *g));
+    if !ok {
+        let want: Vec<String> = shape
+            .iter()
+            .map(|s| s.map_or("?".into(), |v| v.to_string()))
+            .collect();
+        return Err(Error::format(
+            path,
+            format!(
+                "tensor {name} has shape {got:?}, expected [{}]",
+                want.join(", ")
+            ),
+        ));
+    }
+    let data = t.data();
+    let v: Vec<f32> = match t.dtype() {
+        Dtype::F32 => data
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
+        Dtype::F16 => data
+            .chunks_exact(2)
+            .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+            .collect(),
+        Dtype::BF16 => data
+            .chunks_exact(2)
+            .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
+            .collect(),
+        other => {
+            return Err(Error::format(
+                path,
+                format!("tensor {name} has dtype {other:?}; F32, F16 or BF16 expected"),
+            ))
+        }
+    };
+    if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+        return Err(Error::format(
+            path,
+            format!("tensor {name} has a non-finite value at element {i}"),
+        ));
+    }
+    Ok((got, v))
 }
 
 /// Parses safetensors bytes (read from `path`, named in errors) into head weights.

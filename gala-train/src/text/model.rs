@@ -8,7 +8,6 @@
 
 use super::gemm::{gemm, Kernel, Packed};
 use crate::{Error, Result};
-use safetensors::tensor::Dtype;
 use safetensors::SafeTensors;
 use std::path::Path;
 
@@ -329,57 +328,7 @@ impl Reader<'_> {
 
     fn get(&self, name: &str, shape: &[Option<usize>]) -> Result<(Vec<usize>, Vec<f32>)> {
         let full = format!("{}{name}", self.prefix);
-        let t = self
-            .st
-            .tensor(&full)
-            .map_err(|_| Error::format(self.path, format!("missing tensor {full}")))?;
-        let got = t.shape().to_vec();
-        let ok = got.len() == shape.len()
-            && got
-                .iter()
-                .zip(shape)
-                .all(|(g, s)| s.is_none_or(|s| s == *g));
-        if !ok {
-            let want: Vec<String> = shape
-                .iter()
-                .map(|s| s.map_or("?".into(), |v| v.to_string()))
-                .collect();
-            return Err(Error::format(
-                self.path,
-                format!(
-                    "tensor {full} has shape {got:?}, expected [{}]",
-                    want.join(", ")
-                ),
-            ));
-        }
-        let data = t.data();
-        let v: Vec<f32> = match t.dtype() {
-            Dtype::F32 => data
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect(),
-            Dtype::F16 => data
-                .chunks_exact(2)
-                .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
-                .collect(),
-            Dtype::BF16 => data
-                .chunks_exact(2)
-                .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
-                .collect(),
-            other => {
-                return Err(Error::format(
-                    self.path,
-                    format!("tensor {full} has dtype {other:?}; F32, F16 or BF16 expected"),
-                ))
-            }
-        };
-        if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-            return Err(Error::format(
-                self.path,
-                format!("tensor {full} has a non-finite value at element {i}"),
-            ));
-        }
-        Ok((got, v))
+        crate::model::safetensors_io::tensor_f32(&self.st, &full, shape, self.path)
     }
 }
 

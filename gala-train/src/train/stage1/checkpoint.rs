@@ -88,21 +88,7 @@ pub fn read(path: &Path) -> Result<TrainerState> {
             .ok_or_else(|| corrupt(format!("metadata {k} missing")))
     };
     let get = |n: &str| -> Result<Vec<f32>> {
-        let t = st
-            .tensor(n)
-            .map_err(|_| corrupt(format!("tensor {n} missing")))?;
-        if t.dtype() != Dtype::F32 {
-            return Err(corrupt(format!("tensor {n} is not f32")));
-        }
-        let v: Vec<f32> = t
-            .data()
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect();
-        if v.iter().any(|x| !x.is_finite()) {
-            return Err(corrupt(format!("tensor {n} has non-finite values")));
-        }
-        Ok(v)
+        crate::model::safetensors_io::tensor_f32(&st, n, &[None], path).map(|(_, v)| v)
     };
     let (k, f, s) = (
         num("k")? as usize,
