@@ -264,11 +264,11 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
         steps: opts.stage2_steps,
         batch: opts.stage2_batch,
         lr: opts.stage2_lr,
-        seed: opts.seed,
+        backend: crate::train::stage2::Stage2Backend::Cpu,
         ..Default::default()
     };
     let pb = bar(opts.stage2_steps as u64, "stage 2");
-    let trained = train_stage2(&s2views, &table, d_lang, &s2cfg, |_, l| {
+    let trained = train_stage2(&s2views, &table, d_lang, &s2cfg, opts.seed, |_, l| {
         pb.set_message(format!("loss {l:.4}"));
         pb.inc(1);
     })?;

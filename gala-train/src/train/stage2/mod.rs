@@ -5,6 +5,10 @@
 //! Each step samples `batch` masked pixels uniformly over all views and takes one Adam
 //! step on `1 − cos(L̂, L) + λ_ent · entropy(P)` (DESIGN §1).
 
+pub mod config;
+
+pub use config::{HeadVariant, Stage2Backend, Stage2Config};
+
 use super::head::{head_loss_grad, Adam, HeadLayout, HeadLoss};
 use crate::synth::rng::Rng;
 use crate::{Error, Result};
@@ -20,39 +24,6 @@ pub struct Stage2View {
     pub features: Vec<f32>,
     /// Mask id per pixel `[H, W]` into the shared feature table; negative = no mask.
     pub mask_ids: Vec<i32>,
-}
-
-/// Stage 2's hyper-parameters (defaults are the paper's where it gives them).
-#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
-pub struct Stage2Config {
-    /// Optimisation steps (paper: 15k).
-    pub steps: u32,
-    /// Pixels per step.
-    pub batch: u32,
-    /// Adam learning rate (paper: 1e-3).
-    pub lr: f32,
-    /// Entropy weight λ_ent (paper: 10).
-    pub lambda_ent: f64,
-    /// Number of codes N_c (paper: 64).
-    pub n_codes: u32,
-    /// Lifting MLP widths after d_ins, e.g. `[128, 256, 512]`.
-    pub hidden: Vec<u32>,
-    /// Seed of the initialisation and the pixel sampler.
-    pub seed: u64,
-}
-
-impl Default for Stage2Config {
-    fn default() -> Self {
-        Stage2Config {
-            steps: 15_000,
-            batch: 8192,
-            lr: 1e-3,
-            lambda_ent: 10.0,
-            n_codes: 64,
-            hidden: vec![128, 256, 512],
-            seed: 0,
-        }
-    }
 }
 
 /// What training produced.
@@ -73,6 +44,7 @@ pub fn train_stage2(
     table: &[f32],
     d_lang: usize,
     cfg: &Stage2Config,
+    seed: u64,
     mut progress: impl FnMut(u32, f64),
 ) -> Result<Stage2Result> {
     let d = views
@@ -116,12 +88,12 @@ pub fn train_stage2(
         )));
     }
     let layout = HeadLayout::new(d, cfg.n_codes as usize, &widths)?;
-    let mut params = layout.init(cfg.seed);
+    let mut params = layout.init(seed);
     let mut opt = Adam::new(layout.len, cfg.lr);
     let loss = HeadLoss {
-        lambda_ent: cfg.lambda_ent,
+        lambda_ent: cfg.head.lambda_ent(cfg.lambda_ent),
     };
-    let mut rng = Rng::fork(cfg.seed, 2);
+    let mut rng = Rng::fork(seed, 2);
     let batch = (cfg.batch as usize).max(1);
     let (mut ms, mut ts) = (
         Vec::with_capacity(batch * d),
@@ -223,9 +195,9 @@ mod tests {
             lambda_ent: 0.1,
             n_codes: 6,
             hidden: vec![16, dl as u32],
-            seed: 1,
+            ..Default::default()
         };
-        let r = train_stage2(&views, &table, dl, &cfg, |_, _| {}).unwrap();
+        let r = train_stage2(&views, &table, dl, &cfg, 1, |_, _| {}).unwrap();
         assert!(
             r.losses[0] > 0.3 && *r.losses.last().unwrap() < 0.1,
             "{} -> {}",
@@ -264,11 +236,11 @@ mod tests {
             n_codes: 2,
             ..Default::default()
         };
-        assert!(train_stage2(std::slice::from_ref(&v), &[1.0; 6], 3, &cfg, |_, _| {}).is_err());
+        assert!(train_stage2(std::slice::from_ref(&v), &[1.0; 6], 3, &cfg, 0, |_, _| {}).is_err());
         let none = Stage2View {
             mask_ids: vec![-1, -1],
             ..v
         };
-        assert!(train_stage2(&[none], &[1.0; 6], 3, &cfg, |_, _| {}).is_err());
+        assert!(train_stage2(&[none], &[1.0; 6], 3, &cfg, 0, |_, _| {}).is_err());
     }
 }

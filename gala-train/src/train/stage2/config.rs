@@ -1,0 +1,133 @@
+//! Stage-2 configuration: one struct that is the CLI flags (`clap::Args`), the `stage2`
+//! part of `RUN/config.json` (serde) and the trainer's input. Defaults are the paper's
+//! (15k iterations, lr 1e-3, λ_ent = 10, N_c = 64) with the 16→128→256→512 lifting MLP.
+
+/// The head variants of the paper's ablation (Table 5).
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum HeadVariant {
+    /// DESIGN §1: `a = P·V + q`, entropy term on.
+    #[default]
+    Full,
+    /// No attention: `a = q` (the value path is held at zero), no entropy term.
+    MlpOnly,
+    /// Attention without the residual: `a = P·V`.
+    AttnNoResidual,
+    /// The full head trained without the entropy term (λ_ent = 0).
+    NoEntropy,
+}
+
+impl HeadVariant {
+    /// The entropy weight this variant trains with, given the configured λ_ent.
+    pub fn lambda_ent(self, configured: f64) -> f64 {
+        match self {
+            HeadVariant::Full | HeadVariant::AttnNoResidual => configured,
+            HeadVariant::MlpOnly | HeadVariant::NoEntropy => 0.0,
+        }
+    }
+}
+
+/// Where stage 2's forward and backward run.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum Stage2Backend {
+    /// Vulkan compute (lavapipe without a GPU).
+    #[default]
+    Gpu,
+    /// The plain-Rust twin (`train::head`), multithreaded.
+    Cpu,
+}
+
+/// Stage-2 (attention head) settings.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize, clap::Args)]
+#[serde(default)]
+pub struct Stage2Config {
+    /// Stage-2 optimisation steps (paper: 15k).
+    #[arg(long = "stage2-iters", default_value_t = 15_000)]
+    pub steps: u32,
+    /// Masked pixels sampled per step.
+    #[arg(long = "stage2-batch", default_value_t = 8192)]
+    pub batch: u32,
+    /// Adam learning rate (paper: 1e-3).
+    #[arg(long = "stage2-lr", default_value_t = 1e-3)]
+    pub lr: f32,
+    /// Entropy weight λ_ent (paper: 10).
+    #[arg(long = "lambda-ent", default_value_t = 10.0)]
+    pub lambda_ent: f64,
+    /// Number of codes N_c (paper: 64).
+    #[arg(long = "codes", default_value_t = 64)]
+    pub n_codes: u32,
+    /// Lifting MLP widths after d_ins; the last is d_lang (the CLIP width).
+    #[arg(long = "head-widths", value_delimiter = ',', default_values_t = [128u32, 256, 512])]
+    pub hidden: Vec<u32>,
+    /// Head variant (the paper's ablation).
+    #[arg(long = "head", value_enum, default_value_t = HeadVariant::Full)]
+    pub head: HeadVariant,
+    /// Where the head trains.
+    #[arg(long = "stage2-backend", value_enum, default_value_t = Stage2Backend::Gpu)]
+    pub backend: Stage2Backend,
+}
+
+impl Default for Stage2Config {
+    fn default() -> Self {
+        Stage2Config {
+            steps: 15_000,
+            batch: 8192,
+            lr: 1e-3,
+            lambda_ent: 10.0,
+            n_codes: 64,
+            hidden: vec![128, 256, 512],
+            head: HeadVariant::Full,
+            backend: Stage2Backend::Gpu,
+        }
+    }
+}
+
+impl Stage2Config {
+    /// Checks ranges (issue 11: every number finite and in range).
+    pub fn validate(&self) -> crate::Result<()> {
+        let bad = |m: String| Err(crate::Error::invalid(format!("stage 2: {m}")));
+        if self.batch == 0 {
+            return bad("--stage2-batch must be at least 1".into());
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return bad(format!("--stage2-lr {} must be a positive number", self.lr));
+        }
+        if !(self.lambda_ent.is_finite() && self.lambda_ent >= 0.0) {
+            return bad(format!("--lambda-ent {} must be ≥ 0", self.lambda_ent));
+        }
+        if self.n_codes == 0 || self.n_codes > 4096 {
+            return bad(format!("--codes {} must be in 1..=4096", self.n_codes));
+        }
+        if self.hidden.is_empty()
+            || self.hidden.contains(&0)
+            || self.hidden.iter().any(|&w| w > 8192)
+        {
+            return bad(format!(
+                "--head-widths {:?}: 1..=8192 each, at least one",
+                self.hidden
+            ));
+        }
+        Ok(())
+    }
+}
