@@ -221,12 +221,19 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
             checkpoint_every: 0,
             ..Default::default()
         },
+        stage2: Default::default(),
     };
     let mut obs = DemoObserver {
         bar: bar(opts.stage1_steps as u64, "stage 1"),
         instance: Vec::new(),
     };
-    let (fit_metrics, trainer) = fit_run(&fit_cfg, false, ctx, &mut obs)?;
+    let (fit_metrics, trainer) = fit_run(
+        &fit_cfg,
+        false,
+        crate::fit::Stages::Stage1Only,
+        ctx,
+        &mut obs,
+    )?;
     obs.bar.finish();
     let inst_losses = obs.instance;
     let g = crate::data::ply::read_ply(run.join("point_cloud.ply"))?;

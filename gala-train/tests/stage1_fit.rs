@@ -5,7 +5,7 @@
 //! that bad input is one clear error.
 
 use gala_train::data::dataset::{load_dataset, DatasetOptions, Holdout};
-use gala_train::fit::{fit, image_quality, train_views, FitConfig, Observer, Quiet};
+use gala_train::fit::{fit, image_quality, train_views, FitConfig, Observer, Quiet, Stages};
 use gala_train::gpu;
 use gala_train::synth::{generate, SynthConfig};
 use gala_train::train::stage1::anchors::{init_anchors, median_nn_distance};
@@ -142,6 +142,7 @@ fn fit_learns_resumes_and_rejects_bad_input() {
             checkpoint_every: 0,
             ..Default::default()
         },
+        stage2: Default::default(),
     };
     // The untrained model's held-out PSNR, for comparison.
     let data = load_dataset(
@@ -152,7 +153,7 @@ fn fit_learns_resumes_and_rejects_bad_input() {
         },
     )
     .unwrap();
-    let m = fit(&base, false, ctx, &mut Quiet).unwrap();
+    let m = fit(&base, false, Stages::Stage1Only, ctx, &mut Quiet).unwrap();
     let ctx = gpu::test_context().unwrap();
     let views = train_views(&data);
     let voxel = median_nn_distance(&data.points).unwrap();
@@ -197,7 +198,13 @@ fn fit_learns_resumes_and_rejects_bad_input() {
     assert!((p1 - first.psnr).abs() < 0.01, "{p1} vs {}", first.psnr);
     // A second fit into the same run is refused (nothing overwritten).
     let before = std::fs::read(base.out.join("metrics.json")).unwrap();
-    let again = fit(&base, false, gpu::test_context().unwrap(), &mut Quiet);
+    let again = fit(
+        &base,
+        false,
+        Stages::Stage1Only,
+        gpu::test_context().unwrap(),
+        &mut Quiet,
+    );
     assert!(again.unwrap_err().to_string().contains("--resume"));
     assert_eq!(
         before,
@@ -213,12 +220,20 @@ fn fit_learns_resumes_and_rejects_bad_input() {
     let err = fit(
         &split,
         false,
+        Stages::Stage1Only,
         gpu::test_context().unwrap(),
         &mut StopAt(50, 0),
     )
     .unwrap_err();
     assert!(err.to_string().contains("stopped at step 50"), "{err}");
-    let m2 = fit(&split, true, gpu::test_context().unwrap(), &mut Quiet).unwrap();
+    let m2 = fit(
+        &split,
+        true,
+        Stages::Stage1Only,
+        gpu::test_context().unwrap(),
+        &mut Quiet,
+    )
+    .unwrap();
     let (a, b) = (losses(&base.out), losses(&split.out));
     assert_eq!(a.len(), b.len());
     for ((sa, la), (sb, lb)) in a.iter().zip(&b) {
@@ -236,7 +251,14 @@ fn fit_learns_resumes_and_rejects_bad_input() {
         out: dir.join("bad"),
         ..base.clone()
     };
-    let e = fit(&bad, false, gpu::test_context().unwrap(), &mut Quiet).unwrap_err();
+    let e = fit(
+        &bad,
+        false,
+        Stages::Stage1Only,
+        gpu::test_context().unwrap(),
+        &mut Quiet,
+    )
+    .unwrap_err();
     assert!(!e.to_string().contains('\n'));
     assert!(!dir.join("bad").exists());
     let e = fit(
@@ -245,6 +267,7 @@ fn fit_learns_resumes_and_rejects_bad_input() {
             ..base.clone()
         },
         true,
+        Stages::Stage1Only,
         gpu::test_context().unwrap(),
         &mut Quiet,
     );

@@ -77,8 +77,9 @@ pub struct Stage2Config {
     /// Number of codes N_c (paper: 64).
     #[arg(long = "codes", default_value_t = 64)]
     pub n_codes: u32,
-    /// Lifting MLP widths after d_ins; the last is d_lang (the CLIP width).
-    #[arg(long = "head-widths", value_delimiter = ',', default_values_t = [128u32, 256, 512])]
+    /// Hidden widths of the lifting MLP (d_ins → … → d_lang; d_lang is the CLIP width of
+    /// the scene's features).
+    #[arg(long = "head-widths", value_delimiter = ',', default_values_t = [128u32, 256])]
     pub hidden: Vec<u32>,
     /// Head variant (the paper's ablation).
     #[arg(long = "head", value_enum, default_value_t = HeadVariant::Full)]
@@ -86,6 +87,10 @@ pub struct Stage2Config {
     /// Where the head trains.
     #[arg(long = "stage2-backend", value_enum, default_value_t = Stage2Backend::Gpu)]
     pub backend: Stage2Backend,
+    /// Masked pixels kept per training view (drawn once, uniformly; bounds memory on
+    /// full-resolution scenes: 64 B per pixel).
+    #[arg(long = "stage2-pixels-per-view", default_value_t = 65_536)]
+    pub pixels_per_view: u32,
 }
 
 impl Default for Stage2Config {
@@ -96,9 +101,10 @@ impl Default for Stage2Config {
             lr: 1e-3,
             lambda_ent: 10.0,
             n_codes: 64,
-            hidden: vec![128, 256, 512],
+            hidden: vec![128, 256],
             head: HeadVariant::Full,
             backend: Stage2Backend::Gpu,
+            pixels_per_view: 65_536,
         }
     }
 }
@@ -110,6 +116,9 @@ impl Stage2Config {
         if self.batch == 0 {
             return bad("--stage2-batch must be at least 1".into());
         }
+        if self.pixels_per_view == 0 {
+            return bad("--stage2-pixels-per-view must be at least 1".into());
+        }
         if !(self.lr.is_finite() && self.lr > 0.0) {
             return bad(format!("--stage2-lr {} must be a positive number", self.lr));
         }
@@ -119,14 +128,8 @@ impl Stage2Config {
         if self.n_codes == 0 || self.n_codes > 4096 {
             return bad(format!("--codes {} must be in 1..=4096", self.n_codes));
         }
-        if self.hidden.is_empty()
-            || self.hidden.contains(&0)
-            || self.hidden.iter().any(|&w| w > 8192)
-        {
-            return bad(format!(
-                "--head-widths {:?}: 1..=8192 each, at least one",
-                self.hidden
-            ));
+        if self.hidden.contains(&0) || self.hidden.iter().any(|&w| w > 8192) {
+            return bad(format!("--head-widths {:?}: 1..=8192 each", self.hidden));
         }
         Ok(())
     }

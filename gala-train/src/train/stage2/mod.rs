@@ -6,6 +6,7 @@
 //! step on `1 − cos(L̂, L) + λ_ent · entropy(P)` (DESIGN §1).
 
 pub mod config;
+pub mod dataset;
 
 pub use config::{HeadVariant, Stage2Backend, Stage2Config};
 
@@ -82,11 +83,7 @@ pub fn train_stage2(
     }
     let mut widths = vec![d];
     widths.extend(cfg.hidden.iter().map(|&w| w as usize));
-    if *widths.last().unwrap() != d_lang {
-        return Err(Error::invalid(format!(
-            "stage 2: the MLP must end at d_lang = {d_lang}, got {widths:?}"
-        )));
-    }
+    widths.push(d_lang);
     let layout = HeadLayout::new(d, cfg.n_codes as usize, &widths)?;
     let mut params = layout.init(seed);
     let mut opt = Adam::new(layout.len, cfg.lr);
@@ -194,7 +191,7 @@ mod tests {
             lr: 1e-2,
             lambda_ent: 0.1,
             n_codes: 6,
-            hidden: vec![16, dl as u32],
+            hidden: vec![16],
             ..Default::default()
         };
         let r = train_stage2(&views, &table, dl, &cfg, 1, |_, _| {}).unwrap();
@@ -232,7 +229,7 @@ mod tests {
         let cfg = Stage2Config {
             steps: 1,
             batch: 2,
-            hidden: vec![3],
+            hidden: vec![],
             n_codes: 2,
             ..Default::default()
         };

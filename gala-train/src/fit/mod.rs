@@ -1,5 +1,5 @@
-//! `gala-train fit`: a scene directory → a run directory (DESIGN §5). Today `fit` trains
-//! stage 1; stage 2 (and with it `--stage1-only`, `--stage2-only`) joins with issue 8.
+//! `gala-train fit`: a scene directory → a run directory (DESIGN §5): stage 1 (Scaffold-GS
+//! + instance field), then stage 2 (the attention head, `stage2`) → `RUN/model.gala`.
 //!
 //! `RUN/config.json` (the resolved [`FitConfig`], written before step 0),
 //! `RUN/checkpoints/stage1.safetensors` (atomic), `RUN/log.jsonl` (one line per logged
@@ -18,7 +18,12 @@ use crate::train::stage1::anchors::{init_anchors, median_nn_distance};
 use crate::train::stage1::checkpoint;
 use crate::train::stage1::config::Stage1Config;
 use crate::train::stage1::trainer::{Stage1Trainer, StepReport, TrainView};
+use crate::train::stage2::Stage2Config;
 use crate::{Error, Result};
+
+pub mod stage2;
+
+pub use stage2::Stage2Summary;
 
 /// Everything `fit` reads: one struct = the CLI flags = `RUN/config.json`.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize, clap::Args)]
@@ -54,6 +59,21 @@ pub struct FitConfig {
     #[command(flatten)]
     #[serde(default)]
     pub stage1: Stage1Config,
+    /// Stage-2 settings.
+    #[command(flatten)]
+    #[serde(default)]
+    pub stage2: Stage2Config,
+}
+
+/// Which stages a `fit` runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stages {
+    /// Stage 1, then stage 2.
+    Both,
+    /// Stage 1 only (no `model.gala`).
+    Stage1Only,
+    /// Stage 2 on a run whose stage 1 is finished (retrains the head).
+    Stage2Only,
 }
 
 fn one() -> u32 {
@@ -116,6 +136,9 @@ pub struct FitMetrics {
     pub instance_cos: Option<(f64, f64)>,
     /// Seconds of stage-1 training.
     pub train_seconds: f64,
+    /// Stage 2, when it ran.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub stage2: Option<Stage2Summary>,
 }
 
 /// The training views of `d` as the trainer reads them (borrowed).
@@ -194,6 +217,8 @@ pub trait Observer {
     fn note(&mut self, _line: &str) {}
     /// The held-out PSNR at a logged step.
     fn psnr(&mut self, _db: f64) {}
+    /// After every stage-2 step (`step` counts from 0).
+    fn stage2_step(&mut self, _step: u32, _total: u32, _loss: f64) {}
     /// Asked after every step: `true` checkpoints and stops the run with
     /// an error (`--resume` continues it).
     fn should_stop(&mut self) -> bool {
@@ -236,6 +261,10 @@ impl RunDir {
     pub fn ply(&self) -> PathBuf {
         self.root.join("point_cloud.ply")
     }
+    /// `RUN/model.gala` (stage 2's head, f32).
+    pub fn model(&self) -> PathBuf {
+        self.root.join("model.gala")
+    }
 }
 
 /// Writes `value` as pretty JSON, atomically.
@@ -245,15 +274,16 @@ pub fn write_json_atomic(path: &Path, value: &impl serde::Serialize) -> Result<(
     write_atomic(path, text.as_bytes())
 }
 
-/// Runs stage 1 on `cfg.scene` into `cfg.out`; `resume` continues from the run's
-/// checkpoint. Returns the held-out metrics.
+/// Trains `cfg.scene` into `cfg.out` (the `stages` asked for); `resume` continues from
+/// the run's checkpoint. Returns the held-out metrics (also `RUN/metrics.json`).
 pub fn fit(
     cfg: &FitConfig,
     resume: bool,
+    stages: Stages,
     ctx: Context,
     obs: &mut dyn Observer,
 ) -> Result<FitMetrics> {
-    fit_run(cfg, resume, ctx, obs).map(|(m, _)| m)
+    fit_run(cfg, resume, stages, ctx, obs).map(|(m, _)| m)
 }
 
 /// [`fit`], also returning the trained model (its context comes back with
@@ -261,10 +291,14 @@ pub fn fit(
 pub fn fit_run(
     cfg: &FitConfig,
     resume: bool,
+    stages: Stages,
     ctx: Context,
     obs: &mut dyn Observer,
 ) -> Result<(FitMetrics, Stage1Trainer)> {
     cfg.stage1.validate()?;
+    if stages != Stages::Stage1Only {
+        cfg.stage2.validate()?;
+    }
     let run = RunDir {
         root: cfg.out.clone(),
     };
@@ -275,6 +309,12 @@ pub fn fit_run(
         )));
     }
     let have_run = run.config().is_file();
+    if stages == Stages::Stage2Only && !(have_run && run.checkpoint().is_file()) {
+        return Err(Error::invalid(format!(
+            "--stage2-only needs a run with a stage-1 checkpoint in {}",
+            run.root.display()
+        )));
+    }
     if have_run && !resume {
         return Err(Error::invalid(format!(
             "{} already holds a run (config.json); pass --resume to continue it or choose another --out",
@@ -287,11 +327,32 @@ pub fn fit_run(
     }
     let views = train_views(&data);
     let extent = camera_extent(&data);
+    let mut stages = stages;
+    if stages != Stages::Stage1Only && data.train.iter().all(|v| v.sam.is_none()) {
+        if stages == Stages::Stage2Only {
+            return Err(Error::invalid(format!(
+                "--stage2-only: {} has no language features (LangSplat's <stem>_s.npy, _f.npy)",
+                data.features_dir.display()
+            )));
+        }
+        obs.note(&format!(
+            "warning: no language features in {} (LangSplat's <stem>_s.npy, _f.npy): \
+             stage 2 is skipped and the run gets no model.gala",
+            data.features_dir.display()
+        ));
+        stages = Stages::Stage1Only;
+    }
 
     let (mut trainer, start) = if resume && run.checkpoint().is_file() {
         let ck = checkpoint::read(&run.checkpoint())?;
         let t = checkpoint::restore(ctx, &cfg.stage1, ck, &views, cfg.seed)?;
         let s = t.step();
+        if stages == Stages::Stage2Only && s < cfg.stage1.iterations {
+            return Err(Error::invalid(format!(
+                "--stage2-only: stage 1 stopped at step {s} of {}; resume it first (--resume)",
+                cfg.stage1.iterations
+            )));
+        }
         (t, s)
     } else {
         let cams: Vec<crate::Camera> = data.cameras().cloned().collect();
@@ -331,7 +392,8 @@ pub fn fit_run(
         (t, 0)
     };
     std::fs::create_dir_all(&run.root).map_err(|e| Error::io(&run.root, e))?;
-    if !have_run {
+    if !have_run || stages == Stages::Stage2Only {
+        // `--stage2-only` retrains the head with the stage-2 flags given now.
         write_json_atomic(&run.config(), cfg)?;
     }
     let mut log = std::fs::OpenOptions::new()
@@ -381,11 +443,36 @@ pub fn fit_run(
         }
     }
     let train_seconds = t0.elapsed().as_secs_f64();
-    checkpoint::write(&run.checkpoint(), &mut trainer)?;
-    let metrics = evaluate_views(&mut trainer, &data, &run, cfg.background, train_seconds)?;
-    write_json_atomic(&run.metrics(), &metrics)?;
-    let ply = crate::train::stage1::bake::bake(&mut trainer, &views)?;
-    crate::data::ply::write_ply(run.ply(), &ply)?;
+    let mut metrics = if stages == Stages::Stage2Only {
+        // Stage 1 is untouched: re-score it for metrics.json, keep its files.
+        evaluate_views(&mut trainer, &data, None, cfg.background, train_seconds)?
+    } else {
+        checkpoint::write(&run.checkpoint(), &mut trainer)?;
+        let m = evaluate_views(
+            &mut trainer,
+            &data,
+            Some(&run),
+            cfg.background,
+            train_seconds,
+        )?;
+        write_json_atomic(&run.metrics(), &m)?;
+        let ply = crate::train::stage1::bake::bake(&mut trainer, &views)?;
+        crate::data::ply::write_ply(run.ply(), &ply)?;
+        m
+    };
+    if stages != Stages::Stage1Only {
+        let s2 = stage2::stage2_data(&mut trainer, &data, &cfg.stage2, cfg.background, cfg.seed)?;
+        obs.note(&format!(
+            "stage 2: {} views, {} masks, {} of {} masked pixels kept",
+            s2.views.len(),
+            s2.table.len() / s2.d_lang.max(1),
+            s2.views.iter().map(|v| v.mask_ids.len()).sum::<usize>(),
+            s2.masked_pixels
+        ));
+        let (_, summary) = stage2::train_and_write(&s2, &cfg.stage2, cfg.seed, &data, &run, obs)?;
+        metrics.stage2 = Some(summary);
+        write_json_atomic(&run.metrics(), &metrics)?;
+    }
     Ok((metrics, trainer))
 }
 
@@ -410,7 +497,7 @@ fn curve_psnr(t: &mut Stage1Trainer, data: &Dataset, background: [f32; 3]) -> Re
 fn evaluate_views(
     trainer: &mut Stage1Trainer,
     data: &Dataset,
-    run: &RunDir,
+    run: Option<&RunDir>,
     background: [f32; 3],
     train_seconds: f64,
 ) -> Result<FitMetrics> {
@@ -424,14 +511,14 @@ fn evaluate_views(
         let out = trainer.render(&v.camera, background)?;
         let (w, h) = (v.camera.width, v.camera.height);
         let (psnr, ssim) = image_quality(&out.color, &v.rgb, v.valid.as_deref(), w, h)?;
-        let dir = run.renders();
-        crate::data::images::write_png_rgb(dir.join(format!("{}.png", v.name)), w, h, &out.color)?;
-        crate::data::images::write_png_rgb(
-            dir.join(format!("{}_photo.png", v.name)),
-            w,
-            h,
-            &v.rgb,
-        )?;
+        if let Some(run) = run {
+            let dir = run.renders();
+            let png = |name: String, rgb: &[f32]| {
+                crate::data::images::write_png_rgb(dir.join(name), w, h, rgb)
+            };
+            png(format!("{}.png", v.name), &out.color)?;
+            png(format!("{}_photo.png", v.name), &v.rgb)?;
+        }
         let gt = data
             .root
             .join("gt/instances")
@@ -481,6 +568,7 @@ fn evaluate_views(
         instance_cos,
         views,
         train_seconds,
+        stage2: None,
     })
 }
 

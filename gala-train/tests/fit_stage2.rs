@@ -1,0 +1,131 @@
+//! `fit` with stage 2 on a small synthetic scene (lavapipe without a GPU; skipped without
+//! Vulkan unless GALA_REQUIRE_VULKAN=1): the run gets a `model.gala` that decodes, carries
+//! the scene's vocabulary and answers a held-out view; `--stage2-only` retrains the head
+//! with new stage-2 settings and leaves stage 1's files alone.
+
+use gala_train::fit::{fit, FitConfig, Quiet, Stages};
+use gala_train::gpu;
+use gala_train::synth::{generate, SynthConfig};
+use gala_train::train::stage1::config::Stage1Config;
+use gala_train::train::stage2::{HeadVariant, Stage2Backend, Stage2Config};
+use std::path::PathBuf;
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("gala-fit2-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn losses(run: &std::path::Path) -> Vec<f64> {
+    std::fs::read_to_string(run.join("log.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v["stage"] == 2)
+        .map(|v| v["loss"].as_f64().unwrap())
+        .collect()
+}
+
+#[test]
+fn fit_trains_both_stages_and_retrains_the_head() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let dir = tmp("both");
+    let scene = dir.join("scene");
+    let sc = SynthConfig {
+        width: 64,
+        height: 48,
+        views: 8,
+        points_per_view: 150,
+        dim: 16,
+        ..Default::default()
+    };
+    generate(&sc, &scene, false).unwrap();
+    let cfg = FitConfig {
+        scene: scene.clone(),
+        out: dir.join("run"),
+        holdout_every: Some(4),
+        holdout: None,
+        images_scale: 1,
+        background: [0.0; 3],
+        seed: 3,
+        stage1: Stage1Config {
+            iterations: 60,
+            eval_every: 30,
+            checkpoint_every: 0,
+            ..Default::default()
+        },
+        stage2: Stage2Config {
+            steps: 60,
+            batch: 256,
+            lr: 5e-3,
+            backend: Stage2Backend::Cpu,
+            ..Default::default()
+        },
+    };
+    let m = fit(&cfg, false, Stages::Both, ctx, &mut Quiet).unwrap();
+    let s2 = m.stage2.as_ref().expect("stage 2 ran");
+    assert_eq!(s2.steps, 60);
+    assert!(s2.loss.1 < s2.loss.0, "stage-2 loss {:?}", s2.loss);
+    // One log line per max(steps / 50, 1) steps.
+    assert_eq!(losses(&cfg.out).len(), 60);
+    let bytes = std::fs::read(cfg.out.join("model.gala")).unwrap();
+    let model = gala_train::model::decode(&bytes, &cfg.out.join("model.gala")).unwrap();
+    assert_eq!((model.d_ins, model.n_codes, model.d_lang), (16, 64, 16));
+    let vocab = model.vocab.expect("the scene's embeddings table");
+    assert!(vocab.len() > 3);
+    let metrics: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(cfg.out.join("metrics.json")).unwrap())
+            .unwrap();
+    assert_eq!(metrics["stage2"]["steps"], 60);
+
+    // --stage2-only: the head is retrained with the new settings; stage 1 is untouched.
+    let ck = std::fs::read(cfg.out.join("checkpoints/stage1.safetensors")).unwrap();
+    let ply = std::fs::read(cfg.out.join("point_cloud.ply")).unwrap();
+    let again = FitConfig {
+        stage2: Stage2Config {
+            steps: 20,
+            head: HeadVariant::MlpOnly,
+            ..cfg.stage2.clone()
+        },
+        ..cfg.clone()
+    };
+    let m2 = fit(
+        &again,
+        true,
+        Stages::Stage2Only,
+        gpu::test_context().unwrap(),
+        &mut Quiet,
+    )
+    .unwrap();
+    assert_eq!(m2.stage2.as_ref().unwrap().steps, 20);
+    assert!(
+        (m2.psnr - m.psnr).abs() < 1e-9,
+        "stage 1 re-scored the same"
+    );
+    assert_eq!(
+        ck,
+        std::fs::read(cfg.out.join("checkpoints/stage1.safetensors")).unwrap()
+    );
+    assert_eq!(ply, std::fs::read(cfg.out.join("point_cloud.ply")).unwrap());
+    let saved = gala_train::fit::read_run_config(&cfg.out).unwrap();
+    assert_eq!(saved.stage2.head, HeadVariant::MlpOnly);
+    assert_ne!(bytes, std::fs::read(cfg.out.join("model.gala")).unwrap());
+
+    // --stage2-only without a run is one clear error.
+    let e = fit(
+        &FitConfig {
+            out: dir.join("none"),
+            ..cfg.clone()
+        },
+        true,
+        Stages::Stage2Only,
+        gpu::test_context().unwrap(),
+        &mut Quiet,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("--stage2-only") && !e.contains('\n'), "{e}");
+}
