@@ -209,6 +209,7 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
         images_scale: 1,
         background: [0.0; 3],
         seed: opts.seed,
+        ply: None,
         stage1: Stage1Config {
             iterations: opts.stage1_steps,
             instance_pixels: opts.instance_pixels,

@@ -51,6 +51,7 @@ fn fit_trains_both_stages_and_retrains_the_head() {
         images_scale: 1,
         background: [0.0; 3],
         seed: 3,
+        ply: None,
         stage1: Stage1Config {
             iterations: 60,
             eval_every: 30,
@@ -113,6 +114,59 @@ fn fit_trains_both_stages_and_retrains_the_head() {
     let saved = gala_train::fit::read_run_config(&cfg.out).unwrap();
     assert_eq!(saved.stage2.head, HeadVariant::MlpOnly);
     assert_ne!(bytes, std::fs::read(cfg.out.join("model.gala")).unwrap());
+
+    // fit --ply: the baked reconstruction as a user's 3DGS PLY; geometry frozen.
+    let ply_run = FitConfig {
+        out: dir.join("ply-run"),
+        ply: Some(cfg.out.join("point_cloud.ply")),
+        stage1: Stage1Config {
+            iterations: 40,
+            eval_every: 10,
+            // 40 steps instead of 30k: a larger step than the default 0.0025.
+            ply_feature_lr: 0.05,
+            ..cfg.stage1.clone()
+        },
+        ..cfg.clone()
+    };
+    let m3 = fit(
+        &ply_run,
+        false,
+        Stages::Both,
+        gpu::test_context().unwrap(),
+        &mut Quiet,
+    )
+    .unwrap();
+    assert!(m3.stage2.is_some());
+    let input = gala_train::data::ply::read_ply(cfg.out.join("point_cloud.ply")).unwrap();
+    let trained = gala_train::data::ply::read_ply(ply_run.out.join("point_cloud.ply")).unwrap();
+    assert_eq!(input.len(), trained.len());
+    assert_eq!(input.means, trained.means, "geometry frozen");
+    assert_eq!(input.sh, trained.sh);
+    assert_eq!(trained.feature_dim, 16);
+    assert_ne!(input.features, trained.features);
+    // The instance field is learned: on the held-out views, rendered features agree
+    // within a ground-truth instance and differ across (random unit features: ≈ equal).
+    let (within, across) = m3
+        .instance_cos
+        .expect("the synthetic scene has gt instances");
+    assert!(
+        within > across + 0.2,
+        "cosine within {within:.3}, across {across:.3}"
+    );
+    gala_train::model::decode(
+        &std::fs::read(ply_run.out.join("model.gala")).unwrap(),
+        std::path::Path::new("m"),
+    )
+    .unwrap();
+    // --stage2-only on a --ply run renders its point_cloud.ply.
+    fit(
+        &ply_run,
+        true,
+        Stages::Stage2Only,
+        gpu::test_context().unwrap(),
+        &mut Quiet,
+    )
+    .unwrap();
 
     // --stage2-only without a run is one clear error.
     let e = fit(

@@ -136,6 +136,7 @@ fn fit_learns_resumes_and_rejects_bad_input() {
         images_scale: 1,
         background: [0.0; 3],
         seed: 7,
+        ply: None,
         stage1: Stage1Config {
             iterations: 120,
             eval_every: 10,

@@ -14,6 +14,9 @@ use std::time::Instant;
 use crate::data::dataset::{self, Dataset, DatasetOptions, Holdout, View};
 use crate::error::write_atomic;
 use crate::gpu::Context;
+use crate::raster::pipeline::{GpuRasterizer, GpuScene};
+use crate::raster::reference::RenderOutput;
+use crate::train::ply_features::{PlyFeatureConfig, PlyFeatureTrainer};
 use crate::train::stage1::anchors::{init_anchors, median_nn_distance};
 use crate::train::stage1::checkpoint;
 use crate::train::stage1::config::Stage1Config;
@@ -55,6 +58,11 @@ pub struct FitConfig {
     #[arg(long, default_value_t = 0)]
     #[serde(default)]
     pub seed: u64,
+    /// A 3DGS reconstruction to use instead of stage 1's Scaffold-GS: its geometry stays
+    /// frozen; per-Gaussian instance features (`--stage1-iters` steps) and stage 2 train.
+    #[arg(long)]
+    #[serde(default)]
+    pub ply: Option<PathBuf>,
     /// Stage-1 settings.
     #[command(flatten)]
     #[serde(default)]
@@ -286,15 +294,50 @@ pub fn fit(
     fit_run(cfg, resume, stages, ctx, obs).map(|(m, _)| m)
 }
 
-/// [`fit`], also returning the trained model (its context comes back with
-/// [`Stage1Trainer::into_context`]).
+/// What renders a run's views: stage 1's live (view-dependent) decoders, or a fixed set of
+/// Gaussians (`fit --ply`, or a baked `point_cloud.ply`).
+pub enum RunModel {
+    /// The Scaffold-GS model of stage 1.
+    Scaffold(Box<Stage1Trainer>),
+    /// Fixed Gaussians on the device.
+    Gaussians {
+        /// The rasterizer (owns the context).
+        gpu: GpuRasterizer,
+        /// The Gaussians.
+        scene: GpuScene,
+    },
+}
+
+impl RunModel {
+    /// Colour and instance features of `cam`.
+    pub fn render(
+        &mut self,
+        cam: &crate::Camera,
+        background: [f32; 3],
+    ) -> Result<RenderOutput<f32>> {
+        match self {
+            RunModel::Scaffold(t) => t.render(cam, background),
+            RunModel::Gaussians { gpu, scene } => gpu.render(scene, cam, background),
+        }
+    }
+
+    /// Gives the Vulkan context back.
+    pub fn into_context(self) -> Context {
+        match self {
+            RunModel::Scaffold(t) => t.into_context(),
+            RunModel::Gaussians { gpu, .. } => gpu.into_context(),
+        }
+    }
+}
+
+/// [`fit`], also returning the trained model.
 pub fn fit_run(
     cfg: &FitConfig,
     resume: bool,
     stages: Stages,
     ctx: Context,
     obs: &mut dyn Observer,
-) -> Result<(FitMetrics, Stage1Trainer)> {
+) -> Result<(FitMetrics, RunModel)> {
     cfg.stage1.validate()?;
     if stages != Stages::Stage1Only {
         cfg.stage2.validate()?;
@@ -309,10 +352,16 @@ pub fn fit_run(
         )));
     }
     let have_run = run.config().is_file();
-    if stages == Stages::Stage2Only && !(have_run && run.checkpoint().is_file()) {
+    let stage1_state = if cfg.ply.is_some() {
+        run.ply()
+    } else {
+        run.checkpoint()
+    };
+    if stages == Stages::Stage2Only && !(have_run && stage1_state.is_file()) {
         return Err(Error::invalid(format!(
-            "--stage2-only needs a run with a stage-1 checkpoint in {}",
-            run.root.display()
+            "--stage2-only needs a run with a finished stage 1 in {} ({} is missing)",
+            run.root.display(),
+            stage1_state.display()
         )));
     }
     if have_run && !resume {
@@ -321,17 +370,22 @@ pub fn fit_run(
             run.root.display()
         )));
     }
+    if have_run && cfg.ply.is_some() && stages != Stages::Stage2Only {
+        return Err(Error::invalid(format!(
+            "{}: a --ply run keeps no checkpoint to resume; --stage2-only retrains its head",
+            run.root.display()
+        )));
+    }
     let data = dataset::load_dataset(&cfg.scene, &cfg.dataset_options()?)?;
     for w in &data.warnings {
         obs.note(&format!("warning: {w}"));
     }
-    let views = train_views(&data);
-    let extent = camera_extent(&data);
     let mut stages = stages;
     if stages != Stages::Stage1Only && data.train.iter().all(|v| v.sam.is_none()) {
-        if stages == Stages::Stage2Only {
+        if stages == Stages::Stage2Only || cfg.ply.is_some() {
             return Err(Error::invalid(format!(
-                "--stage2-only: {} has no language features (LangSplat's <stem>_s.npy, _f.npy)",
+                "{} has no language features (LangSplat's <stem>_s.npy, _f.npy): nothing for \
+                 the instance field or stage 2 to learn from",
                 data.features_dir.display()
             )));
         }
@@ -342,7 +396,52 @@ pub fn fit_run(
         ));
         stages = Stages::Stage1Only;
     }
+    std::fs::create_dir_all(&run.root).map_err(|e| Error::io(&run.root, e))?;
+    let (mut model, mut metrics) = match &cfg.ply {
+        None => stage1_scaffold(cfg, resume, stages, &data, &run, ctx, obs)?,
+        Some(ply) => stage1_ply(cfg, ply, stages, &data, &run, ctx, obs)?,
+    };
+    if stages == Stages::Stage2Only {
+        // `--stage2-only` retrains the head with the stage-2 flags given now.
+        write_json_atomic(&run.config(), cfg)?;
+    }
+    if stages != Stages::Stage1Only {
+        let s2 = stage2::stage2_data(
+            &mut model,
+            cfg.stage1.ins_dim,
+            &data,
+            &cfg.stage2,
+            cfg.background,
+            cfg.seed,
+        )?;
+        obs.note(&format!(
+            "stage 2: {} views, {} masks, {} of {} masked pixels kept",
+            s2.views.len(),
+            s2.table.len() / s2.d_lang.max(1),
+            s2.views.iter().map(|v| v.mask_ids.len()).sum::<usize>(),
+            s2.masked_pixels
+        ));
+        let (_, summary) = stage2::train_and_write(&s2, &cfg.stage2, cfg.seed, &data, &run, obs)?;
+        metrics.stage2 = Some(summary);
+        write_json_atomic(&run.metrics(), &metrics)?;
+    }
+    Ok((metrics, model))
+}
 
+/// Stage 1 with Scaffold-GS: trains (or resumes, or with `--stage2-only` loads) the model,
+/// writes the checkpoint, metrics, renders and the baked PLY.
+fn stage1_scaffold(
+    cfg: &FitConfig,
+    resume: bool,
+    stages: Stages,
+    data: &Dataset,
+    run: &RunDir,
+    ctx: Context,
+    obs: &mut dyn Observer,
+) -> Result<(RunModel, FitMetrics)> {
+    let have_run = run.config().is_file();
+    let views = train_views(data);
+    let extent = camera_extent(data);
     let (mut trainer, start) = if resume && run.checkpoint().is_file() {
         let ck = checkpoint::read(&run.checkpoint())?;
         let t = checkpoint::restore(ctx, &cfg.stage1, ck, &views, cfg.seed)?;
@@ -391,16 +490,10 @@ pub fn fit_run(
         let t = Stage1Trainer::new(ctx, s, anchors, &views, voxel, extent, cfg.seed)?;
         (t, 0)
     };
-    std::fs::create_dir_all(&run.root).map_err(|e| Error::io(&run.root, e))?;
-    if !have_run || stages == Stages::Stage2Only {
-        // `--stage2-only` retrains the head with the stage-2 flags given now.
+    if !have_run {
         write_json_atomic(&run.config(), cfg)?;
     }
-    let mut log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(run.log())
-        .map_err(|e| Error::io(run.log(), e))?;
+    let mut log = open_log(run)?;
     let total = cfg.stage1.iterations;
     let t0 = Instant::now();
     let mut ms_window = Instant::now();
@@ -422,7 +515,7 @@ pub fn fit_run(
         let done = step + 1;
         if done % every == 0 || done == total {
             let ms = ms_window.elapsed().as_secs_f64() * 1e3 / every as f64;
-            let psnr = curve_psnr(&mut trainer, &data, cfg.background)?;
+            let psnr = curve_psnr(&mut trainer, data, cfg.background)?;
             obs.psnr(psnr);
             ms_window = Instant::now();
             let line = serde_json::json!({
@@ -443,37 +536,127 @@ pub fn fit_run(
         }
     }
     let train_seconds = t0.elapsed().as_secs_f64();
-    let mut metrics = if stages == Stages::Stage2Only {
+    let size = |t: &Stage1Trainer| (t.step(), t.anchors(), t.anchors() * t.config().k);
+    let sz = size(&trainer);
+    let mut model = RunModel::Scaffold(Box::new(trainer));
+    let metrics = if stages == Stages::Stage2Only {
         // Stage 1 is untouched: re-score it for metrics.json, keep its files.
-        evaluate_views(&mut trainer, &data, None, cfg.background, train_seconds)?
+        evaluate_views(&mut model, data, None, cfg.background, train_seconds, sz)?
     } else {
-        checkpoint::write(&run.checkpoint(), &mut trainer)?;
+        let RunModel::Scaffold(trainer) = &mut model else {
+            unreachable!("constructed above")
+        };
+        checkpoint::write(&run.checkpoint(), trainer)?;
+        let ply = crate::train::stage1::bake::bake(trainer, &views)?;
         let m = evaluate_views(
-            &mut trainer,
-            &data,
-            Some(&run),
+            &mut model,
+            data,
+            Some(run),
             cfg.background,
             train_seconds,
+            sz,
         )?;
         write_json_atomic(&run.metrics(), &m)?;
-        let ply = crate::train::stage1::bake::bake(&mut trainer, &views)?;
         crate::data::ply::write_ply(run.ply(), &ply)?;
         m
     };
-    if stages != Stages::Stage1Only {
-        let s2 = stage2::stage2_data(&mut trainer, &data, &cfg.stage2, cfg.background, cfg.seed)?;
-        obs.note(&format!(
-            "stage 2: {} views, {} masks, {} of {} masked pixels kept",
-            s2.views.len(),
-            s2.table.len() / s2.d_lang.max(1),
-            s2.views.iter().map(|v| v.mask_ids.len()).sum::<usize>(),
-            s2.masked_pixels
-        ));
-        let (_, summary) = stage2::train_and_write(&s2, &cfg.stage2, cfg.seed, &data, &run, obs)?;
-        metrics.stage2 = Some(summary);
-        write_json_atomic(&run.metrics(), &metrics)?;
+    Ok((model, metrics))
+}
+
+/// `fit --ply`: the instance field of a frozen 3DGS reconstruction (`train::ply_features`);
+/// `RUN/point_cloud.ply` is the input with the trained `ins_*` features. With
+/// `--stage2-only` that file is loaded as it is.
+fn stage1_ply(
+    cfg: &FitConfig,
+    ply: &Path,
+    stages: Stages,
+    data: &Dataset,
+    run: &RunDir,
+    ctx: Context,
+    obs: &mut dyn Observer,
+) -> Result<(RunModel, FitMetrics)> {
+    let t0 = Instant::now();
+    if stages == Stages::Stage2Only {
+        let g = crate::data::ply::read_ply(run.ply())?;
+        let n = g.len();
+        let gpu = GpuRasterizer::new(ctx);
+        let scene = gpu.upload(&g)?;
+        let mut model = RunModel::Gaussians { gpu, scene };
+        let sz = (cfg.stage1.iterations, 0, n);
+        let m = evaluate_views(&mut model, data, None, cfg.background, 0.0, sz)?;
+        return Ok((model, m));
     }
-    Ok((metrics, trainer))
+    let (g, dropped) = crate::data::ply::read_ply(ply)?.without_invalid();
+    if dropped > 0 {
+        obs.note(&format!(
+            "warning: {dropped} Gaussians of {} are non-finite or degenerate and were dropped",
+            ply.display()
+        ));
+    }
+    write_json_atomic(&run.config(), cfg)?;
+    let s = &cfg.stage1;
+    let pc = PlyFeatureConfig {
+        iterations: s.iterations,
+        dim: s.ins_dim as u32,
+        lr: s.ply_feature_lr,
+        pixels: s.instance_pixels,
+        seed: cfg.seed,
+    };
+    obs.note(&format!(
+        "fit --ply: {} Gaussians (geometry frozen), {} training views",
+        g.len(),
+        data.train.len()
+    ));
+    let mut t = PlyFeatureTrainer::new(ctx, g, pc)?;
+    let views = train_views(data);
+    let mut log = open_log(run)?;
+    for step in 0..s.iterations {
+        let loss = t.train_step(&views, cfg.background)?;
+        let r = StepReport {
+            step,
+            instance: loss,
+            gaussians: t.gaussians().len(),
+            ..Default::default()
+        };
+        obs.step(&r, s.iterations);
+        let done = step + 1;
+        if done % s.eval_every.max(1) == 0 || done == s.iterations {
+            let line = serde_json::json!({"step": done, "instance": loss});
+            writeln!(log, "{line}").map_err(|e| Error::io(run.log(), e))?;
+        }
+        if done < s.iterations && obs.should_stop() {
+            return Err(Error::invalid(format!(
+                "stopped at step {done} of {}; a --ply run keeps no checkpoint",
+                s.iterations
+            )));
+        }
+    }
+    let train_seconds = t0.elapsed().as_secs_f64();
+    let g = t.gaussians().clone();
+    let n = g.len();
+    let gpu = GpuRasterizer::new(t.into_context());
+    let scene = gpu.upload(&g)?;
+    let mut model = RunModel::Gaussians { gpu, scene };
+    let sz = (s.iterations, 0, n);
+    let m = evaluate_views(
+        &mut model,
+        data,
+        Some(run),
+        cfg.background,
+        train_seconds,
+        sz,
+    )?;
+    write_json_atomic(&run.metrics(), &m)?;
+    crate::data::ply::write_ply(run.ply(), &g)?;
+    Ok((model, m))
+}
+
+fn open_log(run: &RunDir) -> Result<std::fs::File> {
+    std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(run.log())
+        .map_err(|e| Error::io(run.log(), e))
 }
 
 /// Mean PSNR of the held-out views (the first training view when there are none), for
@@ -495,11 +678,12 @@ fn curve_psnr(t: &mut Stage1Trainer, data: &Dataset, background: [f32; 3]) -> Re
 /// Renders the held-out views (or, without any, the training views) into `RUN/renders/`
 /// as `<stem>.png` beside `<stem>_photo.png`, and scores them.
 fn evaluate_views(
-    trainer: &mut Stage1Trainer,
+    model: &mut RunModel,
     data: &Dataset,
     run: Option<&RunDir>,
     background: [f32; 3],
     train_seconds: f64,
+    (iterations, anchors, gaussians): (u32, usize, usize),
 ) -> Result<FitMetrics> {
     let (list, protocol) = if data.test.is_empty() {
         (&data.train, "training views (no held-out views)")
@@ -508,7 +692,7 @@ fn evaluate_views(
     };
     let mut views = Vec::new();
     for v in list {
-        let out = trainer.render(&v.camera, background)?;
+        let out = model.render(&v.camera, background)?;
         let (w, h) = (v.camera.width, v.camera.height);
         let (psnr, ssim) = image_quality(&out.color, &v.rgb, v.valid.as_deref(), w, h)?;
         if let Some(run) = run {
@@ -560,9 +744,9 @@ fn evaluate_views(
     });
     Ok(FitMetrics {
         protocol,
-        iterations: trainer.step(),
-        anchors: trainer.anchors(),
-        gaussians: trainer.anchors() * trainer.config().k,
+        iterations,
+        anchors,
+        gaussians,
         psnr: views.iter().map(|v| v.psnr).sum::<f64>() / n,
         ssim: views.iter().map(|v| v.ssim).sum::<f64>() / n,
         instance_cos,

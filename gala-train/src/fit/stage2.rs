@@ -2,12 +2,11 @@
 //! renders for the training views, written as `RUN/model.gala` (f32, with the scene's
 //! embeddings table and canonical negatives when `SCENE/embeddings.json` exists).
 
-use super::{Observer, RunDir};
+use super::{Observer, RunDir, RunModel};
 use crate::data::dataset::Dataset;
 use crate::data::embeddings::Embeddings;
 use crate::error::write_atomic;
 use crate::model::ModelSpec;
-use crate::train::stage1::trainer::Stage1Trainer;
 use crate::train::stage2::dataset::{collect, Stage2Data};
 use crate::train::stage2::{head_to_safetensors, train_stage2, Stage2Config, Stage2Result};
 use crate::{Error, Result};
@@ -36,15 +35,16 @@ pub struct Stage2Summary {
     pub ms_per_step: f64,
 }
 
-/// The stage-2 data of `data`'s training views, rendered by the trained stage 1.
+/// The stage-2 data of `data`'s training views: `d`-dim instance maps rendered by the
+/// trained stage 1.
 pub fn stage2_data(
-    trainer: &mut Stage1Trainer,
+    model: &mut RunModel,
+    d: usize,
     data: &Dataset,
     cfg: &Stage2Config,
     background: [f32; 3],
     seed: u64,
 ) -> Result<Stage2Data> {
-    let d = trainer.config().ins_dim;
     let views: Vec<_> = data.train.iter().collect();
     collect(
         &views,
@@ -52,7 +52,16 @@ pub fn stage2_data(
         d,
         cfg.pixels_per_view as usize,
         seed,
-        |cam| Ok(trainer.render(cam, background)?.features),
+        |cam| {
+            let out = model.render(cam, background)?;
+            if out.feature_dim as usize != d {
+                return Err(Error::invalid(format!(
+                    "the run renders {}-d instance features, stage 2 needs {d}",
+                    out.feature_dim
+                )));
+            }
+            Ok(out.features)
+        },
     )
 }
 

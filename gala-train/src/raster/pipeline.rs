@@ -244,6 +244,24 @@ impl GpuScene {
         }
     }
 
+    /// Replaces the features `[N][D]` in place (f32 storage only): a trainer updating
+    /// features needs no re-upload of the geometry.
+    pub fn write_features(&self, ctx: &Context, features: &[f32]) -> Result<()> {
+        if self.features_f16 || features.len() != self.n as usize * self.feature_dim as usize {
+            return Err(Error::invalid(format!(
+                "write_features: {} values for {} Gaussians × {} f32 channels",
+                features.len(),
+                self.n,
+                self.feature_dim
+            )));
+        }
+        if features.is_empty() {
+            return Ok(());
+        }
+        self.features
+            .write(ctx, bytemuck::cast_slice::<f32, u32>(features))
+    }
+
     /// Device bytes held.
     pub fn device_bytes(&self) -> u64 {
         self.means.device_bytes()

@@ -5,5 +5,6 @@ pub mod head;
 pub mod instance;
 pub mod loss;
 pub mod ops;
+pub mod ply_features;
 pub mod stage1;
 pub mod stage2;

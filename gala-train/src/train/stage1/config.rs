@@ -63,6 +63,10 @@ pub struct Stage1Config {
     /// Growing/pruning thresholds.
     #[arg(skip)]
     pub densify: DensifyParams,
+    /// `fit --ply`: Adam learning rate of the per-Gaussian instance features (3DGS's
+    /// colour-feature rate; the features are parameters themselves there).
+    #[arg(long = "feature-lr", default_value_t = 0.0025)]
+    pub ply_feature_lr: f32,
     /// Steps between checkpoints (0 = only at the end).
     #[arg(long, default_value_t = 1000)]
     pub checkpoint_every: u32,
@@ -149,6 +153,7 @@ impl Default for Stage1Config {
             update_interval: 100,
             update_until: 15_000,
             densify: DensifyParams::default(),
+            ply_feature_lr: 0.0025,
             checkpoint_every: 1000,
             eval_every: 500,
         }
@@ -188,6 +193,12 @@ impl Stage1Config {
         let bad = |m: String| Err(crate::Error::invalid(m));
         if self.iterations == 0 {
             return bad("--stage1-iters must be at least 1".into());
+        }
+        if !(self.ply_feature_lr.is_finite() && self.ply_feature_lr > 0.0) {
+            return bad(format!(
+                "--feature-lr must be positive, got {}",
+                self.ply_feature_lr
+            ));
         }
         if self.k == 0 || self.k > 64 {
             return bad(format!("--offsets must be in 1..=64, got {}", self.k));
