@@ -17,6 +17,7 @@ pub mod gpu;
 pub mod model;
 pub mod output_set;
 pub mod raster;
+pub mod rng;
 pub mod synth;
 pub mod text;
 pub mod train;

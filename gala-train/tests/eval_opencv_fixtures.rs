@@ -8,7 +8,7 @@
 use gala_train::data::lerf::{LabelFrame, LabelInfo, LabelObject};
 use gala_train::eval::cv::{box_filter, smooth_majority, FillRule};
 use gala_train::eval::lerf_ovs::{ground_truth_with, thresholded_mask};
-use gala_train::synth::rng::mix;
+use gala_train::rng::mix;
 
 fn rel_map(k: u64, w: usize, h: usize) -> Vec<f32> {
     let (cx, cy, rad) = (

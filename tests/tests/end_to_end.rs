@@ -49,7 +49,7 @@ fn demo_pipeline_learns_and_quantizes() {
     // (Measured at this budget: mIoU 0.18 (0.12–0.15 at 120 steps) across code changes that only reorder
     // float sums; noise maps 0.001. The default demo reaches 0.31–0.38.)
     let labels = gala_train::data::lerf::read_label_dir(dir.join("scene/label")).unwrap();
-    let mut rng = gala_train::synth::rng::Rng::new(9);
+    let mut rng = gala_train::rng::Rng::new(9);
     let noise = lerf_ovs::evaluate(&labels, lerf_ovs::MASK_THRESH, |_, _| {
         let (w, h) = (160, 120);
         Ok(lerf_ovs::Relevancy {

@@ -291,7 +291,7 @@ fn fuzz_corpus_roundtrip_replays() {
 #[test]
 #[ignore]
 fn regenerate_fuzz_seeds() {
-    use gala_train::synth::rng::Rng;
+    use gala_train::rng::Rng;
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../fuzz/corpus");
     let (rt, dec) = (root.join("roundtrip"), root.join("decode"));
     std::fs::create_dir_all(&rt).unwrap();

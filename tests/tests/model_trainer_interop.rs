@@ -4,7 +4,7 @@
 use gala_formats::{Model, Precision};
 use gala_infer::{Features, Head, Mode, Outputs, Simd};
 use gala_train::model::{safetensors_io, ModelSpec};
-use gala_train::synth::rng::Rng;
+use gala_train::rng::Rng;
 use gala_train::train::head::{head_forward, HeadLayout};
 use gala_train::train::stage2::head_to_safetensors;
 use std::path::Path;

@@ -15,7 +15,7 @@ use gala_train::model::synthetic::{
     clustered_features, random_head, random_vectors, DEFAULT_WIDTHS,
 };
 use gala_train::model::ModelSpec;
-use gala_train::synth::rng::Rng;
+use gala_train::rng::Rng;
 
 struct Out {
     lang: Vec<f32>,

@@ -668,7 +668,7 @@ pub fn random_points_in_camera_bounds(cams: &[Camera], n: usize, seed: u64) -> V
     if let Some(p) = centre {
         grow(p);
     }
-    let mut rng = crate::synth::rng::Rng::new(seed);
+    let mut rng = crate::rng::Rng::new(seed);
     let (lo, hi) = (lo.as_vec3(), hi.as_vec3());
     (0..n)
         .map(|_| {

@@ -475,7 +475,7 @@ mod tests {
     #[test]
     fn skipping_rows_above_the_image_matches_the_row_walk() {
         use super::*;
-        let mut r = crate::synth::rng::Rng::new(11);
+        let mut r = crate::rng::Rng::new(11);
         for case in 0..400 {
             let n = 3 + case % 6;
             let pts: Vec<(i32, i32)> = (0..n)

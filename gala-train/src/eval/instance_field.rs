@@ -2,7 +2,7 @@
 //! cosine similarity of pixel pairs inside one instance and across two instances (a good
 //! field is near 1 within and low across; SAM-mask contrast training should open the gap).
 
-use crate::synth::rng::Rng;
+use crate::rng::Rng;
 
 /// Mean cosine of unit features over random pixel pairs in the same instance and in
 /// different instances, `(within, across, pairs)`; `None` without both kinds of pairs.

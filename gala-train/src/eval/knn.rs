@@ -203,7 +203,7 @@ fn build(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::synth::rng::Rng;
+    use crate::rng::Rng;
 
     #[test]
     fn duplicates_rank_by_index_and_stay_fast() {

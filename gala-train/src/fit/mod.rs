@@ -714,7 +714,7 @@ fn evaluate_views(
                     .chunks(3)
                     .map(|c| (c[0] * 255.0).round() as i32)
                     .collect();
-                let mut rng = crate::synth::rng::Rng::new(0x1f);
+                let mut rng = crate::rng::Rng::new(0x1f);
                 crate::eval::instance_field::cosine_contrast(
                     &out.features,
                     out.feature_dim,

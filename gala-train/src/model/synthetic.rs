@@ -3,7 +3,7 @@
 //! cluster around the codes with noise, as a trained instance field renders them.
 
 use super::{HeadWeights, LinearF32, NamedVectors};
-use crate::synth::rng::Rng;
+use crate::rng::Rng;
 
 /// The default GALA head widths after `d_ins`: 128, 256, 512.
 pub const DEFAULT_WIDTHS: [usize; 3] = [128, 256, 512];

@@ -7,7 +7,8 @@
 //! LERF-OVS label files, and a ScanNet-style labelled point cloud. Every byte is a function
 //! of the seed and the size flags.
 
-pub mod rng;
+/// The project-wide RNG (re-exported here for older paths).
+pub use crate::rng;
 pub mod sam;
 pub mod scene;
 

@@ -92,7 +92,7 @@ pub fn run(
         .num_threads(1)
         .build()
         .map_err(|e| Error::invalid(format!("thread pool: {e}")))?;
-    let mut rng = crate::synth::rng::Rng::new(3);
+    let mut rng = crate::rng::Rng::new(3);
     let mut rows = Vec::new();
     println!("tokens batch threads  ms/phrase  naive ms  FLOP-bound ms  memory-bound ms  GFLOP/s");
     for &n in lengths {

@@ -95,7 +95,7 @@ pub struct RawWeights {
 impl RawWeights {
     /// Deterministic random weights of shape `cfg` (for benchmarks).
     pub fn random(cfg: &TextConfig, seed: u64) -> Self {
-        let mut rng = crate::synth::rng::Rng::new(seed);
+        let mut rng = crate::rng::Rng::new(seed);
         let mut v =
             |n: usize, s: f32| -> Vec<f32> { (0..n).map(|_| (rng.range(-1.0, 1.0)) * s).collect() };
         let (w, m) = (cfg.width, cfg.mlp);

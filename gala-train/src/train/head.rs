@@ -8,7 +8,7 @@
 //! Shapes: `d` = d_ins (= d_c), `n_c` codes, MLP widths `[d, w1, …, d_lang]`.
 //! Weights are PyTorch-ordered `[out, in]`, row-major.
 
-use crate::synth::rng::Rng;
+use crate::rng::Rng;
 use rayon::prelude::*;
 use std::ops::Range;
 

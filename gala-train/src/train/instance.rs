@@ -131,7 +131,7 @@ pub fn instance_loss_grad(features: &[f32], d: usize, pr: &Prototypes) -> (f32, 
 pub fn sample_masked_pixels(
     mask_ids: &[i32],
     n: usize,
-    rng: &mut crate::synth::rng::Rng,
+    rng: &mut crate::rng::Rng,
 ) -> (Vec<usize>, Vec<i32>) {
     let mut px: Vec<usize> = (0..mask_ids.len()).filter(|&p| mask_ids[p] >= 0).collect();
     let take = n.min(px.len());
@@ -152,7 +152,7 @@ pub fn instance_image_grad(
     mask_ids: &[i32],
     d: usize,
     pixels: usize,
-    rng: &mut crate::synth::rng::Rng,
+    rng: &mut crate::rng::Rng,
 ) -> (f32, Vec<f32>) {
     let (sampled, ids) = sample_masked_pixels(mask_ids, pixels, rng);
     let feats: Vec<f32> = sampled

@@ -10,7 +10,7 @@
 use crate::gpu::Context;
 use crate::raster::pipeline::{GpuRasterizer, GpuScene};
 use crate::raster::reference::OutputGrads;
-use crate::synth::rng::Rng;
+use crate::rng::Rng;
 use crate::train::head::Adam;
 use crate::train::instance::instance_image_grad;
 use crate::train::stage1::trainer::TrainView;

@@ -35,7 +35,7 @@ pub fn bench_mlp(ctx: &Context, dims: &[u32], batch: u32, iters: u32) -> Result<
     let mlp = Mlp::new(dims, &acts, 0)?;
     let mut params = vec![0f32; mlp.param_count()];
     mlp.init(&mut params, 7)?;
-    let mut rng = crate::synth::rng::Rng::new(11);
+    let mut rng = crate::rng::Rng::new(11);
     let b = batch as usize;
     let x: Vec<f32> = (0..b * mlp.inputs() as usize)
         .map(|_| rng.range(-1.0, 1.0))

@@ -354,7 +354,7 @@ impl Mlp {
                 self.end()
             )));
         }
-        let mut rng = crate::synth::rng::Rng::new(seed);
+        let mut rng = crate::rng::Rng::new(seed);
         for l in &self.layers {
             let bound = 1.0 / (l.inputs as f32).sqrt();
             let n = l.outputs as usize * l.inputs as usize;

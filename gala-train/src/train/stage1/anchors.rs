@@ -7,7 +7,7 @@
 
 use crate::eval::knn::KdTree;
 use crate::raster::points::knn3_mean_distance;
-use crate::synth::rng::Rng;
+use crate::rng::Rng;
 use crate::{Error, Result};
 use std::collections::HashSet;
 

@@ -9,7 +9,7 @@
 //! than `interval · success` views whose mean summed opacity is below `min_opacity`.
 
 use super::anchors::{voxel_of, Anchors};
-use crate::synth::rng::Rng;
+use crate::rng::Rng;
 use std::collections::{HashMap, HashSet};
 
 /// Growing and pruning thresholds (Scaffold-GS's defaults).

@@ -17,7 +17,7 @@ use crate::gpu::{Buffer, Context};
 use crate::raster::backward::grad_stride;
 use crate::raster::pipeline::{GpuRasterizer, GpuScene};
 use crate::raster::reference::OutputGrads;
-use crate::synth::rng::Rng;
+use crate::rng::Rng;
 use crate::train::instance::instance_image_grad;
 use crate::train::loss::{read_terms, PhotometricLoss, TERMS_LEN};
 use crate::train::ops::{expon_lr, Activation, AdamConfig, AdamState, Mlp, MlpWorkspace};

@@ -10,7 +10,7 @@
 use super::Stage2View;
 use crate::data::dataset::View;
 use crate::data::langsplat::{read_features, GALA_LEVEL};
-use crate::synth::rng::Rng;
+use crate::rng::Rng;
 use crate::{Camera, Error, Result};
 use std::path::Path;
 

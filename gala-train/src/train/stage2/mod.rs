@@ -11,7 +11,7 @@ pub mod dataset;
 pub use config::{HeadVariant, Stage2Backend, Stage2Config};
 
 use super::head::{head_loss_grad, Adam, HeadLayout, HeadLoss};
-use crate::synth::rng::Rng;
+use crate::rng::Rng;
 use crate::{Error, Result};
 
 /// One training view of stage 2.

@@ -1,5 +1,5 @@
-//! A small deterministic PRNG (SplitMix64) and hash-based value noise, so a seed fixes
-//! every byte the generator writes on every platform.
+//! The project-wide deterministic PRNG (SplitMix64) and hash-based value noise: a seed fixes
+//! every random choice of training, evaluation and the synthetic scenes on every platform.
 
 /// SplitMix64 (Steele, Lea, Flood 2014): 64-bit state, full period, good enough for
 /// procedural content.
