@@ -19,7 +19,7 @@ use crate::data::embeddings::Embeddings;
 use crate::data::langsplat::{read_features, GALA_LEVEL};
 use crate::data::npy::{write_npy, NpyArray, NpyData};
 use crate::error::write_atomic;
-use crate::eval::lerf_ovs::{self, Metrics, Relevancy};
+use crate::eval::lerf_ovs::{self, Metrics};
 use crate::fit::{fit_run, FitConfig};
 use crate::gpu::Context;
 use crate::model::eval::{evaluate, EvalOptions};
@@ -31,7 +31,7 @@ use crate::train::stage1::config::{LearningRates, Stage1Config};
 use crate::train::stage2::{head_to_safetensors, train_stage2, Stage2Config, Stage2View};
 use crate::{Camera, Error, Gaussians, Result};
 use gala_formats::Precision;
-use gala_infer::{f16, Mode, Simd};
+use gala_infer::{Mode, Simd};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
 
@@ -303,49 +303,36 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
         ("int8", &int8_bytes, Mode::Exact),
         ("codebook", &f32_bytes, Mode::Codebook),
     ];
+    let table =
+        crate::query::TextTable::from_embeddings(&embeddings, &scene_dir.join("embeddings.json"));
+    let negatives = table.negatives.clone();
     for (name, bytes, mode) in runs {
         let model = crate::model::decode(bytes, Path::new(name))?;
         let rel_dir = out.join(format!("relevancy-{name}"));
-        let mut maps: Maps = Vec::new();
-        for v in &held {
-            let img = gpu.render(&scene, &v.cam, [0.0; 3])?;
-            let map = NpyArray {
-                shape: vec![v.cam.height as usize, v.cam.width as usize, D_INS],
-                data: NpyData::F16(img.features.iter().map(|&x| f16::from_f32(x)).collect()),
-            };
-            let frame = labels
-                .iter()
-                .find(|(s, _)| *s == v.cam.name)
-                .map(|(_, f)| f)
-                .ok_or_else(|| Error::invalid("label frame lost"))?;
-            for cat in frame.categories() {
-                let text = embeddings.require(&cat)?;
-                let eo = EvalOptions {
-                    mode,
-                    text: Some(text),
-                    negatives: None,
-                    simd: Simd::detect(),
-                };
-                let r = evaluate(&model, &map, Path::new(&v.cam.name), &eo)?;
-                let rel = r.relevancy.ok_or_else(|| Error::invalid("no relevancy"))?;
-                write_npy(
-                    rel_dir.join(&v.cam.name).join(format!("{cat}.npy")),
-                    &[v.cam.height as usize, v.cam.width as usize],
-                    &rel,
-                )?;
-                maps.push((v.cam.name.clone(), cat, rel, v.cam.width, v.cam.height));
-            }
+        let mut render = |c: &Camera| gpu.render(&scene, c, [0.0; 3]);
+        let maps = crate::query::run::label_relevancy(
+            &mut render,
+            &model,
+            &table,
+            &negatives,
+            &pts.cameras,
+            &labels,
+            mode,
+        )?;
+        for (f, c, r, w, h) in &maps {
+            let dir = crate::data::names::path_inside(&rel_dir, f, "")?;
+            write_npy(
+                crate::data::names::path_inside(&dir, c, ".npy")?,
+                &[*h as usize, *w as usize],
+                r,
+            )?;
         }
-        let m: Metrics = lerf_ovs::evaluate(&labels, lerf_ovs::MASK_THRESH, |f, c| {
-            maps.iter()
-                .find(|(mf, mc, ..)| mf == f && mc == c)
-                .map(|(_, _, r, w, h)| Relevancy {
-                    w: *w as usize,
-                    h: *h as usize,
-                    levels: vec![r.clone()],
-                })
-                .ok_or_else(|| Error::invalid(format!("no relevancy for {f}/{c}")))
-        })?;
+        let m: Metrics = crate::query::run::score_maps(
+            &labels,
+            &maps,
+            lerf_ovs::MASK_THRESH,
+            Default::default(),
+        )?;
         write_atomic(
             out.join(format!("metrics-{name}.json")),
             serde_json::to_string_pretty(&m)
@@ -354,7 +341,11 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
         )?;
         if name == "f32" {
             for (f, c, r, w, h) in maps.iter().take(6) {
-                let png = encode_png(*w, *h, &heatmap(r))?;
+                let color = match pts.cameras.iter().find(|cam| &cam.name == f) {
+                    Some(cam) => gpu.render(&scene, cam, [0.0; 3])?.color,
+                    None => Vec::new(),
+                };
+                let png = crate::query::heatmap::heatmap_png(*w, *h, r, &color)?;
                 write_atomic(
                     renders.join(format!("{f}_{}.png", c.replace(' ', "_"))),
                     &png,
@@ -365,15 +356,7 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
         all_maps.push(maps);
     }
     let codebook_agreement = top_query_agreement(&all_maps[0], &all_maps[2]);
-    let m3 = evaluate_3d(
-        &mut gpu,
-        &g,
-        &f32_bytes,
-        &embeddings,
-        &pts.cameras,
-        &labels,
-        out,
-    )?;
+    let m3 = evaluate_3d(&mut gpu, &g, &f32_bytes, &table, &pts.cameras, &labels, out)?;
     lap(3);
     let report = DemoReport {
         device,
@@ -473,83 +456,61 @@ fn code_table(spec: &ModelSpec, views: &[Stage2View]) -> Result<(Vec<f32>, usize
     Ok((table, count.iter().filter(|&&c| c > 0).count()))
 }
 
-/// 3D queries: the head on every Gaussian's own feature, scored with LERF-OVS 3D (the
-/// selection rendered by the GPU rasterizer); writes the selection of the first labelled
-/// category as a PLY (`renders/selection_<category>.ply`) that 3DGS viewers open.
+/// 3D queries (library: [`crate::query::select`]) scored with LERF-OVS 3D; writes the
+/// selection of the flagship category (`red apple`, else the first labelled one) as
+/// `renders/3d/<category>.npy|ply|png`.
 fn evaluate_3d(
     gpu: &mut GpuRasterizer,
     g: &Gaussians,
     model_bytes: &[u8],
-    embeddings: &Embeddings,
+    table: &crate::query::TextTable,
     cams: &[Camera],
     labels: &[(String, crate::data::lerf::LabelFrame)],
     out: &Path,
 ) -> Result<crate::eval::lerf_ovs_3d::Metrics3d> {
-    use crate::eval::lerf_ovs_3d as l3;
+    use crate::query::select;
     let model = crate::model::decode(model_bytes, Path::new("model.gala"))?;
-    let feats = NpyArray {
-        shape: vec![g.len(), D_INS],
-        data: NpyData::F32(g.features.clone()),
-    };
-    let scores = |cat: &str| -> Result<Vec<f32>> {
-        let eo = EvalOptions {
-            mode: Mode::Exact,
-            text: Some(embeddings.require(cat)?),
-            negatives: None,
-            simd: Simd::detect(),
-        };
-        evaluate(&model, &feats, Path::new("gaussians"), &eo)?
-            .relevancy
-            .ok_or_else(|| Error::invalid("no relevancy"))
-    };
-    let gpu = std::cell::RefCell::new(gpu);
-    let render = |sub: &Gaussians, cam: &Camera| -> Result<Vec<f32>> {
-        let mut gpu = gpu.borrow_mut();
-        let scene = gpu.upload(sub)?;
-        Ok(gpu.render(&scene, cam, [0.0; 3])?.alpha)
-    };
-    let m = l3::evaluate(g, cams, labels, scores, &render)?;
+    let negs = &table.negatives;
+    let m = select::evaluate_3d(gpu, g, &model, table, negs, cams, labels, Mode::Exact)?;
     write_atomic(
         out.join("metrics-3d.json"),
         serde_json::to_string_pretty(&m)
             .map_err(|e| Error::invalid(e.to_string()))?
             .as_bytes(),
     )?;
-    // The flagship query when the scene has it, else the first labelled category.
     let cats: Vec<String> = labels.iter().flat_map(|(_, f)| f.categories()).collect();
     let cat = cats
         .iter()
         .find(|c| c.as_str() == "red apple")
         .or(cats.first());
     if let (Some(cat), Some((stem, _))) = (cat, labels.first()) {
-        let r = scores(cat)?;
+        let r = select::gaussian_relevancy(
+            &model,
+            g,
+            std::slice::from_ref(cat),
+            table,
+            negs,
+            Mode::Exact,
+        )?
+        .remove(0);
         let tree = crate::eval::knn::KdTree::new(&g.means);
-        let keep = l3::select(&l3::knn_smooth(&tree, &g.means, &r, l3::K), l3::THRESH);
-        let sel = l3::subset(g, &keep);
-        let name = cat.replace(' ', "_");
-        crate::data::ply::write_ply(
-            out.join("renders").join(format!("selection_{name}.ply")),
-            &sel,
+        let keep = select::select(&tree, g, &r);
+        let cam = cams.iter().find(|c| &c.name == stem);
+        select::write_selection(
+            &out.join("renders").join("3d"),
+            cat,
+            g,
+            &r,
+            &keep,
+            cam.map(|c| (&mut *gpu, c)),
+            [1.0; 3],
         )?;
-        if let Some(cam) = cams.iter().find(|c| &c.name == stem) {
-            if !sel.is_empty() {
-                let mut gpu = gpu.borrow_mut();
-                let scene = gpu.upload(&sel)?;
-                let img = gpu.render(&scene, cam, [1.0; 3])?;
-                let png = encode_png(cam.width, cam.height, &img.color)?;
-                write_atomic(
-                    out.join("renders")
-                        .join(format!("{stem}_selection_{name}.png")),
-                    &png,
-                )?;
-            }
-        }
     }
     Ok(m)
 }
 
 /// Relevancy maps of one evaluation run: (frame, category, `[H·W]` map, width, height).
-type Maps = Vec<(String, String, Vec<f32>, u32, u32)>;
+type Maps = crate::query::run::LabelMaps;
 
 /// Per pixel, the category with the highest relevancy among a frame's queries; the
 /// fraction of pixels where runs `a` and `b` pick the same one.
@@ -686,18 +647,4 @@ fn write_instance_pictures(
         )?;
     }
     Ok(())
-}
-
-/// Relevancy in [0, 1] (min–max) as a blue→red ramp.
-fn heatmap(r: &[f32]) -> Vec<f32> {
-    let (lo, hi) = r
-        .iter()
-        .fold((f32::MAX, f32::MIN), |(a, b), &x| (a.min(x), b.max(x)));
-    let span = (hi - lo).max(1e-6);
-    r.iter()
-        .flat_map(|&x| {
-            let t = (x - lo) / span;
-            [t, 1.0 - (2.0 * t - 1.0).abs(), 1.0 - t]
-        })
-        .collect()
 }

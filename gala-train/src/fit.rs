@@ -236,6 +236,10 @@ impl RunDir {
     pub fn ply(&self) -> PathBuf {
         self.root.join("point_cloud.ply")
     }
+    /// `RUN/model.gala` (the stage-2 head).
+    pub fn model(&self) -> PathBuf {
+        self.root.join("model.gala")
+    }
 }
 
 /// Writes `value` as pretty JSON, atomically.

@@ -12,11 +12,26 @@ pub enum Command {
     /// LERF-OVS 2D (LangSplat's evaluate_iou_loc.py): mIoU and localisation mAcc.
     LerfOvs {
         /// Folder of `<frame_stem>/<category>.npy` relevancy maps, `[H,W]` or `[L,H,W]`.
-        #[arg(long)]
-        relevancy: PathBuf,
+        #[arg(
+            long,
+            required_unless_present = "run",
+            conflicts_with = "run",
+            requires = "labels"
+        )]
+        relevancy: Option<PathBuf>,
         /// Folder of `frame_*.json` label files.
+        #[arg(long, conflicts_with = "run")]
+        labels: Option<PathBuf>,
+        /// Instead of `--relevancy`: a trained run, rendered, queried and scored on the
+        /// scene's labelled frames (`SCENE/label/`).
         #[arg(long)]
-        labels: PathBuf,
+        run: Option<PathBuf>,
+        /// With `--run`: the scene (cameras and `label/`); default: the run's own.
+        #[arg(long, requires = "run")]
+        scene: Option<PathBuf>,
+        /// With `--run`: embeddings, mode and precision of the head.
+        #[command(flatten)]
+        head: crate::cli::query::HeadFlags,
         /// Metrics JSON to write.
         #[arg(long)]
         out: PathBuf,
@@ -32,17 +47,27 @@ pub enum Command {
     #[command(name = "lerf-ovs-3d")]
     LerfOvs3d {
         /// Gaussians (3DGS PLY).
-        #[arg(long)]
-        gaussians: PathBuf,
+        #[arg(long, required_unless_present = "run", conflicts_with = "run", requires_all = ["scores", "labels", "cameras"])]
+        gaussians: Option<PathBuf>,
         /// Folder of `<category>.npy` per-Gaussian relevancy `[N]`.
-        #[arg(long)]
-        scores: PathBuf,
+        #[arg(long, conflicts_with = "run")]
+        scores: Option<PathBuf>,
         /// Folder of `frame_*.json` label files.
-        #[arg(long)]
-        labels: PathBuf,
+        #[arg(long, conflicts_with = "run")]
+        labels: Option<PathBuf>,
         /// Cameras: scene dir, COLMAP dir or transforms.json (names = label stems).
+        #[arg(long, conflicts_with = "run")]
+        cameras: Option<PathBuf>,
+        /// Instead: a trained run; the head runs on every Gaussian of its point_cloud.ply
+        /// and the selections are rendered on the GPU.
         #[arg(long)]
-        cameras: PathBuf,
+        run: Option<PathBuf>,
+        /// With `--run`: the scene (cameras and `label/`); default: the run's own.
+        #[arg(long, requires = "run")]
+        scene: Option<PathBuf>,
+        /// With `--run`: embeddings, mode and precision of the head.
+        #[command(flatten)]
+        head: crate::cli::query::HeadFlags,
         /// Metrics JSON to write.
         #[arg(long)]
         out: PathBuf,
@@ -103,12 +128,29 @@ fn read_class_file(p: &Path) -> Result<scannet::ClassList> {
         .collect()
 }
 
+fn run_eval(
+    run: PathBuf,
+    scene: Option<PathBuf>,
+    head: &crate::cli::query::HeadFlags,
+) -> Result<crate::query::run::RunEval> {
+    Ok(crate::query::run::RunEval {
+        run,
+        scene,
+        text_source: head.text_source(),
+        mode: crate::query::parse_mode(&head.mode)?,
+        precision: crate::model::parse_precision(&head.precision)?,
+    })
+}
+
 /// Runs `gala-train eval ...`.
 pub fn run(cmd: Command) -> Result<()> {
     match cmd {
         Command::LerfOvs {
             relevancy,
             labels,
+            run,
+            scene,
+            head,
             out,
             mask_thresh,
             opencv,
@@ -122,10 +164,25 @@ pub fn run(cmd: Command) -> Result<()> {
                     )))
                 }
             };
-            let lab = lerf::read_label_dir(&labels)?;
-            let m = lerf_ovs::evaluate_with(&lab, mask_thresh, rule, |f, c| {
-                lerf_ovs::load_relevancy(&relevancy, f, c)
-            })?;
+            let m = match (run, relevancy, labels) {
+                (Some(run), _, _) => crate::query::run::eval_lerf_ovs(
+                    &run_eval(run, scene, &head)?,
+                    mask_thresh,
+                    rule,
+                    crate::gpu::Context::new()?,
+                )?,
+                (None, Some(relevancy), Some(labels)) => {
+                    let lab = lerf::read_label_dir(&labels)?;
+                    lerf_ovs::evaluate_with(&lab, mask_thresh, rule, |f, c| {
+                        lerf_ovs::load_relevancy(&relevancy, f, c)
+                    })?
+                }
+                _ => {
+                    return Err(Error::invalid(
+                        "give --relevancy R --labels L, or --run RUN",
+                    ))
+                }
+            };
             write_json(&out, &m)?;
             println!(
                 "lerf-ovs: mIoU {:.4}  mAcc {:.4}  ({} queries) → {}",
@@ -140,21 +197,37 @@ pub fn run(cmd: Command) -> Result<()> {
             scores,
             labels,
             cameras,
+            run,
+            scene,
+            head,
             out,
         } => {
-            let g = ply::read_ply(&gaussians)?;
-            let cams = crate::data::cameras::load_cameras(&cameras)?;
-            let lab = lerf::read_label_dir(&labels)?;
-            let m = lerf_ovs_3d::evaluate(
-                &g,
-                &cams,
-                &lab,
-                |c| {
-                    let p = crate::data::names::path_inside(&scores, c, ".npy")?;
-                    Ok(npy::read_npy(p)?.to_f32())
-                },
-                &lerf_ovs_3d::reference_alpha,
-            )?;
+            let m = match (run, gaussians, scores, labels, cameras) {
+                (Some(run), ..) => crate::query::run::eval_lerf_ovs_3d(
+                    &run_eval(run, scene, &head)?,
+                    crate::gpu::Context::new()?,
+                )?,
+                (None, Some(gaussians), Some(scores), Some(labels), Some(cameras)) => {
+                    let g = ply::read_ply(&gaussians)?;
+                    let cams = crate::data::cameras::load_cameras(&cameras)?;
+                    let lab = lerf::read_label_dir(&labels)?;
+                    lerf_ovs_3d::evaluate(
+                        &g,
+                        &cams,
+                        &lab,
+                        |c| {
+                            let p = crate::data::names::path_inside(&scores, c, ".npy")?;
+                            Ok(npy::read_npy(p)?.to_f32())
+                        },
+                        &lerf_ovs_3d::reference_alpha,
+                    )?
+                }
+                _ => {
+                    return Err(Error::invalid(
+                        "give --gaussians G --scores S --labels L --cameras C, or --run RUN",
+                    ))
+                }
+            };
             write_json(&out, &m)?;
             println!(
                 "lerf-ovs-3d: mIoU {:.4}  Acc@0.25 {:.4}  ({} queries) → {}",

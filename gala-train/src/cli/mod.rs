@@ -5,8 +5,10 @@ use clap::{Parser, Subcommand};
 pub mod bench;
 pub mod demo;
 pub mod eval;
+pub mod export;
 pub mod fit;
 pub mod model;
+pub mod query;
 pub mod render;
 pub mod scene;
 pub mod synth;
@@ -33,6 +35,10 @@ pub enum Command {
     Fit(fit::Args),
     /// Render a 3DGS PLY (or a trained run) for a set of cameras.
     Render(render::Args),
+    /// A run's head as a model file at a chosen precision (and vocabulary).
+    Export(export::Args),
+    /// Ask a trained run about phrases: per-view relevancy maps and heatmaps, 3D selections.
+    Query(query::Args),
     /// Model files: info, import, quantize, eval, export-weights, bench.
     #[command(subcommand)]
     Model(model::Command),
@@ -105,6 +111,8 @@ pub fn run(cli: Cli) -> crate::Result<()> {
         Command::Scene(c) => scene::run(c),
         Command::Fit(a) => fit::run(a),
         Command::Render(a) => render::run(a),
+        Command::Export(a) => export::run(a),
+        Command::Query(a) => query::run(a),
         Command::Model(c) => model::run(c),
         Command::Eval(c) => eval::run(c),
         Command::Bench(c) => bench::run(c),

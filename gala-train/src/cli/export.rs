@@ -1,0 +1,36 @@
+//! `gala-train export`: a run's head as a deployable model file.
+
+use std::path::PathBuf;
+
+use crate::Result;
+
+/// Flags of `gala-train export`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Run directory holding model.gala.
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Model file to write (atomically).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Storage precision of the bulk tensors: f32, f16 or int8.
+    #[arg(long, default_value = "f32", value_parser = ["f32", "f16", "int8"])]
+    pub precision: String,
+    /// Replace the stored query vocabulary (and negatives) with this embeddings table.
+    #[arg(long)]
+    pub embeddings: Option<PathBuf>,
+}
+
+/// Runs `gala-train export`.
+pub fn run(a: Args) -> Result<()> {
+    let precision = crate::model::parse_precision(&a.precision)?;
+    let bytes = crate::query::run::export_model(&a.run, precision, a.embeddings.as_deref())?;
+    crate::error::write_atomic(&a.out, &bytes)?;
+    println!(
+        "wrote {} ({} bytes, {})",
+        a.out.display(),
+        bytes.len(),
+        a.precision
+    );
+    Ok(())
+}

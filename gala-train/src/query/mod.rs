@@ -1,0 +1,317 @@
+//! Queries (DESIGN §1 "Queries", §5 `query`): a trained head asked about phrases, on
+//! rendered instance maps (2D) and on every Gaussian's own feature (3D).
+//!
+//! - [`QueryModel`]: a run's `model.gala` decoded, optionally given another vocabulary
+//!   ([`with_embeddings`]) and re-encoded in memory at the precision asked for — the bytes
+//!   a robot would hold.
+//! - [`TextTable`]: where text embeddings come from (an embeddings JSON, the model's own
+//!   vocabulary, or the native CLIP text encoder); a missing phrase is one error line
+//!   naming the table and the phrases it has.
+//! - [`eval_map`] / [`eval_gaussians`] run the head through `gala-infer`
+//!   ([`crate::model::eval::evaluate`]); [`relevancy`] scores the result against a phrase.
+//! - [`select`] (3D selections as LERF-OVS 3D makes them), [`heatmap`] (PNG heatmaps) and
+//!   [`run`] (a run directory: renderer, `query`, `eval … --run`).
+
+pub mod heatmap;
+pub mod run;
+pub mod select;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use gala_formats::{Model, Precision};
+use gala_infer::{f16, Mode, Simd};
+use rayon::prelude::*;
+
+use crate::data::embeddings::Embeddings;
+use crate::data::npy::{NpyArray, NpyData};
+use crate::model::eval::{evaluate, EvalOptions, EvalResult};
+use crate::model::ModelSpec;
+use crate::{Error, Gaussians, Result};
+
+/// `spec` with the query vocabulary of `e` (every non-negative phrase) and, when `e` lists
+/// negatives, its negatives; `e.dim` must equal the head's `d_lang`.
+pub fn with_embeddings(mut spec: ModelSpec, e: &Embeddings, source: &Path) -> Result<ModelSpec> {
+    if e.dim != spec.head.d_lang {
+        return Err(Error::format(
+            source,
+            format!(
+                "embeddings have dim {}, the model's d_lang is {}",
+                e.dim, spec.head.d_lang
+            ),
+        ));
+    }
+    spec.vocab = e.vocabulary();
+    if let Some(n) = e.negative_vectors() {
+        spec.negatives = Some(n);
+    }
+    Ok(spec)
+}
+
+/// A head as a robot holds it: model-file bytes at one precision, decoded on use.
+#[derive(Clone, Debug)]
+pub struct QueryModel {
+    bytes: Vec<u8>,
+    source: PathBuf,
+    precision: Precision,
+}
+
+impl QueryModel {
+    /// Reads the model file `path`, replaces its vocabulary with `embeddings` when given
+    /// ([`with_embeddings`]) and re-encodes it at `precision` (the bulk tensors; see
+    /// [`crate::model::storage_precision`]).
+    pub fn load(
+        path: &Path,
+        precision: Precision,
+        embeddings: Option<(&Embeddings, &Path)>,
+    ) -> Result<Self> {
+        let bytes = crate::model::read_model_bytes(path)?;
+        let spec = ModelSpec::from_model(&crate::model::decode(&bytes, path)?);
+        let spec = match embeddings {
+            Some((e, src)) => with_embeddings(spec, e, src)?,
+            None => spec,
+        };
+        Self::from_spec(&spec, precision, path)
+    }
+
+    /// Encodes `spec` at `precision`; `source` names the model in errors.
+    pub fn from_spec(spec: &ModelSpec, precision: Precision, source: &Path) -> Result<Self> {
+        let bytes = spec.encode(precision)?;
+        crate::model::decode(&bytes, source)?;
+        Ok(QueryModel {
+            bytes,
+            source: source.to_path_buf(),
+            precision,
+        })
+    }
+
+    /// The decoded model (borrows the bytes; decoding allocates nothing).
+    pub fn model(&self) -> Result<Model<'_>> {
+        crate::model::decode(&self.bytes, &self.source)
+    }
+
+    /// The encoded model file.
+    pub fn bytes(&self) -> &[u8] {
+        &self.bytes
+    }
+
+    /// Where the model came from (for messages).
+    pub fn source(&self) -> &Path {
+        &self.source
+    }
+
+    /// The precision it was encoded at.
+    pub fn precision(&self) -> Precision {
+        self.precision
+    }
+
+    /// The canonical negatives stored in the model, `[n, d_lang]` (empty when none).
+    pub fn negatives(&self) -> Result<Vec<f32>> {
+        Ok(self
+            .model()?
+            .negatives
+            .as_ref()
+            .map(|v| gala_formats::write::to_f32(&v.vectors))
+            .unwrap_or_default())
+    }
+}
+
+/// Text embeddings by phrase, with the name of the table they come from.
+#[derive(Clone, Debug)]
+pub struct TextTable {
+    /// What the table is (a file, "the vocabulary of RUN/model.gala", a CLIP folder).
+    pub source: String,
+    /// Vector width (`d_lang`).
+    pub dim: usize,
+    /// Unit vectors by phrase.
+    pub phrases: BTreeMap<String, Vec<f32>>,
+    /// Canonical negatives of the table `[n, dim]` (empty when it has none).
+    pub negatives: Vec<f32>,
+}
+
+/// At most this many phrases are listed in a "no embedding" error.
+const LIST_MAX: usize = 64;
+
+impl TextTable {
+    /// The phrases (negatives included) of an embeddings JSON read from `path`.
+    pub fn from_embeddings(e: &Embeddings, path: &Path) -> Self {
+        let negatives = e.negative_vectors().map(|n| n.vectors).unwrap_or_default();
+        TextTable {
+            source: path.display().to_string(),
+            dim: e.dim,
+            phrases: e.embeddings.clone(),
+            negatives,
+        }
+    }
+
+    /// The query vocabulary stored in `m` (and its negatives' names), as read from `path`.
+    pub fn from_model(m: &Model<'_>, path: &Path) -> Result<Self> {
+        let mut phrases = BTreeMap::new();
+        let mut negatives = Vec::new();
+        let dim = m.d_lang as usize;
+        for (k, v) in [&m.vocab, &m.negatives].into_iter().enumerate() {
+            if let Some(v) = v {
+                let vecs = gala_formats::write::to_f32(&v.vectors);
+                if k == 1 {
+                    negatives = vecs.clone();
+                }
+                for (name, row) in v.names().zip(vecs.chunks_exact(dim.max(1))) {
+                    phrases
+                        .entry(name.to_owned())
+                        .or_insert_with(|| row.to_vec());
+                }
+            }
+        }
+        if m.vocab.is_none() {
+            return Err(Error::invalid(format!(
+                "{} has no query vocabulary: pass --embeddings E.json or --clip DIR",
+                path.display()
+            )));
+        }
+        Ok(TextTable {
+            source: format!("the vocabulary of {}", path.display()),
+            dim,
+            phrases,
+            negatives,
+        })
+    }
+
+    /// `phrases` embedded by the native CLIP text encoder loaded from `dir` (and the
+    /// canonical negatives, [`crate::text::NEGATIVES`]).
+    pub fn from_clip(
+        enc: &crate::text::TextEncoder,
+        phrases: &[String],
+        dir: &Path,
+    ) -> Result<Self> {
+        let mut all: Vec<&str> = phrases.iter().map(String::as_str).collect();
+        all.extend(crate::text::NEGATIVES);
+        let vecs = enc.embed(&all)?;
+        let mut table = BTreeMap::new();
+        for (p, v) in all.iter().zip(&vecs) {
+            table.insert(p.to_string(), v.clone());
+        }
+        let negatives = vecs[phrases.len()..].concat();
+        Ok(TextTable {
+            source: format!("the CLIP text encoder {}", dir.display()),
+            dim: enc.dim(),
+            phrases: table,
+            negatives,
+        })
+    }
+
+    /// The unit vector of `phrase`, or one error line naming the table and its phrases.
+    pub fn require(&self, phrase: &str) -> Result<&[f32]> {
+        if let Some(v) = self.phrases.get(phrase) {
+            return Ok(v);
+        }
+        let names: Vec<String> = self
+            .phrases
+            .keys()
+            .take(LIST_MAX)
+            .map(|k| format!("{k:?}"))
+            .collect();
+        let more = self.phrases.len().saturating_sub(LIST_MAX);
+        let tail = if more > 0 {
+            format!(" and {more} more")
+        } else {
+            String::new()
+        };
+        Err(Error::invalid(format!(
+            "no embedding for {phrase:?} in {} (it has: {}{tail})",
+            self.source,
+            names.join(", ")
+        )))
+    }
+}
+
+/// The negatives a query scores against: the model's when it has them, else `fallback`
+/// (a text table's); an error when neither has any.
+pub fn negatives_for(model: &QueryModel, fallback: &[f32]) -> Result<Vec<f32>> {
+    let own = model.negatives()?;
+    if !own.is_empty() {
+        return Ok(own);
+    }
+    if fallback.is_empty() {
+        return Err(Error::invalid(format!(
+            "{} has no canonical negatives and the text table lists none",
+            model.source().display()
+        )));
+    }
+    Ok(fallback.to_vec())
+}
+
+/// The head over one rendered instance map: `features` is `[H·W·d_ins]` f32 (a
+/// renderer's output), converted to the fp16 `[H, W, d_ins]` map the robot gets, then
+/// evaluated by `gala-infer` in `mode`. Returns per-pixel unit language vectors, codes
+/// and attention.
+pub fn eval_map(m: &Model<'_>, features: &[f32], w: u32, h: u32, mode: Mode) -> Result<EvalResult> {
+    let d = m.d_ins as usize;
+    let (w, h) = (w as usize, h as usize);
+    if features.len() != w * h * d {
+        return Err(Error::invalid(format!(
+            "the instance map has {} values, expected {h}×{w}×{d} (the model's d_ins)",
+            features.len()
+        )));
+    }
+    let map = NpyArray {
+        shape: vec![h, w, d],
+        data: NpyData::F16(features.iter().map(|&x| f16::from_f32(x)).collect()),
+    };
+    let eo = EvalOptions {
+        mode,
+        text: None,
+        negatives: None,
+        simd: Simd::detect(),
+    };
+    evaluate(m, &map, Path::new("instance map"), &eo)
+}
+
+/// The head on every Gaussian's own instance feature (`g.features`, `[N, d_ins]` f32).
+pub fn eval_gaussians(m: &Model<'_>, g: &Gaussians, mode: Mode) -> Result<EvalResult> {
+    if g.feature_dim != m.d_ins {
+        return Err(Error::invalid(format!(
+            "the Gaussians carry {} instance features, the model's d_ins is {}",
+            g.feature_dim, m.d_ins
+        )));
+    }
+    let feats = NpyArray {
+        shape: vec![g.len(), g.feature_dim as usize],
+        data: NpyData::F32(g.features.clone()),
+    };
+    let eo = EvalOptions {
+        mode,
+        text: None,
+        negatives: None,
+        simd: Simd::detect(),
+    };
+    evaluate(m, &feats, Path::new("gaussians"), &eo)
+}
+
+/// LERF relevancy of every item of `r` against the unit `text` (`[d_lang]`) with
+/// `negatives` (`[n, d_lang]`), computed by `gala_infer::relevancy`. `[items]`, in (0, 1).
+pub fn relevancy(r: &EvalResult, text: &[f32], negatives: &[f32]) -> Result<Vec<f32>> {
+    let dl = r.d_lang;
+    if text.len() != dl {
+        return Err(Error::invalid(format!(
+            "text embedding has {} values, the model's d_lang is {dl}",
+            text.len()
+        )));
+    }
+    let mut out = vec![0f32; r.lang.len() / dl.max(1)];
+    out.par_iter_mut()
+        .zip(r.lang.par_chunks(dl))
+        .try_for_each(|(o, l)| gala_infer::relevancy(l, text, negatives).map(|v| *o = v))
+        .map_err(|e| Error::invalid(e.to_string()))?;
+    Ok(out)
+}
+
+/// Parses a mode name: `exact` or `codebook`.
+pub fn parse_mode(s: &str) -> Result<Mode> {
+    match s {
+        "exact" => Ok(Mode::Exact),
+        "codebook" => Ok(Mode::Codebook),
+        _ => Err(Error::invalid(format!(
+            "unknown mode {s:?} (expected exact or codebook)"
+        ))),
+    }
+}

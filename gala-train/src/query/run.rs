@@ -1,0 +1,567 @@
+//! Queries on a run directory (`fit --out RUN`): its renderer (the live view-dependent
+//! decoders of the stage-1 checkpoint, or the baked `point_cloud.ply` on the GPU
+//! rasterizer when a run has no checkpoint), `query` as a library call
+//! ([`run_query`]), and the LERF-OVS protocols scored on a run ([`eval_lerf_ovs`],
+//! [`eval_lerf_ovs_3d`]).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use gala_formats::{Model, Precision};
+use gala_infer::Mode;
+
+use super::select::{gaussian_relevancy, select, write_selection};
+use super::{eval_map, negatives_for, relevancy, QueryModel, TextTable};
+use crate::data::embeddings::Embeddings;
+use crate::data::lerf::LabelFrame;
+use crate::data::names::path_inside;
+use crate::eval::lerf_ovs::{self, Relevancy};
+use crate::eval::lerf_ovs_3d::{self, camera_at};
+use crate::fit::{FitConfig, RunDir};
+use crate::gpu::Context;
+use crate::raster::pipeline::{GpuRasterizer, GpuScene};
+use crate::raster::reference::RenderOutput;
+use crate::train::stage1::trainer::Stage1Trainer;
+use crate::{Camera, Error, Gaussians, Result};
+
+/// What renders a run's colour and 16-d instance feature image for a camera.
+pub enum RunRenderer {
+    /// The live, view-dependent decoders of `RUN/checkpoints/stage1.safetensors`.
+    Live(Box<Stage1Trainer>),
+    /// The baked `RUN/point_cloud.ply` (or any Gaussians) on the GPU rasterizer.
+    Baked {
+        /// The rasterizer.
+        gpu: GpuRasterizer,
+        /// The uploaded Gaussians.
+        scene: GpuScene,
+    },
+}
+
+impl RunRenderer {
+    /// The run's live decoders when it has a checkpoint, else its baked PLY.
+    pub fn open(run: &Path, ctx: Context) -> Result<Self> {
+        let dir = RunDir {
+            root: run.to_path_buf(),
+        };
+        if dir.checkpoint().is_file() {
+            let (_, t) = crate::fit::load_run(run, ctx)?;
+            return Ok(RunRenderer::Live(Box::new(t)));
+        }
+        if !dir.ply().is_file() {
+            return Err(Error::invalid(format!(
+                "{} has neither a checkpoint nor point_cloud.ply to render",
+                run.display()
+            )));
+        }
+        let g = crate::data::ply::read_ply(dir.ply())?;
+        Self::baked(GpuRasterizer::new(ctx), &g)
+    }
+
+    /// Renders `g` with `gpu`.
+    pub fn baked(gpu: GpuRasterizer, g: &Gaussians) -> Result<Self> {
+        g.check()?;
+        let scene = gpu.upload(g)?;
+        Ok(RunRenderer::Baked { gpu, scene })
+    }
+
+    /// `"live decoders"` or `"baked PLY"` (for status lines).
+    pub fn kind(&self) -> &'static str {
+        match self {
+            RunRenderer::Live(_) => "live decoders",
+            RunRenderer::Baked { .. } => "baked PLY",
+        }
+    }
+
+    /// Colour `[H·W·3]` and instance features `[H·W·d]` of `cam`, over `background`.
+    pub fn render(&mut self, cam: &Camera, background: [f32; 3]) -> Result<RenderOutput<f32>> {
+        crate::raster::pipeline::check_camera(cam)?;
+        match self {
+            RunRenderer::Live(t) => t.render(cam, background),
+            RunRenderer::Baked { gpu, scene } => gpu.render(scene, cam, background),
+        }
+    }
+
+    /// The GPU rasterizer on the same device (for rendering selections).
+    pub fn into_rasterizer(self) -> GpuRasterizer {
+        match self {
+            RunRenderer::Live(t) => GpuRasterizer::new(t.into_context()),
+            RunRenderer::Baked { gpu, .. } => gpu,
+        }
+    }
+}
+
+/// The stem of an image name (`a/b/frame_00001.png` → `frame_00001`).
+fn stem(name: &str) -> String {
+    Path::new(name)
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| name.to_string())
+}
+
+/// The scene cameras of a run at its training resolution (`images_scale`): `scene`
+/// overrides the scene path in its `config.json`.
+pub fn run_cameras(cfg: &FitConfig, scene: Option<&Path>) -> Result<Vec<Camera>> {
+    let src = scene.unwrap_or(&cfg.scene);
+    let cams = crate::data::cameras::load_cameras(src)?;
+    Ok(cams
+        .iter()
+        .map(|c| c.downscaled(cfg.images_scale.max(1)))
+        .collect())
+}
+
+/// The camera of image `name`, given with or without its extension (or a folder).
+pub fn find_view<'a>(cams: &'a [Camera], name: &str) -> Result<&'a Camera> {
+    if let Some(c) = cams.iter().find(|c| c.name == name) {
+        return Ok(c);
+    }
+    let want = stem(name);
+    let hits: Vec<&Camera> = cams.iter().filter(|c| stem(&c.name) == want).collect();
+    match hits.as_slice() {
+        [c] => Ok(c),
+        [] => {
+            let some: Vec<&str> = cams.iter().take(8).map(|c| c.name.as_str()).collect();
+            Err(Error::invalid(format!(
+                "no view named {name:?} in the scene ({} views, e.g. {})",
+                cams.len(),
+                some.join(", ")
+            )))
+        }
+        _ => Err(Error::invalid(format!(
+            "{name:?} names {} views; give the full image name",
+            hits.len()
+        ))),
+    }
+}
+
+/// Where `query`'s phrases get their embeddings.
+#[derive(Clone, Debug, Default)]
+pub enum TextSource {
+    /// The run model's stored vocabulary.
+    #[default]
+    Model,
+    /// An embeddings JSON (DESIGN §3); it also becomes the model's vocabulary.
+    Table(PathBuf),
+    /// The native OpenCLIP text encoder's weights folder.
+    Clip(PathBuf),
+}
+
+/// One `query` request (the CLI's flags).
+#[derive(Clone, Debug)]
+pub struct QueryRequest {
+    /// Run directory.
+    pub run: PathBuf,
+    /// Scene directory overriding the run's (for `views`).
+    pub scene: Option<PathBuf>,
+    /// Image names (with or without extension) of the run's scene.
+    pub views: Vec<String>,
+    /// Or: a cameras file/folder (COLMAP model or transforms.json).
+    pub cameras: Option<PathBuf>,
+    /// Phrases.
+    pub texts: Vec<String>,
+    /// Embedding source.
+    pub text_source: TextSource,
+    /// Exact or codebook mode.
+    pub mode: Mode,
+    /// Precision the head is quantized to in memory.
+    pub precision: Precision,
+    /// Write `<text>.npy` relevancy maps.
+    pub npy: bool,
+    /// Write `<text>.png` heatmaps.
+    pub png: bool,
+    /// Also the 3D query (`DIR/3d/`).
+    pub three_d: bool,
+    /// Output directory.
+    pub out: PathBuf,
+}
+
+/// Timings of one view, milliseconds.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct ViewTiming {
+    /// View stem.
+    pub view: String,
+    /// Width × height, pixels.
+    pub size: (u32, u32),
+    /// Rendering the instance map.
+    pub render_ms: f64,
+    /// The head over the map (fp16 conversion included) and every phrase's relevancy.
+    pub head_ms: f64,
+}
+
+/// What [`run_query`] did.
+#[derive(Clone, Debug)]
+pub struct QueryReport {
+    /// Files written (final paths, sorted).
+    pub files: Vec<PathBuf>,
+    /// Per view.
+    pub views: Vec<ViewTiming>,
+    /// Gaussians selected per phrase by the 3D query.
+    pub selected: Vec<(String, usize)>,
+    /// Which renderer drew the views.
+    pub renderer: &'static str,
+}
+
+/// The model, text table and negatives of a query on `run`.
+pub fn query_setup(
+    run: &Path,
+    source: &TextSource,
+    phrases: &[String],
+    precision: Precision,
+) -> Result<(QueryModel, TextTable, Vec<f32>)> {
+    let model_path = RunDir {
+        root: run.to_path_buf(),
+    }
+    .model();
+    if !model_path.is_file() {
+        return Err(Error::invalid(format!(
+            "{} has no model.gala yet (stage 2 writes it)",
+            run.display()
+        )));
+    }
+    let (model, table) = match source {
+        TextSource::Model => {
+            let m = QueryModel::load(&model_path, precision, None)?;
+            let t = TextTable::from_model(&m.model()?, &model_path)?;
+            (m, t)
+        }
+        TextSource::Table(p) => {
+            let e = Embeddings::load(p)?;
+            let m = QueryModel::load(&model_path, precision, Some((&e, p)))?;
+            (m, TextTable::from_embeddings(&e, p))
+        }
+        TextSource::Clip(dir) => {
+            let m = QueryModel::load(&model_path, precision, None)?;
+            let enc = crate::text::TextEncoder::load(dir)?;
+            let t = TextTable::from_clip(&enc, phrases, dir)?;
+            (m, t)
+        }
+    };
+    let d_lang = model.model()?.d_lang as usize;
+    if table.dim != d_lang {
+        return Err(Error::invalid(format!(
+            "{} has {}-d embeddings, the model's d_lang is {d_lang}",
+            table.source, table.dim
+        )));
+    }
+    for p in phrases {
+        table.require(p)?;
+    }
+    let negatives = negatives_for(&model, &table.negatives)?;
+    Ok((model, table, negatives))
+}
+
+/// One rendered view queried with every phrase: the relevancy maps `[H·W]` in phrase
+/// order, the render (for heatmaps) and its timings.
+pub fn query_view(
+    renderer: &mut RunRenderer,
+    m: &Model<'_>,
+    cam: &Camera,
+    texts: &[&[f32]],
+    negatives: &[f32],
+    mode: Mode,
+    background: [f32; 3],
+) -> Result<(Vec<Vec<f32>>, RenderOutput<f32>, ViewTiming)> {
+    let t0 = Instant::now();
+    let img = renderer.render(cam, background)?;
+    let t1 = Instant::now();
+    let r = eval_map(m, &img.features, cam.width, cam.height, mode)?;
+    let maps = texts
+        .iter()
+        .map(|t| relevancy(&r, t, negatives))
+        .collect::<Result<Vec<_>>>()?;
+    let t2 = Instant::now();
+    let timing = ViewTiming {
+        view: stem(&cam.name),
+        size: (cam.width, cam.height),
+        render_ms: (t1 - t0).as_secs_f64() * 1e3,
+        head_ms: (t2 - t1).as_secs_f64() * 1e3,
+    };
+    Ok((maps, img, timing))
+}
+
+/// `gala-train query`: per view `OUT/<view stem>/<text>.npy` (relevancy `[H, W]` f32)
+/// and/or `.png` (heatmap over the render); with `three_d`, `OUT/3d/<text>.npy` (`[N]` f32
+/// in `RUN/point_cloud.ply` order), `.ply` (the selection) and `.png` (the selection
+/// rendered from the first view). Written as one [`crate::output_set::OutputSet`]: a
+/// failure leaves an earlier `OUT` untouched. Everything the user named (run, model,
+/// phrases, views, file names) is checked before anything is rendered.
+pub fn run_query(req: &QueryRequest, ctx: Context) -> Result<QueryReport> {
+    let cfg = crate::fit::read_run_config(&req.run)?;
+    if req.texts.is_empty() {
+        return Err(Error::invalid("give at least one --text"));
+    }
+    let (qm, table, negatives) =
+        query_setup(&req.run, &req.text_source, &req.texts, req.precision)?;
+    let m = qm.model()?;
+    if req.mode == Mode::Codebook && m.code_lang.is_none() {
+        return Err(Error::invalid(format!(
+            "{} has no per-code language table: codebook mode needs one (use --mode exact)",
+            qm.source().display()
+        )));
+    }
+    let cams: Vec<Camera> = match (&req.cameras, req.views.is_empty()) {
+        (Some(c), true) => crate::data::cameras::load_cameras(c)?,
+        (None, false) => {
+            let all = run_cameras(&cfg, req.scene.as_deref())?;
+            req.views
+                .iter()
+                .map(|v| find_view(&all, v).cloned())
+                .collect::<Result<_>>()?
+        }
+        _ => return Err(Error::invalid("give either --view NAME… or --cameras C")),
+    };
+    if cams.is_empty() {
+        return Err(Error::invalid("no cameras to query"));
+    }
+    // Names become file names only through `names`; two views or phrases that would write
+    // the same file are refused up front.
+    let probe = Path::new("/");
+    let mut seen = std::collections::HashSet::new();
+    for c in &cams {
+        crate::raster::pipeline::check_camera(c)?;
+        let s = stem(&c.name);
+        path_inside(probe, &s, "")?;
+        if !seen.insert(s.clone()) {
+            return Err(Error::invalid(format!("two views would both write {s}/")));
+        }
+    }
+    let mut phrases = std::collections::HashSet::new();
+    for t in &req.texts {
+        path_inside(probe, t, ".npy")?;
+        if !phrases.insert(t.as_str()) {
+            return Err(Error::invalid(format!("--text {t:?} is given twice")));
+        }
+    }
+    let texts: Vec<&[f32]> = req
+        .texts
+        .iter()
+        .map(|t| table.require(t))
+        .collect::<Result<_>>()?;
+    let gaussians = if req.three_d {
+        let g = crate::data::ply::read_ply(
+            RunDir {
+                root: req.run.clone(),
+            }
+            .ply(),
+        )?;
+        if g.feature_dim != m.d_ins {
+            return Err(Error::invalid(format!(
+                "{}: the Gaussians carry {} instance features, the model's d_ins is {}",
+                req.run.join("point_cloud.ply").display(),
+                g.feature_dim,
+                m.d_ins
+            )));
+        }
+        Some(g)
+    } else {
+        None
+    };
+
+    let set = crate::output_set::OutputSet::begin(&req.out)?;
+    let mut renderer = RunRenderer::open(&req.run, ctx)?;
+    let kind = renderer.kind();
+    let mut timings = Vec::new();
+    for cam in &cams {
+        let (maps, img, timing) = query_view(
+            &mut renderer,
+            &m,
+            cam,
+            &texts,
+            &negatives,
+            req.mode,
+            cfg.background,
+        )?;
+        let dir = path_inside(set.dir(), &stem(&cam.name), "")?;
+        std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+        for (t, r) in req.texts.iter().zip(&maps) {
+            if req.npy {
+                crate::data::npy::write_npy(
+                    path_inside(&dir, t, ".npy")?,
+                    &[cam.height as usize, cam.width as usize],
+                    r,
+                )?;
+            }
+            if req.png {
+                let png = super::heatmap::heatmap_png(cam.width, cam.height, r, &img.color)?;
+                crate::error::write_atomic(path_inside(&dir, t, ".png")?, &png)?;
+            }
+        }
+        timings.push(timing);
+    }
+    let mut selected = Vec::new();
+    if let Some(g) = &gaussians {
+        let mut gpu = renderer.into_rasterizer();
+        let rels = gaussian_relevancy(&m, g, &req.texts, &table, &negatives, req.mode)?;
+        let tree = crate::eval::knn::KdTree::new(&g.means);
+        let dir = set.dir().join("3d");
+        for (t, r) in req.texts.iter().zip(&rels) {
+            let keep = select(&tree, g, r);
+            let n = write_selection(&dir, t, g, r, &keep, Some((&mut gpu, &cams[0])), [1.0; 3])?;
+            selected.push((t.clone(), n));
+        }
+    }
+    let files = set.commit()?;
+    Ok(QueryReport {
+        files,
+        views: timings,
+        selected,
+        renderer: kind,
+    })
+}
+
+/// Relevancy maps of labelled frames: (frame stem, category, `[H·W]` map, width, height).
+pub type LabelMaps = Vec<(String, String, Vec<f32>, u32, u32)>;
+
+/// For every label frame: its camera (by name = label stem, intrinsics scaled to the label
+/// size) rendered by `render`, the head in `mode`, and one relevancy map per category of
+/// the frame (embeddings from `table`).
+#[allow(clippy::too_many_arguments)]
+pub fn label_relevancy(
+    render: &mut dyn FnMut(&Camera) -> Result<RenderOutput<f32>>,
+    m: &Model<'_>,
+    table: &TextTable,
+    negatives: &[f32],
+    cams: &[Camera],
+    labels: &[(String, LabelFrame)],
+    mode: Mode,
+) -> Result<LabelMaps> {
+    let mut maps = Vec::new();
+    for (frame, f) in labels {
+        let cam = find_view(cams, frame)?;
+        let cam = camera_at(cam, f.info.width, f.info.height);
+        let img = render(&cam)?;
+        let r = eval_map(m, &img.features, cam.width, cam.height, mode)?;
+        for cat in f.categories() {
+            let rel = relevancy(&r, table.require(&cat)?, negatives)?;
+            maps.push((frame.clone(), cat, rel, cam.width, cam.height));
+        }
+    }
+    Ok(maps)
+}
+
+/// LERF-OVS 2D scored on relevancy maps held in memory.
+pub fn score_maps(
+    labels: &[(String, LabelFrame)],
+    maps: &LabelMaps,
+    thresh: f32,
+    rule: crate::eval::cv::FillRule,
+) -> Result<lerf_ovs::Metrics> {
+    lerf_ovs::evaluate_with(labels, thresh, rule, |f, c| {
+        maps.iter()
+            .find(|(mf, mc, ..)| mf == f && mc == c)
+            .map(|(_, _, r, w, h)| Relevancy {
+                w: *w as usize,
+                h: *h as usize,
+                levels: vec![r.clone()],
+            })
+            .ok_or_else(|| Error::invalid(format!("no relevancy for {f}/{c}")))
+    })
+}
+
+/// Options of the protocols scored on a run.
+#[derive(Clone, Debug)]
+pub struct RunEval {
+    /// Run directory.
+    pub run: PathBuf,
+    /// Scene directory (cameras and `label/`); the run's own when `None`.
+    pub scene: Option<PathBuf>,
+    /// Embedding source of the categories.
+    pub text_source: TextSource,
+    /// Exact or codebook mode.
+    pub mode: Mode,
+    /// Precision of the head.
+    pub precision: Precision,
+}
+
+fn run_labels(
+    ev: &RunEval,
+) -> Result<(
+    FitConfig,
+    Vec<Camera>,
+    Vec<(String, LabelFrame)>,
+    Vec<String>,
+)> {
+    let cfg = crate::fit::read_run_config(&ev.run)?;
+    let scene = ev.scene.clone().unwrap_or_else(|| cfg.scene.clone());
+    let labels = crate::data::lerf::read_label_dir(scene.join("label"))?;
+    let cams = run_cameras(&cfg, Some(&scene))?;
+    let mut cats: Vec<String> = Vec::new();
+    for (frame, f) in &labels {
+        find_view(&cams, frame)?;
+        for c in f.categories() {
+            if !cats.contains(&c) {
+                cats.push(c);
+            }
+        }
+    }
+    Ok((cfg, cams, labels, cats))
+}
+
+/// `eval lerf-ovs --run`: renders the scene's labelled frames (`SCENE/label/`) with the
+/// run's renderer, queries each frame's categories and scores LERF-OVS 2D.
+pub fn eval_lerf_ovs(
+    ev: &RunEval,
+    thresh: f32,
+    rule: crate::eval::cv::FillRule,
+    ctx: Context,
+) -> Result<lerf_ovs::Metrics> {
+    let (cfg, cams, labels, cats) = run_labels(ev)?;
+    let (qm, table, negatives) = query_setup(&ev.run, &ev.text_source, &cats, ev.precision)?;
+    let m = qm.model()?;
+    let mut renderer = RunRenderer::open(&ev.run, ctx)?;
+    let mut render = |c: &Camera| renderer.render(c, cfg.background);
+    let maps = label_relevancy(&mut render, &m, &table, &negatives, &cams, &labels, ev.mode)?;
+    score_maps(&labels, &maps, thresh, rule)
+}
+
+/// `eval lerf-ovs-3d --run`: the head on every Gaussian of `RUN/point_cloud.ply`, the
+/// selections rendered by the GPU rasterizer, scored against `SCENE/label/`.
+pub fn eval_lerf_ovs_3d(ev: &RunEval, ctx: Context) -> Result<lerf_ovs_3d::Metrics3d> {
+    let (_, cams, labels, cats) = run_labels(ev)?;
+    let (qm, table, negatives) = query_setup(&ev.run, &ev.text_source, &cats, ev.precision)?;
+    let m = qm.model()?;
+    let g = crate::data::ply::read_ply(
+        RunDir {
+            root: ev.run.clone(),
+        }
+        .ply(),
+    )?;
+    let mut gpu = GpuRasterizer::new(ctx);
+    // Label stems name the cameras; scene cameras may be named with extensions.
+    let cams: Vec<Camera> = labels
+        .iter()
+        .map(|(frame, _)| {
+            find_view(&cams, frame).map(|c| Camera {
+                name: frame.clone(),
+                ..c.clone()
+            })
+        })
+        .collect::<Result<_>>()?;
+    super::select::evaluate_3d(
+        &mut gpu, &g, &m, &table, &negatives, &cams, &labels, ev.mode,
+    )
+}
+
+/// `gala-train export`: `RUN/model.gala` re-encoded at `precision`, its vocabulary (and
+/// negatives) replaced by the embeddings table `embeddings` when given. Returns the bytes.
+pub fn export_model(
+    run: &Path,
+    precision: Precision,
+    embeddings: Option<&Path>,
+) -> Result<Vec<u8>> {
+    let path = RunDir {
+        root: run.to_path_buf(),
+    }
+    .model();
+    if !path.is_file() {
+        crate::fit::read_run_config(run)?;
+        return Err(Error::invalid(format!(
+            "{} has no model.gala yet (stage 2 writes it)",
+            run.display()
+        )));
+    }
+    let m = match embeddings {
+        Some(p) => QueryModel::load(&path, precision, Some((&Embeddings::load(p)?, p)))?,
+        None => QueryModel::load(&path, precision, None)?,
+    };
+    Ok(m.bytes().to_vec())
+}
