@@ -29,12 +29,15 @@ pub enum RunRenderer {
     /// The live, view-dependent decoders of `RUN/checkpoints/stage1.safetensors`.
     Live(Box<Stage1Trainer>),
     /// The baked `RUN/point_cloud.ply` (or any Gaussians) on the GPU rasterizer.
-    Baked {
-        /// The rasterizer.
-        gpu: GpuRasterizer,
-        /// The uploaded Gaussians.
-        scene: GpuScene,
-    },
+    Baked(Box<BakedScene>),
+}
+
+/// Gaussians uploaded to a GPU rasterizer.
+pub struct BakedScene {
+    /// The rasterizer.
+    pub gpu: GpuRasterizer,
+    /// The uploaded Gaussians.
+    pub scene: GpuScene,
 }
 
 impl RunRenderer {
@@ -61,14 +64,14 @@ impl RunRenderer {
     pub fn baked(gpu: GpuRasterizer, g: &Gaussians) -> Result<Self> {
         g.check()?;
         let scene = gpu.upload(g)?;
-        Ok(RunRenderer::Baked { gpu, scene })
+        Ok(RunRenderer::Baked(Box::new(BakedScene { gpu, scene })))
     }
 
     /// `"live decoders"` or `"baked PLY"` (for status lines).
     pub fn kind(&self) -> &'static str {
         match self {
             RunRenderer::Live(_) => "live decoders",
-            RunRenderer::Baked { .. } => "baked PLY",
+            RunRenderer::Baked(_) => "baked PLY",
         }
     }
 
@@ -77,7 +80,7 @@ impl RunRenderer {
         crate::raster::pipeline::check_camera(cam)?;
         match self {
             RunRenderer::Live(t) => t.render(cam, background),
-            RunRenderer::Baked { gpu, scene } => gpu.render(scene, cam, background),
+            RunRenderer::Baked(b) => b.gpu.render(&b.scene, cam, background),
         }
     }
 
@@ -85,7 +88,7 @@ impl RunRenderer {
     pub fn into_rasterizer(self) -> GpuRasterizer {
         match self {
             RunRenderer::Live(t) => GpuRasterizer::new(t.into_context()),
-            RunRenderer::Baked { gpu, .. } => gpu,
+            RunRenderer::Baked(b) => b.gpu,
         }
     }
 }
@@ -472,14 +475,16 @@ pub struct RunEval {
     pub precision: Precision,
 }
 
-fn run_labels(
-    ev: &RunEval,
-) -> Result<(
-    FitConfig,
-    Vec<Camera>,
-    Vec<(String, LabelFrame)>,
-    Vec<String>,
-)> {
+/// A run's scene as the protocols read it.
+struct RunLabels {
+    cfg: FitConfig,
+    cams: Vec<Camera>,
+    labels: Vec<(String, LabelFrame)>,
+    /// Every category, in order of first appearance.
+    cats: Vec<String>,
+}
+
+fn run_labels(ev: &RunEval) -> Result<RunLabels> {
     let cfg = crate::fit::read_run_config(&ev.run)?;
     let scene = ev.scene.clone().unwrap_or_else(|| cfg.scene.clone());
     let labels = crate::data::lerf::read_label_dir(scene.join("label"))?;
@@ -493,7 +498,12 @@ fn run_labels(
             }
         }
     }
-    Ok((cfg, cams, labels, cats))
+    Ok(RunLabels {
+        cfg,
+        cams,
+        labels,
+        cats,
+    })
 }
 
 /// `eval lerf-ovs --run`: renders the scene's labelled frames (`SCENE/label/`) with the
@@ -504,7 +514,12 @@ pub fn eval_lerf_ovs(
     rule: crate::eval::cv::FillRule,
     ctx: Context,
 ) -> Result<lerf_ovs::Metrics> {
-    let (cfg, cams, labels, cats) = run_labels(ev)?;
+    let RunLabels {
+        cfg,
+        cams,
+        labels,
+        cats,
+    } = run_labels(ev)?;
     let (qm, table, negatives) = query_setup(&ev.run, &ev.text_source, &cats, ev.precision)?;
     let m = qm.model()?;
     let mut renderer = RunRenderer::open(&ev.run, ctx)?;
@@ -516,7 +531,9 @@ pub fn eval_lerf_ovs(
 /// `eval lerf-ovs-3d --run`: the head on every Gaussian of `RUN/point_cloud.ply`, the
 /// selections rendered by the GPU rasterizer, scored against `SCENE/label/`.
 pub fn eval_lerf_ovs_3d(ev: &RunEval, ctx: Context) -> Result<lerf_ovs_3d::Metrics3d> {
-    let (_, cams, labels, cats) = run_labels(ev)?;
+    let RunLabels {
+        cams, labels, cats, ..
+    } = run_labels(ev)?;
     let (qm, table, negatives) = query_setup(&ev.run, &ev.text_source, &cats, ev.precision)?;
     let m = qm.model()?;
     let g = crate::data::ply::read_ply(
