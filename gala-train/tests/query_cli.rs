@@ -169,8 +169,20 @@ fn library_maps(
     mode: Mode,
     p: Precision,
 ) -> Vec<Vec<f32>> {
+    library_maps_with(run, &TextSource::Model, view, texts, mode, p)
+}
+
+/// [`library_maps`] with another embedding source.
+fn library_maps_with(
+    run: &Path,
+    src: &TextSource,
+    view: &str,
+    texts: &[String],
+    mode: Mode,
+    p: Precision,
+) -> Vec<Vec<f32>> {
     let cfg = gala_train::fit::read_run_config(run).unwrap();
-    let (qm, table, negs) = query_setup(run, &TextSource::Model, texts, p).unwrap();
+    let (qm, table, negs) = query_setup(run, src, texts, p).unwrap();
     let m = qm.model().unwrap();
     let cams = run_cameras(&cfg, None).unwrap();
     let cam = find_view(&cams, view).unwrap();
@@ -586,4 +598,103 @@ fn eval_lerf_ovs_run_equals_folder_mode_on_query_outputs() {
         "--out",
         s(&m1),
     ]);
+}
+
+#[test]
+fn clip_text_encoder_embeds_the_phrases() {
+    let Some(fx) = fixture() else { return };
+    // The tiny random OpenCLIP tower of tests/fixtures/clip (embed_dim 24) and a head whose
+    // d_lang is 24, without vocabulary or negatives (the encoder supplies both).
+    let fix = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/clip");
+    let clip = fx.dir.join("clip");
+    std::fs::create_dir_all(&clip).unwrap();
+    let gz = std::fs::read(fix.join("open_clip_model.safetensors.gz")).unwrap();
+    let mut w = Vec::new();
+    std::io::Read::read_to_end(&mut flate2::read::GzDecoder::new(&gz[..]), &mut w).unwrap();
+    std::fs::write(clip.join("open_clip_model.safetensors"), w).unwrap();
+    std::fs::copy(
+        fix.join("open_clip_config.json"),
+        clip.join("open_clip_config.json"),
+    )
+    .unwrap();
+    let run_dir = fx.dir.join("run-clip");
+    std::fs::create_dir_all(&run_dir).unwrap();
+    for f in ["config.json", "point_cloud.ply"] {
+        std::fs::copy(fx.baked.join(f), run_dir.join(f)).unwrap();
+    }
+    let spec = ModelSpec {
+        head: random_head(21, 16, 8, &[32, 24]),
+        negatives: None,
+        vocab: None,
+        scene: "synth".into(),
+        source: "query_cli clip".into(),
+    };
+    std::fs::write(
+        run_dir.join("model.gala"),
+        spec.encode(Precision::F32).unwrap(),
+    )
+    .unwrap();
+    let (f0, _) = &fx.labels[0];
+    let out = fx.dir.join("q-clip");
+    let e = fails(&[
+        "query",
+        "--run",
+        s(&run_dir),
+        "--view",
+        f0,
+        "--text",
+        "red apple",
+        "--out",
+        s(&out),
+    ]);
+    assert!(
+        e.contains("no query vocabulary") && e.contains("--clip"),
+        "{e}"
+    );
+    // No code_lang table: codebook mode is refused in one line.
+    let e = fails(&[
+        "query",
+        "--run",
+        s(&run_dir),
+        "--view",
+        f0,
+        "--text",
+        "red apple",
+        "--clip",
+        s(&clip),
+        "--mode",
+        "codebook",
+        "--out",
+        s(&out),
+    ]);
+    assert!(e.contains("codebook"), "{e}");
+    ok(&[
+        "query",
+        "--run",
+        s(&run_dir),
+        "--view",
+        f0,
+        "--text",
+        "red apple",
+        "a photo of a mug",
+        "--clip",
+        s(&clip),
+        "--out",
+        s(&out),
+    ]);
+    let texts = vec!["red apple".to_string(), "a photo of a mug".to_string()];
+    let lib = library_maps_with(
+        &run_dir,
+        &TextSource::Clip(clip.clone()),
+        f0,
+        &texts,
+        Mode::Exact,
+        Precision::F32,
+    );
+    for (t, want) in texts.iter().zip(&lib) {
+        let (shape, got) = f32s(&out.join(f0).join(format!("{t}.npy")));
+        assert_eq!(shape, vec![48, 64]);
+        assert_eq!(&got, want, "{t}");
+    }
+    assert_ne!(lib[0], lib[1]);
 }

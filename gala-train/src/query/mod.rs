@@ -305,6 +305,48 @@ pub fn relevancy(r: &EvalResult, text: &[f32], negatives: &[f32]) -> Result<Vec<
     Ok(out)
 }
 
+/// [`relevancy`] of a result computed in `mode`. In codebook mode every item's language
+/// vector is the `code_lang` row of its code, so each code in use is scored once and the
+/// scores gathered: the same values as [`relevancy`], `N_c` relevancy passes instead of
+/// one per item (items without a valid code are scored one by one).
+pub fn relevancy_in(
+    mode: Mode,
+    r: &EvalResult,
+    text: &[f32],
+    negatives: &[f32],
+) -> Result<Vec<f32>> {
+    if mode != Mode::Codebook {
+        return relevancy(r, text, negatives);
+    }
+    let dl = r.d_lang;
+    if text.len() != dl {
+        return Err(Error::invalid(format!(
+            "text embedding has {} values, the model's d_lang is {dl}",
+            text.len()
+        )));
+    }
+    let score = |i: usize| {
+        gala_infer::relevancy(&r.lang[i * dl..(i + 1) * dl], text, negatives)
+            .map_err(|e| Error::invalid(e.to_string()))
+    };
+    let mut per_code: Vec<Option<f32>> = vec![None; r.n_codes];
+    let mut out = Vec::with_capacity(r.codes.len());
+    for (i, &c) in r.codes.iter().enumerate() {
+        let c = c as usize;
+        let v = match per_code.get(c) {
+            Some(Some(v)) => *v,
+            Some(None) => {
+                let v = score(i)?;
+                per_code[c] = Some(v);
+                v
+            }
+            None => score(i)?,
+        };
+        out.push(v);
+    }
+    Ok(out)
+}
+
 /// Parses a mode name: `exact` or `codebook`.
 pub fn parse_mode(s: &str) -> Result<Mode> {
     match s {
@@ -313,5 +355,55 @@ pub fn parse_mode(s: &str) -> Result<Mode> {
         _ => Err(Error::invalid(format!(
             "unknown mode {s:?} (expected exact or codebook)"
         ))),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::synthetic::{clustered_features, random_head, random_vectors};
+
+    #[test]
+    fn codebook_relevancy_per_code_equals_per_item() {
+        let mut head = random_head(3, 16, 8, &[32, 24]);
+        let names: Vec<String> = (0..8).map(|k| format!("c{k}")).collect();
+        let names: Vec<&str> = names.iter().map(String::as_str).collect();
+        head.code_lang = Some(random_vectors(4, &names, 24).vectors);
+        let negs = random_vectors(5, &["object", "things"], 24);
+        let text = random_vectors(6, &["door"], 24);
+        let spec = ModelSpec {
+            head: head.clone(),
+            negatives: Some(negs.clone()),
+            vocab: None,
+            scene: String::new(),
+            source: String::new(),
+        };
+        let qm = QueryModel::from_spec(&spec, Precision::I8, Path::new("m.gala")).unwrap();
+        let m = qm.model().unwrap();
+        let feats = clustered_features(7, &head, 12 * 10, 0.4);
+        for mode in [Mode::Exact, Mode::Codebook] {
+            let r = eval_map(&m, &feats, 12, 10, mode).unwrap();
+            let a = relevancy(&r, &text.vectors, &negs.vectors).unwrap();
+            let b = relevancy_in(mode, &r, &text.vectors, &negs.vectors).unwrap();
+            assert_eq!(a, b);
+            assert_eq!(a.len(), 120);
+        }
+        assert!(eval_map(&m, &feats[..100], 12, 10, Mode::Exact).is_err());
+    }
+
+    #[test]
+    fn missing_phrase_names_the_table_and_its_phrases() {
+        let e = Embeddings::parse(
+            br#"{"dim": 2, "negatives": ["object"], "embeddings": {"object": [1, 0], "door": [0, 1]}}"#,
+            "e.json",
+        )
+        .unwrap();
+        let t = TextTable::from_embeddings(&e, Path::new("e.json"));
+        assert_eq!(t.require("door").unwrap(), &[0.0, 1.0]);
+        let err = t.require("chair").unwrap_err().to_string();
+        assert_eq!(
+            err,
+            r#"no embedding for "chair" in e.json (it has: "door", "object")"#
+        );
     }
 }

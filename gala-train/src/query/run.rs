@@ -11,7 +11,7 @@ use gala_formats::{Model, Precision};
 use gala_infer::Mode;
 
 use super::select::{gaussian_relevancy, select, write_selection};
-use super::{eval_map, negatives_for, relevancy, QueryModel, TextTable};
+use super::{eval_map, negatives_for, relevancy_in, QueryModel, TextTable};
 use crate::data::embeddings::Embeddings;
 use crate::data::lerf::LabelFrame;
 use crate::data::names::path_inside;
@@ -269,7 +269,7 @@ pub fn query_view(
     let r = eval_map(m, &img.features, cam.width, cam.height, mode)?;
     let maps = texts
         .iter()
-        .map(|t| relevancy(&r, t, negatives))
+        .map(|t| relevancy_in(mode, &r, t, negatives))
         .collect::<Result<Vec<_>>>()?;
     let t2 = Instant::now();
     let timing = ViewTiming {
@@ -434,7 +434,7 @@ pub fn label_relevancy(
         let img = render(&cam)?;
         let r = eval_map(m, &img.features, cam.width, cam.height, mode)?;
         for cat in f.categories() {
-            let rel = relevancy(&r, table.require(&cat)?, negatives)?;
+            let rel = relevancy_in(mode, &r, table.require(&cat)?, negatives)?;
             maps.push((frame.clone(), cat, rel, cam.width, cam.height));
         }
     }
