@@ -241,6 +241,44 @@ fn query_writes_maps_equal_to_the_library_in_both_modes() {
             }
         }
     }
+    // --cameras: every camera of a COLMAP model, named by image stem. A view rendered after
+    // others differs from the same view rendered first by ≤ 1e-4 in relevancy on ~2% of
+    // pixels, with the baked PLY on the GPU rasterizer as with the live decoders (measured;
+    // some render state depends on the frames before), hence the tolerance.
+    for (run_dir, tag, tol) in [(&fx.baked, "baked", 1e-3f32), (&fx.run, "live", 1e-3)] {
+        let out = fx.dir.join(format!("q-cams-{tag}"));
+        ok(&[
+            "query",
+            "--run",
+            s(run_dir),
+            "--cameras",
+            s(&fx.scene),
+            "--text",
+            &texts[0],
+            "--format",
+            "npy",
+            "--out",
+            s(&out),
+        ]);
+        assert_eq!(std::fs::read_dir(&out).unwrap().count(), 8);
+        let a = f32s(&out.join(f0).join(format!("{}.npy", texts[0]))).1;
+        let b = f32s(
+            &fx.dir
+                .join(format!("q-{tag}-exact"))
+                .join(f0)
+                .join(format!("{}.npy", texts[0])),
+        )
+        .1;
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max);
+        assert!(
+            worst <= tol,
+            "{tag}: --cameras and --view differ by {worst}"
+        );
+    }
     // --format npy writes no PNG.
     let out = fx.dir.join("q-npy");
     ok(&[
@@ -461,6 +499,24 @@ fn export_int8_decodes_and_queries_close_to_f32() {
         .fold(0f32, f32::max);
     eprintln!("int8 vs f32 relevancy: max |Δ| = {worst:e}");
     assert!(worst <= 0.02, "int8 relevancy differs by {worst}");
+    // `query --precision int8` is that int8 head.
+    let q8 = fx.dir.join("q-int8");
+    ok(&[
+        "query",
+        "--run",
+        s(&fx.run),
+        "--view",
+        f0,
+        "--precision",
+        "int8",
+        "--format",
+        "npy",
+        "--out",
+        s(&q8),
+        "--text",
+        &texts[0],
+    ]);
+    assert_eq!(f32s(&q8.join(f0).join(format!("{}.npy", texts[0]))).1, b[0]);
     // --embeddings replaces the vocabulary.
     let e = fx.dir.join("small.json");
     let names = ["object", "things", "stuff", "texture", "door"];
