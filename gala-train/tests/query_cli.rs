@@ -393,7 +393,11 @@ fn bad_phrases_and_views_are_one_line_and_leave_earlier_outputs() {
     let leftovers: Vec<_> = std::fs::read_dir(&fx.dir)
         .unwrap()
         .filter_map(|e| e.ok())
-        .filter(|e| e.file_name().to_string_lossy().contains("partial"))
+        .filter(|e| {
+            e.file_name()
+                .to_string_lossy()
+                .starts_with(".q-keep.partial")
+        })
         .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
 

@@ -101,14 +101,22 @@ fn stem(name: &str) -> String {
         .unwrap_or_else(|| name.to_string())
 }
 
-/// The scene cameras of a run at its training resolution (`images_scale`): `scene`
-/// overrides the scene path in its `config.json`.
+/// The scene cameras of a run at its training resolution (`images_scale`; intrinsics
+/// rescaled to the `images_N/` files when they exist, as training read them): `scene`
+/// overrides the scene path in its `config.json`. (Blender layout: the cameras of
+/// `transforms_train.json`.)
 pub fn run_cameras(cfg: &FitConfig, scene: Option<&Path>) -> Result<Vec<Camera>> {
     let src = scene.unwrap_or(&cfg.scene);
-    let cams = crate::data::cameras::load_cameras(src)?;
-    Ok(cams
-        .iter()
-        .map(|c| c.downscaled(cfg.images_scale.max(1)))
+    let scale = cfg.images_scale.max(1);
+    Ok(crate::data::scene::load_views(src, scale, false)?
+        .into_iter()
+        .map(|v| {
+            if scale > 1 && v.image.is_none() {
+                v.camera.downscaled(scale)
+            } else {
+                v.camera
+            }
+        })
         .collect())
 }
 
