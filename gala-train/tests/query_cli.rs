@@ -385,6 +385,29 @@ fn bad_phrases_and_views_are_one_line_and_leave_earlier_outputs() {
         "--out",
         s(&out),
     ]);
+    // A failure after the output set was started (the run's checkpoint is corrupt, found
+    // when the renderer opens it): the staging folder goes, the earlier outputs stay.
+    let corrupt = fx.dir.join("run-corrupt");
+    std::fs::create_dir_all(corrupt.join("checkpoints")).unwrap();
+    for f in ["config.json", "point_cloud.ply", "model.gala"] {
+        std::fs::copy(fx.run.join(f), corrupt.join(f)).unwrap();
+    }
+    std::fs::write(
+        corrupt.join("checkpoints/stage1.safetensors"),
+        b"not a checkpoint",
+    )
+    .unwrap();
+    fails(&[
+        "query",
+        "--run",
+        s(&corrupt),
+        "--view",
+        f0,
+        "--text",
+        &cats[0],
+        "--out",
+        s(&out),
+    ]);
     assert_eq!(
         snapshot(&out),
         before,
