@@ -14,9 +14,8 @@ use gala_train::data::npy::{read_npy, NpyData};
 use gala_train::fit::{fit, FitConfig, Quiet};
 use gala_train::model::synthetic::{random_head, random_vectors};
 use gala_train::model::ModelSpec;
-use gala_train::query::run::{
-    find_view, query_setup, query_view, run_cameras, RunRenderer, TextSource,
-};
+use gala_train::query::renderer::RunRenderer;
+use gala_train::query::run::{find_view, query_setup, query_view, run_cameras, TextSource};
 use gala_train::synth::{generate, SynthConfig};
 use gala_train::train::stage1::config::Stage1Config;
 

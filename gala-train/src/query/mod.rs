@@ -10,9 +10,11 @@
 //! - [`eval_map`] / [`eval_gaussians`] run the head through `gala-infer`
 //!   ([`crate::model::eval::evaluate`]); [`relevancy`] scores the result against a phrase.
 //! - [`select`] (3D selections as LERF-OVS 3D makes them), [`heatmap`] (PNG heatmaps) and
-//!   [`run`] (a run directory: renderer, `query`, `eval … --run`).
+//!   [`renderer`] (live decoders or baked PLY) and [`run`] (a run directory: `query`,
+//!   `eval … --run`, `export`).
 
 pub mod heatmap;
+pub mod renderer;
 pub mod run;
 pub mod select;
 

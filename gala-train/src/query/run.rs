@@ -1,8 +1,7 @@
-//! Queries on a run directory (`fit --out RUN`): its renderer (the live view-dependent
-//! decoders of the stage-1 checkpoint, or the baked `point_cloud.ply` on the GPU
-//! rasterizer when a run has no checkpoint), `query` as a library call
-//! ([`run_query`]), and the LERF-OVS protocols scored on a run ([`eval_lerf_ovs`],
-//! [`eval_lerf_ovs_3d`]).
+//! Queries on a run directory (`fit --out RUN`): its views, `query` as a library call
+//! ([`run_query`]), the LERF-OVS protocols scored on a run ([`eval_lerf_ovs`],
+//! [`eval_lerf_ovs_3d`]) and `export` ([`export_model`]). The renderer is
+//! [`super::renderer::RunRenderer`].
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -10,6 +9,7 @@ use std::time::Instant;
 use gala_formats::{Model, Precision};
 use gala_infer::Mode;
 
+use super::renderer::RunRenderer;
 use super::select::{gaussian_relevancy, select, write_selection};
 use super::{eval_map, negatives_for, relevancy_in, QueryModel, TextTable};
 use crate::data::embeddings::Embeddings;
@@ -19,79 +19,9 @@ use crate::eval::lerf_ovs::{self, Relevancy};
 use crate::eval::lerf_ovs_3d::{self, camera_at};
 use crate::fit::{FitConfig, RunDir};
 use crate::gpu::Context;
-use crate::raster::pipeline::{GpuRasterizer, GpuScene};
+use crate::raster::pipeline::GpuRasterizer;
 use crate::raster::reference::RenderOutput;
-use crate::train::stage1::trainer::Stage1Trainer;
-use crate::{Camera, Error, Gaussians, Result};
-
-/// What renders a run's colour and 16-d instance feature image for a camera.
-pub enum RunRenderer {
-    /// The live, view-dependent decoders of `RUN/checkpoints/stage1.safetensors`.
-    Live(Box<Stage1Trainer>),
-    /// The baked `RUN/point_cloud.ply` (or any Gaussians) on the GPU rasterizer.
-    Baked(Box<BakedScene>),
-}
-
-/// Gaussians uploaded to a GPU rasterizer.
-pub struct BakedScene {
-    /// The rasterizer.
-    pub gpu: GpuRasterizer,
-    /// The uploaded Gaussians.
-    pub scene: GpuScene,
-}
-
-impl RunRenderer {
-    /// The run's live decoders when it has a checkpoint, else its baked PLY.
-    pub fn open(run: &Path, ctx: Context) -> Result<Self> {
-        let dir = RunDir {
-            root: run.to_path_buf(),
-        };
-        if dir.checkpoint().is_file() {
-            let (_, t) = crate::fit::load_run(run, ctx)?;
-            return Ok(RunRenderer::Live(Box::new(t)));
-        }
-        if !dir.ply().is_file() {
-            return Err(Error::invalid(format!(
-                "{} has neither a checkpoint nor point_cloud.ply to render",
-                run.display()
-            )));
-        }
-        let g = crate::data::ply::read_ply(dir.ply())?;
-        Self::baked(GpuRasterizer::new(ctx), &g)
-    }
-
-    /// Renders `g` with `gpu`.
-    pub fn baked(gpu: GpuRasterizer, g: &Gaussians) -> Result<Self> {
-        g.check()?;
-        let scene = gpu.upload(g)?;
-        Ok(RunRenderer::Baked(Box::new(BakedScene { gpu, scene })))
-    }
-
-    /// `"live decoders"` or `"baked PLY"` (for status lines).
-    pub fn kind(&self) -> &'static str {
-        match self {
-            RunRenderer::Live(_) => "live decoders",
-            RunRenderer::Baked(_) => "baked PLY",
-        }
-    }
-
-    /// Colour `[H·W·3]` and instance features `[H·W·d]` of `cam`, over `background`.
-    pub fn render(&mut self, cam: &Camera, background: [f32; 3]) -> Result<RenderOutput<f32>> {
-        crate::raster::pipeline::check_camera(cam)?;
-        match self {
-            RunRenderer::Live(t) => t.render(cam, background),
-            RunRenderer::Baked(b) => b.gpu.render(&b.scene, cam, background),
-        }
-    }
-
-    /// The GPU rasterizer on the same device (for rendering selections).
-    pub fn into_rasterizer(self) -> GpuRasterizer {
-        match self {
-            RunRenderer::Live(t) => GpuRasterizer::new(t.into_context()),
-            RunRenderer::Baked(b) => b.gpu,
-        }
-    }
-}
+use crate::{Camera, Error, Result};
 
 /// The stem of an image name (`a/b/frame_00001.png` → `frame_00001`).
 fn stem(name: &str) -> String {

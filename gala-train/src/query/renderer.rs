@@ -1,0 +1,81 @@
+//! What renders a run: the live, view-dependent decoders of its stage-1 checkpoint, or
+//! the baked `point_cloud.ply` on the GPU rasterizer when the run has no checkpoint
+//! (`fit --ply` runs).
+
+use std::path::Path;
+
+use crate::fit::RunDir;
+use crate::gpu::Context;
+use crate::raster::pipeline::{GpuRasterizer, GpuScene};
+use crate::raster::reference::RenderOutput;
+use crate::train::stage1::trainer::Stage1Trainer;
+use crate::{Camera, Error, Gaussians, Result};
+
+/// What renders a run's colour and 16-d instance feature image for a camera.
+pub enum RunRenderer {
+    /// The live, view-dependent decoders of `RUN/checkpoints/stage1.safetensors`.
+    Live(Box<Stage1Trainer>),
+    /// The baked `RUN/point_cloud.ply` (or any Gaussians) on the GPU rasterizer.
+    Baked(Box<BakedScene>),
+}
+
+/// Gaussians uploaded to a GPU rasterizer.
+pub struct BakedScene {
+    /// The rasterizer.
+    pub gpu: GpuRasterizer,
+    /// The uploaded Gaussians.
+    pub scene: GpuScene,
+}
+
+impl RunRenderer {
+    /// The run's live decoders when it has a checkpoint, else its baked PLY.
+    pub fn open(run: &Path, ctx: Context) -> Result<Self> {
+        let dir = RunDir {
+            root: run.to_path_buf(),
+        };
+        if dir.checkpoint().is_file() {
+            let (_, t) = crate::fit::load_run(run, ctx)?;
+            return Ok(RunRenderer::Live(Box::new(t)));
+        }
+        if !dir.ply().is_file() {
+            return Err(Error::invalid(format!(
+                "{} has neither a checkpoint nor point_cloud.ply to render",
+                run.display()
+            )));
+        }
+        let g = crate::data::ply::read_ply(dir.ply())?;
+        Self::baked(GpuRasterizer::new(ctx), &g)
+    }
+
+    /// Renders `g` with `gpu`.
+    pub fn baked(gpu: GpuRasterizer, g: &Gaussians) -> Result<Self> {
+        g.check()?;
+        let scene = gpu.upload(g)?;
+        Ok(RunRenderer::Baked(Box::new(BakedScene { gpu, scene })))
+    }
+
+    /// `"live decoders"` or `"baked PLY"` (for status lines).
+    pub fn kind(&self) -> &'static str {
+        match self {
+            RunRenderer::Live(_) => "live decoders",
+            RunRenderer::Baked(_) => "baked PLY",
+        }
+    }
+
+    /// Colour `[H·W·3]` and instance features `[H·W·d]` of `cam`, over `background`.
+    pub fn render(&mut self, cam: &Camera, background: [f32; 3]) -> Result<RenderOutput<f32>> {
+        crate::raster::pipeline::check_camera(cam)?;
+        match self {
+            RunRenderer::Live(t) => t.render(cam, background),
+            RunRenderer::Baked(b) => b.gpu.render(&b.scene, cam, background),
+        }
+    }
+
+    /// The GPU rasterizer on the same device (for rendering selections).
+    pub fn into_rasterizer(self) -> GpuRasterizer {
+        match self {
+            RunRenderer::Live(t) => GpuRasterizer::new(t.into_context()),
+            RunRenderer::Baked(b) => b.gpu,
+        }
+    }
+}
