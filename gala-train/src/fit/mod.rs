@@ -14,8 +14,8 @@ use std::time::Instant;
 use crate::data::dataset::{self, Dataset, DatasetOptions, Holdout, View};
 use crate::error::write_atomic;
 use crate::gpu::Context;
-use crate::raster::pipeline::{GpuRasterizer, GpuScene};
-use crate::raster::reference::RenderOutput;
+use crate::query::renderer::RunRenderer;
+use crate::raster::pipeline::GpuRasterizer;
 use crate::train::ply_features::{PlyFeatureConfig, PlyFeatureTrainer};
 use crate::train::stage1::anchors::{init_anchors, median_nn_distance};
 use crate::train::stage1::checkpoint;
@@ -294,42 +294,6 @@ pub fn fit(
     fit_run(cfg, resume, stages, ctx, obs).map(|(m, _)| m)
 }
 
-/// What renders a run's views: stage 1's live (view-dependent) decoders, or a fixed set of
-/// Gaussians (`fit --ply`, or a baked `point_cloud.ply`).
-pub enum RunModel {
-    /// The Scaffold-GS model of stage 1.
-    Scaffold(Box<Stage1Trainer>),
-    /// Fixed Gaussians on the device.
-    Gaussians {
-        /// The rasterizer (owns the context).
-        gpu: GpuRasterizer,
-        /// The Gaussians.
-        scene: GpuScene,
-    },
-}
-
-impl RunModel {
-    /// Colour and instance features of `cam`.
-    pub fn render(
-        &mut self,
-        cam: &crate::Camera,
-        background: [f32; 3],
-    ) -> Result<RenderOutput<f32>> {
-        match self {
-            RunModel::Scaffold(t) => t.render(cam, background),
-            RunModel::Gaussians { gpu, scene } => gpu.render(scene, cam, background),
-        }
-    }
-
-    /// Gives the Vulkan context back.
-    pub fn into_context(self) -> Context {
-        match self {
-            RunModel::Scaffold(t) => t.into_context(),
-            RunModel::Gaussians { gpu, .. } => gpu.into_context(),
-        }
-    }
-}
-
 /// [`fit`], also returning the trained model.
 pub fn fit_run(
     cfg: &FitConfig,
@@ -337,7 +301,7 @@ pub fn fit_run(
     stages: Stages,
     ctx: Context,
     obs: &mut dyn Observer,
-) -> Result<(FitMetrics, RunModel)> {
+) -> Result<(FitMetrics, RunRenderer)> {
     cfg.stage1.validate()?;
     if stages != Stages::Stage1Only {
         cfg.stage2.validate()?;
@@ -438,7 +402,7 @@ fn stage1_scaffold(
     run: &RunDir,
     ctx: Context,
     obs: &mut dyn Observer,
-) -> Result<(RunModel, FitMetrics)> {
+) -> Result<(RunRenderer, FitMetrics)> {
     let have_run = run.config().is_file();
     let views = train_views(data);
     let extent = camera_extent(data);
@@ -538,12 +502,12 @@ fn stage1_scaffold(
     let train_seconds = t0.elapsed().as_secs_f64();
     let size = |t: &Stage1Trainer| (t.step(), t.anchors(), t.anchors() * t.config().k);
     let sz = size(&trainer);
-    let mut model = RunModel::Scaffold(Box::new(trainer));
+    let mut model = RunRenderer::Live(Box::new(trainer));
     let metrics = if stages == Stages::Stage2Only {
         // Stage 1 is untouched: re-score it for metrics.json, keep its files.
         evaluate_views(&mut model, data, None, cfg.background, train_seconds, sz)?
     } else {
-        let RunModel::Scaffold(trainer) = &mut model else {
+        let RunRenderer::Live(trainer) = &mut model else {
             unreachable!("constructed above")
         };
         checkpoint::write(&run.checkpoint(), trainer)?;
@@ -574,14 +538,12 @@ fn stage1_ply(
     run: &RunDir,
     ctx: Context,
     obs: &mut dyn Observer,
-) -> Result<(RunModel, FitMetrics)> {
+) -> Result<(RunRenderer, FitMetrics)> {
     let t0 = Instant::now();
     if stages == Stages::Stage2Only {
         let g = crate::data::ply::read_ply(run.ply())?;
         let n = g.len();
-        let gpu = GpuRasterizer::new(ctx);
-        let scene = gpu.upload(&g)?;
-        let mut model = RunModel::Gaussians { gpu, scene };
+        let mut model = RunRenderer::baked(GpuRasterizer::new(ctx), &g)?;
         let sz = (cfg.stage1.iterations, 0, n);
         let m = evaluate_views(&mut model, data, None, cfg.background, 0.0, sz)?;
         return Ok((model, m));
@@ -634,9 +596,7 @@ fn stage1_ply(
     let train_seconds = t0.elapsed().as_secs_f64();
     let g = t.gaussians().clone();
     let n = g.len();
-    let gpu = GpuRasterizer::new(t.into_context());
-    let scene = gpu.upload(&g)?;
-    let mut model = RunModel::Gaussians { gpu, scene };
+    let mut model = RunRenderer::baked(GpuRasterizer::new(t.into_context()), &g)?;
     let sz = (s.iterations, 0, n);
     let m = evaluate_views(
         &mut model,
@@ -678,7 +638,7 @@ fn curve_psnr(t: &mut Stage1Trainer, data: &Dataset, background: [f32; 3]) -> Re
 /// Renders the held-out views (or, without any, the training views) into `RUN/renders/`
 /// as `<stem>.png` beside `<stem>_photo.png`, and scores them.
 fn evaluate_views(
-    model: &mut RunModel,
+    model: &mut RunRenderer,
     data: &Dataset,
     run: Option<&RunDir>,
     background: [f32; 3],

@@ -2,11 +2,12 @@
 //! renders for the training views, written as `RUN/model.gala` (f32, with the scene's
 //! embeddings table and canonical negatives when `SCENE/embeddings.json` exists).
 
-use super::{Observer, RunDir, RunModel};
+use super::{Observer, RunDir};
 use crate::data::dataset::Dataset;
 use crate::data::embeddings::Embeddings;
 use crate::error::write_atomic;
 use crate::model::ModelSpec;
+use crate::query::renderer::RunRenderer;
 use crate::train::stage2::dataset::{collect, Stage2Data};
 use crate::train::stage2::{head_to_safetensors, train_stage2, Stage2Config, Stage2Result};
 use crate::{Error, Result};
@@ -38,7 +39,7 @@ pub struct Stage2Summary {
 /// The stage-2 data of `data`'s training views: `d`-dim instance maps rendered by the
 /// trained stage 1.
 pub fn stage2_data(
-    model: &mut RunModel,
+    model: &mut RunRenderer,
     d: usize,
     data: &Dataset,
     cfg: &Stage2Config,
