@@ -20,6 +20,8 @@ pub enum Command {
     Loss(LossArgs),
     /// A decoder MLP's forward + backward on the GPU vs its CPU twin.
     Mlp(MlpArgs),
+    /// One stage-2 (attention head) training step on the GPU vs the CPU twin, default head.
+    Stage2(Stage2Args),
     /// The native CLIP text tower at ViT-B-16's shape: ms per phrase, one and all threads,
     /// vs the naive forward and the FLOP bound.
     Text(TextArgs),
@@ -48,6 +50,20 @@ pub struct MlpArgs {
     /// Repetitions (the best is reported).
     #[arg(long, default_value_t = 5)]
     pub iters: u32,
+}
+
+/// Flags of `gala-train bench stage2`.
+#[derive(clap::Args, Debug)]
+pub struct Stage2Args {
+    /// Samples per step (comma-separated; 19200 = a full 160×120 map).
+    #[arg(long, default_value = "8192,19200", value_delimiter = ',', value_parser = parse_count)]
+    pub batches: Vec<usize>,
+    /// Timed steps per batch size, after one warm-up step (median reported).
+    #[arg(long, default_value_t = 5)]
+    pub iters: u32,
+    /// Also write the rows as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
 }
 
 /// Flags of `gala-train bench train`.
@@ -241,6 +257,23 @@ pub fn run(cmd: Command) -> Result<()> {
             let batch = u32::try_from(a.batch).map_err(|_| Error::invalid("--batch too large"))?;
             let ctx = crate::gpu::Context::new()?;
             crate::train::ops::bench::bench_mlp(&ctx, &a.dims, batch, a.iters)?;
+            Ok(())
+        }
+        Command::Stage2(a) => {
+            let batches = a
+                .batches
+                .iter()
+                .map(|&b| u32::try_from(b).ok().filter(|&b| b > 0))
+                .collect::<Option<Vec<u32>>>()
+                .ok_or_else(|| Error::invalid("--batches: 1..=u32::MAX each"))?;
+            let ctx = crate::gpu::Context::new()?;
+            println!("device: {} ({})", ctx.info().name, ctx.info().driver_info);
+            let rows = crate::train::stage2::gpu::bench_stage2(&ctx, &batches, a.iters)?;
+            if let Some(p) = a.json {
+                let s = serde_json::to_string_pretty(&rows)
+                    .map_err(|e| Error::invalid(format!("json: {e}")))?;
+                crate::error::write_atomic(&p, s.as_bytes())?;
+            }
             Ok(())
         }
         Command::Text(a) => {

@@ -9,6 +9,7 @@
 //! Weights are PyTorch-ordered `[out, in]`, row-major.
 
 use crate::synth::rng::Rng;
+use crate::train::stage2::config::HeadVariant;
 use rayon::prelude::*;
 use std::ops::Range;
 
@@ -313,7 +314,13 @@ struct Acts<T> {
     layers: Vec<Vec<T>>,
 }
 
-fn forward_one<T: Real>(l: &HeadLayout, p: &[T], c: &Codes<T>, m: &[T]) -> Acts<T> {
+fn forward_one<T: Real>(
+    l: &HeadLayout,
+    p: &[T],
+    c: &Codes<T>,
+    m: &[T],
+    variant: HeadVariant,
+) -> Acts<T> {
     let (d, n) = (l.d, l.n_c);
     let z = T::of(0.0);
     let (wq, bq) = (&p[l.w_q.clone()], &p[l.b_q.clone()]);
@@ -350,11 +357,19 @@ fn forward_one<T: Real>(l: &HeadLayout, p: &[T], c: &Codes<T>, m: &[T]) -> Acts<
         *pj = (*pj - max).exp();
         sum += *pj;
     }
-    let mut a = q.clone();
+    // a = P·V + q (Full, NoEntropy), q (MlpOnly: the value path is held at zero) or P·V
+    // (AttnNoResidual).
+    let mut a = match variant {
+        HeadVariant::AttnNoResidual => vec![z; d],
+        _ => q.clone(),
+    };
+    let attend = variant != HeadVariant::MlpOnly;
     for j in 0..n {
         probs[j] = probs[j] / sum;
-        for i in 0..d {
-            a[i] += probs[j] * c.v[j * d + i];
+        if attend {
+            for i in 0..d {
+                a[i] += probs[j] * c.v[j * d + i];
+            }
         }
     }
     let mut layers = vec![a];
@@ -394,10 +409,22 @@ fn forward_one<T: Real>(l: &HeadLayout, p: &[T], c: &Codes<T>, m: &[T]) -> Acts<
 }
 
 /// Evaluates the head on one feature vector `m [d]`, returning the unit language
-/// embedding `[d_lang]` and the attention probabilities `[n_c]`.
+/// embedding `[d_lang]` and the attention probabilities `[n_c]` (the full head, DESIGN §1).
 pub fn head_forward<T: Real>(l: &HeadLayout, p: &[T], m: &[T]) -> (Vec<T>, Vec<T>) {
+    head_forward_variant(l, p, m, HeadVariant::Full)
+}
+
+/// [`head_forward`] of an ablation variant: `a = P·V + q` ([`HeadVariant::Full`],
+/// [`HeadVariant::NoEntropy`]), `a = q` ([`HeadVariant::MlpOnly`]; P is still returned but
+/// unused) or `a = P·V` ([`HeadVariant::AttnNoResidual`]).
+pub fn head_forward_variant<T: Real>(
+    l: &HeadLayout,
+    p: &[T],
+    m: &[T],
+    variant: HeadVariant,
+) -> (Vec<T>, Vec<T>) {
     let c = codes(l, p);
-    let a = forward_one(l, p, &c, m);
+    let a = forward_one(l, p, &c, m, variant);
     let h = a.layers.last().unwrap();
     let norm = norm(h);
     (h.iter().map(|&x| x / norm).collect(), a.probs)
@@ -422,7 +449,8 @@ struct Grads<T> {
 /// Mean stage-2 loss over a batch and its gradient with respect to every parameter.
 ///
 /// `ms [B, d]` instance features, `targets [B, d_lang]` unit CLIP features. Loss =
-/// mean(1 − cos(l, t)) + λ_ent · mean(entropy(P)).
+/// mean(1 − cos(l, t)) + λ_ent · mean(entropy(P)). The full head
+/// ([`head_loss_grad_variant`] with [`HeadVariant::Full`]).
 pub fn head_loss_grad<T: Real>(
     l: &HeadLayout,
     p: &[T],
@@ -433,13 +461,31 @@ pub fn head_loss_grad<T: Real>(
 where
     f64: From<T>,
 {
+    head_loss_grad_variant(l, p, ms, targets, loss, HeadVariant::Full)
+}
+
+/// [`head_loss_grad`] of an ablation variant (forward as in [`head_forward_variant`]); the
+/// entropy weight is `variant.lambda_ent(loss.lambda_ent)` (0 for
+/// [`HeadVariant::MlpOnly`] and [`HeadVariant::NoEntropy`]). With `MlpOnly` the codebooks
+/// and the k/v LayerNorms get zero gradient.
+pub fn head_loss_grad_variant<T: Real>(
+    l: &HeadLayout,
+    p: &[T],
+    ms: &[T],
+    targets: &[T],
+    loss: HeadLoss,
+    variant: HeadVariant,
+) -> (f64, Vec<T>)
+where
+    f64: From<T>,
+{
     let (d, n, dl) = (l.d, l.n_c, l.d_lang());
     let b = ms.len() / d;
     assert_eq!(targets.len(), b * dl, "targets must be [B, d_lang]");
     let c = codes(l, p);
     let z = T::of(0.0);
     let inv_b = T::of(1.0 / b.max(1) as f64);
-    let lam = T::of(loss.lambda_ent);
+    let lam = T::of(variant.lambda_ent(loss.lambda_ent));
     let new = || Grads {
         g: vec![z; l.len],
         dk: vec![z; n * d],
@@ -459,6 +505,7 @@ where
                 &targets[r.start * dl..r.end * dl],
                 inv_b,
                 lam,
+                variant,
                 &mut acc,
             );
             acc
@@ -525,6 +572,7 @@ fn backward_block<T: Real>(
     ts: &[T],
     inv_b: T,
     lam: T,
+    variant: HeadVariant,
     acc: &mut Grads<T>,
 ) where
     f64: From<T>,
@@ -533,7 +581,7 @@ fn backward_block<T: Real>(
     let z = T::of(0.0);
     let bs = ms.len() / d;
     let acts: Vec<Acts<T>> = (0..bs)
-        .map(|s| forward_one(l, p, c, &ms[s * d..(s + 1) * d]))
+        .map(|s| forward_one(l, p, c, &ms[s * d..(s + 1) * d], variant))
         .collect();
     let mut dys: Vec<Vec<T>> = Vec::with_capacity(bs);
     for (s, a) in acts.iter().enumerate() {
@@ -606,6 +654,7 @@ fn backward_block<T: Real>(
             &dys[s],
             inv_b,
             lam,
+            variant,
             acc,
         );
     }
@@ -622,12 +671,18 @@ fn attention_backward<T: Real>(
     da: &[T],
     inv_b: T,
     lam: T,
+    variant: HeadVariant,
     acc: &mut Grads<T>,
 ) {
     let (d, n) = (l.d, l.n_c);
     let z = T::of(0.0);
-    let mut dq = da.to_vec();
+    let mut dq = match variant {
+        HeadVariant::AttnNoResidual => vec![z; d],
+        _ => da.to_vec(),
+    };
     let mut dp = vec![z; n];
+    // MlpOnly: a = q, nothing flows into P, K or V.
+    let n = if variant == HeadVariant::MlpOnly { 0 } else { n };
     for j in 0..n {
         let mut s = z;
         for i in 0..d {
@@ -720,27 +775,69 @@ mod tests {
         (l, p, ms, t)
     }
 
-    /// Every parameter's gradient matches central differences (f64, h = 1e-6):
-    /// |analytic − numeric| ≤ 1e-6 + 1e-5·|numeric|.
+    const VARIANTS: [HeadVariant; 4] = [
+        HeadVariant::Full,
+        HeadVariant::MlpOnly,
+        HeadVariant::AttnNoResidual,
+        HeadVariant::NoEntropy,
+    ];
+
+    /// Every parameter's gradient matches central differences (f64, h = 1e-6), for every
+    /// head variant: |analytic − numeric| ≤ 1e-6 + 1e-5·|numeric|.
     #[test]
     fn gradient_matches_finite_differences() {
         let (l, p, ms, t) = small();
         let loss = HeadLoss { lambda_ent: 10.0 };
-        let (_, g) = head_loss_grad(&l, &p, &ms, &t, loss);
-        let h = 1e-6;
-        for i in 0..l.len {
-            let mut pp = p.clone();
-            pp[i] += h;
-            let lp = head_loss_grad(&l, &pp, &ms, &t, loss).0;
-            pp[i] -= 2.0 * h;
-            let lm = head_loss_grad(&l, &pp, &ms, &t, loss).0;
-            let num = (lp - lm) / (2.0 * h);
-            assert!(
-                (g[i] - num).abs() <= 1e-6 + 1e-5 * num.abs(),
-                "param {i}: analytic {} numeric {num}",
-                g[i]
-            );
+        for v in VARIANTS {
+            let (_, g) = head_loss_grad_variant(&l, &p, &ms, &t, loss, v);
+            let h = 1e-6;
+            for i in 0..l.len {
+                let mut pp = p.clone();
+                pp[i] += h;
+                let lp = head_loss_grad_variant(&l, &pp, &ms, &t, loss, v).0;
+                pp[i] -= 2.0 * h;
+                let lm = head_loss_grad_variant(&l, &pp, &ms, &t, loss, v).0;
+                let num = (lp - lm) / (2.0 * h);
+                assert!(
+                    (g[i] - num).abs() <= 1e-6 + 1e-5 * num.abs(),
+                    "{v:?} param {i}: analytic {} numeric {num}",
+                    g[i]
+                );
+            }
         }
+    }
+
+    /// The variants differ where they should: MlpOnly leaves the codebooks and the k/v
+    /// norms without gradient and ignores them in the forward; NoEntropy equals Full at
+    /// λ_ent = 0; Full with λ_ent = 0 equals NoEntropy with any λ_ent.
+    #[test]
+    fn variant_semantics() {
+        let (l, p, ms, t) = small();
+        let loss = HeadLoss { lambda_ent: 10.0 };
+        let (_, g) = head_loss_grad_variant(&l, &p, &ms, &t, loss, HeadVariant::MlpOnly);
+        for r in [
+            &l.codebook_ins,
+            &l.codebook_lang,
+            &l.k_norm[0],
+            &l.k_norm[1],
+            &l.v_norm[0],
+            &l.v_norm[1],
+        ] {
+            assert!(g[r.clone()].iter().all(|&x| x == 0.0));
+        }
+        let mut p2 = p.clone();
+        p2[l.codebook_lang.clone()].iter_mut().for_each(|x| *x += 1.0);
+        let a = head_forward_variant(&l, &p, &ms[..4], HeadVariant::MlpOnly).0;
+        let b = head_forward_variant(&l, &p2, &ms[..4], HeadVariant::MlpOnly).0;
+        assert_eq!(a, b);
+        let zero = HeadLoss { lambda_ent: 0.0 };
+        let (l0, g0) = head_loss_grad_variant(&l, &p, &ms, &t, zero, HeadVariant::Full);
+        let (l1, g1) = head_loss_grad_variant(&l, &p, &ms, &t, loss, HeadVariant::NoEntropy);
+        assert_eq!(l0, l1);
+        assert_eq!(g0, g1);
+        let (la, _) = head_loss_grad_variant(&l, &p, &ms, &t, loss, HeadVariant::Full);
+        let (lb, _) = head_loss_grad_variant(&l, &p, &ms, &t, loss, HeadVariant::AttnNoResidual);
+        assert!((la - lb).abs() > 1e-6);
     }
 
     /// Blocking does not change the result: a 70-sample batch (three blocks) equals the

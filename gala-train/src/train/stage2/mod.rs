@@ -6,6 +6,7 @@
 //! step on `1 − cos(L̂, L) + λ_ent · entropy(P)` (DESIGN §1).
 
 pub mod config;
+pub mod gpu;
 
 pub use config::{HeadVariant, Stage2Backend, Stage2Config};
 

@@ -1,0 +1,301 @@
+//! Stage 2's attention head on the GPU (`train::stage2::gpu`) against its CPU twin
+//! (`train::head`), for every head variant. GPU tests skip without a Vulkan device unless
+//! GALA_REQUIRE_VULKAN=1; the validation layer is on and any message fails.
+//!
+//! Tolerances (GPU f32 vs twin f32, measured on lavapipe and stated with margin):
+//! * loss: |gpu − cpu| ≤ 2e-6·(1 + |cpu|);
+//! * gradient, per tensor (q_proj.weight, …, lift.2.bias):
+//!   |gpu − cpu| ≤ 1e-5·max|cpu over the tensor| + 1e-5·|cpu| + 1e-6·max|cpu| (the last
+//!   for `k_norm.bias`, whose exact gradient is zero);
+//! * finite differences of the GPU loss (f32, central, h = 1e-2·max(1, |p|)) on the
+//!   largest-gradient parameter of each tensor: |fd − g| ≤ 5e-2·|g| + 2e-5;
+//! * Adam: params, m, v after three steps within 1e-6·(1 + |cpu|) of the twin's `Adam`
+//!   applied to the GPU's gradients;
+//! * training: 30 steps on the same batches, |loss_gpu − loss_cpu| ≤ 2e-3 at every step
+//!   and both fall by at least 20 %.
+
+use gala_train::gpu::{self, Context};
+use gala_train::train::head::{
+    head_forward_variant, head_loss_grad_variant, Adam, HeadLayout, HeadLoss,
+};
+use gala_train::train::stage2::gpu::{GpuHead, GpuHeadOptions};
+use gala_train::train::stage2::HeadVariant;
+
+mod common;
+use common::Rng;
+
+const VARIANTS: [HeadVariant; 4] = [
+    HeadVariant::Full,
+    HeadVariant::MlpOnly,
+    HeadVariant::AttnNoResidual,
+    HeadVariant::NoEntropy,
+];
+
+const LAMBDA: f64 = 10.0;
+
+fn opts(variant: HeadVariant) -> GpuHeadOptions {
+    GpuHeadOptions {
+        lr: 1e-3,
+        lambda_ent: LAMBDA,
+        variant,
+        ..Default::default()
+    }
+}
+
+/// Initial parameters with the LayerNorm affines and biases perturbed (so their gradients
+/// are not trivially symmetric), `b` random features and unit targets.
+fn problem(l: &HeadLayout, seed: u64, b: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let mut p = l.init(seed);
+    for (i, x) in p.iter_mut().enumerate() {
+        *x += 0.05 * (i as f32 * 0.37).sin();
+    }
+    let mut rng = Rng(seed * 7 + 1);
+    let ms: Vec<f32> = (0..b * l.d).map(|_| rng.range(-1.5, 1.5)).collect();
+    let dl = l.d_lang();
+    let mut ts: Vec<f32> = (0..b * dl).map(|_| rng.range(-1.0, 1.0)).collect();
+    for row in ts.chunks_mut(dl) {
+        let n = row.iter().map(|x| x * x).sum::<f32>().sqrt();
+        row.iter_mut().for_each(|x| *x /= n);
+    }
+    (p, ms, ts)
+}
+
+/// Largest |gpu − cpu| / max|cpu| per tensor; panics past 1e-5·max|cpu| + 1e-5·|cpu| +
+/// 1e-6·max|cpu over all parameters| (the floor is for `k_norm.bias`, whose exact gradient
+/// is zero — softmax is shift-invariant — so both sides hold rounding noise only).
+fn assert_grads_close(what: &str, l: &HeadLayout, gpu: &[f32], cpu: &[f32]) -> f32 {
+    let global = cpu.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let mut worst = 0f32;
+    for (name, _, r) in l.tensors() {
+        let (g, c) = (&gpu[r.clone()], &cpu[r]);
+        let scale = c.iter().fold(0f32, |m, v| m.max(v.abs()));
+        for (i, (&a, &b)) in g.iter().zip(c).enumerate() {
+            let e = (a - b).abs();
+            assert!(
+                e <= 1e-5 * scale + 1e-5 * b.abs() + 1e-6 * global && a.is_finite(),
+                "{what} {name}[{i}]: gpu {a} cpu {b} (tensor max {scale})"
+            );
+            if scale > 1e-3 * global {
+                worst = worst.max(e / scale);
+            }
+        }
+    }
+    worst
+}
+
+fn check_against_twin(ctx: &Context, l: &HeadLayout, b: usize, seed: u64, micro: Option<u32>) {
+    let (p, ms, ts) = problem(l, seed, b);
+    for v in VARIANTS {
+        let mut head = GpuHead::new(ctx, l, &p, opts(v)).unwrap();
+        if let Some(m) = micro {
+            head.set_micro_batch(m);
+        }
+        let s = head.loss_grad(ctx, &ms, &ts).unwrap();
+        let g = head.grads(ctx).unwrap();
+        let (loss, gc) =
+            head_loss_grad_variant(l, &p, &ms, &ts, HeadLoss { lambda_ent: LAMBDA }, v);
+        let le = (s.loss - loss).abs();
+        let worst = assert_grads_close(&format!("{v:?} B={b}"), l, &g, &gc);
+        eprintln!(
+            "{v:?} widths {:?} B={b} micro {:?}: loss gpu {} cpu {loss} (|Δ| {le:.2e}), \
+             worst gradient error {worst:.2e} of the tensor max",
+            l.widths,
+            head.micro_batch(),
+            s.loss
+        );
+        assert!(le <= 2e-6 * (1.0 + loss.abs()), "{v:?}: loss {} vs {loss}", s.loss);
+        if v == HeadVariant::MlpOnly {
+            for r in [&l.codebook_ins, &l.codebook_lang, &l.k_norm[0], &l.v_norm[1]] {
+                assert!(g[r.clone()].iter().all(|&x| x == 0.0));
+            }
+        }
+    }
+}
+
+#[test]
+fn loss_and_gradient_match_twin_small_head() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let l = HeadLayout::new(5, 7, &[5, 9, 11, 6]).unwrap();
+    for b in [1, 37, 203] {
+        check_against_twin(&ctx, &l, b, 3, None);
+    }
+    // Micro-batches (several passes in one submission, reductions accumulated).
+    check_against_twin(&ctx, &l, 203, 3, Some(50));
+    gpu::assert_clean(&ctx);
+}
+
+#[test]
+fn loss_and_gradient_match_twin_default_head() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let l = HeadLayout::new(16, 64, &[16, 128, 256, 512]).unwrap();
+    check_against_twin(&ctx, &l, 333, 5, None);
+    check_against_twin(&ctx, &l, 333, 5, Some(128));
+    gpu::assert_clean(&ctx);
+}
+
+/// Central differences of the GPU loss itself (f32) on the largest-gradient parameter
+/// of every tensor.
+#[test]
+fn gpu_loss_finite_differences() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    for (l, b) in [
+        (HeadLayout::new(5, 7, &[5, 9, 11, 6]).unwrap(), 23),
+        (HeadLayout::new(16, 64, &[16, 128, 256, 512]).unwrap(), 41),
+    ] {
+        let (p, ms, ts) = problem(&l, 9, b);
+        for v in VARIANTS {
+            let mut head = GpuHead::new(&ctx, &l, &p, opts(v)).unwrap();
+            head.loss_grad(&ctx, &ms, &ts).unwrap();
+            let g = head.grads(&ctx).unwrap();
+            let mut worst = 0f32;
+            for (name, _, r) in l.tensors() {
+                let i = r
+                    .clone()
+                    .max_by(|&a, &b| g[a].abs().total_cmp(&g[b].abs()))
+                    .unwrap();
+                if g[i] == 0.0 {
+                    continue; // MlpOnly's codebooks and k/v norms
+                }
+                let h = 1e-2 * p[i].abs().max(1.0);
+                let mut pp = p.clone();
+                pp[i] = p[i] + h;
+                head.set_params(&ctx, &pp).unwrap();
+                let lp = head.loss_grad(&ctx, &ms, &ts).unwrap().loss;
+                pp[i] = p[i] - h;
+                head.set_params(&ctx, &pp).unwrap();
+                let lm = head.loss_grad(&ctx, &ms, &ts).unwrap().loss;
+                let fd = ((lp - lm) / (2.0 * h as f64)) as f32;
+                let e = (fd - g[i]).abs();
+                assert!(
+                    e <= 5e-2 * g[i].abs() + 2e-5,
+                    "{v:?} {name}[{}]: fd {fd} gpu {}",
+                    i - r.start,
+                    g[i]
+                );
+                worst = worst.max(e / g[i].abs());
+            }
+            eprintln!(
+                "{v:?} widths {:?}: worst |fd − g|/|g| {worst:.2e}",
+                l.widths
+            );
+        }
+    }
+    gpu::assert_clean(&ctx);
+}
+
+/// Three GPU steps equal the twin's `Adam` applied to the GPU's gradients.
+#[test]
+fn adam_matches_twin() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let l = HeadLayout::new(16, 64, &[16, 128, 256, 512]).unwrap();
+    let (p, ms, ts) = problem(&l, 4, 100);
+    let mut head = GpuHead::new(&ctx, &l, &p, opts(HeadVariant::Full)).unwrap();
+    let mut cpu = p.clone();
+    let mut opt = Adam::new(l.len, 1e-3);
+    for _ in 0..3 {
+        head.step(&ctx, &ms, &ts).unwrap();
+        let g = head.grads(&ctx).unwrap();
+        opt.step(&mut cpu, &g);
+    }
+    let gp = head.params(&ctx).unwrap();
+    let mut worst = 0f32;
+    for (i, (&a, &b)) in gp.iter().zip(&cpu).enumerate() {
+        let e = (a - b).abs() / (1.0 + b.abs());
+        assert!(e <= 1e-6, "param {i}: gpu {a} cpu {b}");
+        worst = worst.max(e);
+    }
+    eprintln!("Adam after 3 steps: worst |Δp|/(1+|p|) {worst:.2e}");
+    // Resetting moments zeroes exactly the given rows.
+    let r = l.codebook_ins.start..l.codebook_ins.start + 16;
+    head.reset_adam_rows(&ctx, std::slice::from_ref(&r)).unwrap();
+    let (m, v) = head.adam_moments(&ctx).unwrap();
+    assert!(m[r.clone()].iter().chain(&v[r.clone()]).all(|&x| x == 0.0));
+    assert!(m[r.end..r.end + 16].iter().any(|&x| x != 0.0));
+    gpu::assert_clean(&ctx);
+}
+
+/// Training from the uploaded pool (device gathers) follows the twin on the same batches,
+/// and the usage counts equal the twin's argmax counts.
+#[test]
+fn pool_training_follows_twin() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let l = HeadLayout::new(16, 16, &[16, 32, 24]).unwrap();
+    let (dl, rows, pixels) = (24usize, 6usize, 500usize);
+    let mut rng = Rng(17);
+    let centers: Vec<f32> = (0..rows * 16).map(|_| rng.range(-1.0, 1.0)).collect();
+    let table: Vec<f32> = (0..rows * dl).map(|_| rng.range(-1.0, 1.0)).collect();
+    let mut unit = table.clone();
+    for row in unit.chunks_mut(dl) {
+        let n = row.iter().map(|x| x * x).sum::<f32>().sqrt();
+        row.iter_mut().for_each(|x| *x /= n);
+    }
+    let pixel_row: Vec<u32> = (0..pixels).map(|i| (i % rows) as u32).collect();
+    let pool: Vec<f32> = (0..pixels * 16)
+        .map(|k| centers[pixel_row[k / 16] as usize * 16 + k % 16] + 0.1 * rng.range(-1.0, 1.0))
+        .collect();
+    for v in VARIANTS {
+        let p = l.init(2);
+        let o = GpuHeadOptions { lr: 1e-2, ..opts(v) };
+        let mut head = GpuHead::new(&ctx, &l, &p, o).unwrap();
+        head.set_data(&ctx, &pool, &pixel_row, &table).unwrap();
+        let mut cpu = p.clone();
+        let mut opt = Adam::new(l.len, 1e-2);
+        let mut rng = Rng(5);
+        let (mut first, mut last) = (None, (0.0, 0.0));
+        for step in 0..30 {
+            let idx: Vec<u32> = (0..77).map(|_| rng.next_u32() % pixels as u32).collect();
+            let mut ms = Vec::new();
+            let mut ts = Vec::new();
+            for &i in &idx {
+                ms.extend_from_slice(&pool[i as usize * 16..(i as usize + 1) * 16]);
+                let r = pixel_row[i as usize] as usize;
+                ts.extend_from_slice(&unit[r * dl..(r + 1) * dl]);
+            }
+            if step == 0 {
+                head.reset_usage(&ctx).unwrap();
+            }
+            let s = head.step_pool(&ctx, &idx).unwrap();
+            if step == 0 {
+                let mut counts = vec![0u32; l.n_c];
+                for m in ms.chunks(16) {
+                    let (_, probs) = head_forward_variant(&l, &cpu, m, v);
+                    let best = (0..l.n_c)
+                        .max_by(|&a, &b| probs[a].total_cmp(&probs[b]).then(b.cmp(&a)))
+                        .unwrap();
+                    counts[best] += 1;
+                }
+                assert_eq!(head.usage(&ctx).unwrap(), counts, "{v:?} usage");
+            }
+            let (lc, g) = head_loss_grad_variant(
+                &l,
+                &cpu,
+                &ms,
+                &ts,
+                HeadLoss { lambda_ent: LAMBDA },
+                v,
+            );
+            opt.step(&mut cpu, &g);
+            assert!(
+                (s.loss - lc).abs() <= 2e-3,
+                "{v:?} step {step}: gpu {} cpu {lc}",
+                s.loss
+            );
+            first.get_or_insert((s.loss, lc));
+            last = (s.loss, lc);
+        }
+        let first = first.unwrap();
+        eprintln!("{v:?}: loss gpu {} → {}, cpu {} → {}", first.0, last.0, first.1, last.1);
+        assert!(last.0 < 0.8 * first.0 && last.1 < 0.8 * first.1, "{v:?}: {first:?} → {last:?}");
+    }
+    gpu::assert_clean(&ctx);
+}
