@@ -7,8 +7,11 @@
 //! * gradient, per tensor (q_proj.weight, …, lift.2.bias):
 //!   |gpu − cpu| ≤ 1e-5·max|cpu over the tensor| + 1e-5·|cpu| + 1e-6·max|cpu| (the last
 //!   for `k_norm.bias`, whose exact gradient is zero);
-//! * finite differences of the GPU loss (f32, central, h = 1e-2·max(1, |p|)) on the
-//!   largest-gradient parameter of each tensor: |fd − g| ≤ 5e-2·|g| + 2e-5;
+//! * finite differences of the GPU loss (f32, central, h = 1e-3·max(1, |p|)) on the
+//!   largest-gradient parameter of each tensor: |fd − g| ≤ 2e-2·|g| + 4·ε_f32·(1 + |L|)/(2h)
+//!   (the second term is the f32 rounding of the loss L; with λ_ent = 10 the loss is ~37, so
+//!   for Full/AttnNoResidual it is ~9e-3 and dominates the MLP tensors' check, which the
+//!   MlpOnly/NoEntropy runs (L ≈ 1, noise ~5e-4) then check within 2–3 %);
 //! * Adam: params, m, v after three steps within 1e-6·(1 + |cpu|) of the twin's `Adam`
 //!   applied to the GPU's gradients;
 //! * training: 30 steps on the same batches, |loss_gpu − loss_cpu| ≤ 2e-3 at every step
@@ -103,9 +106,18 @@ fn check_against_twin(ctx: &Context, l: &HeadLayout, b: usize, seed: u64, micro:
             head.micro_batch(),
             s.loss
         );
-        assert!(le <= 2e-6 * (1.0 + loss.abs()), "{v:?}: loss {} vs {loss}", s.loss);
+        assert!(
+            le <= 2e-6 * (1.0 + loss.abs()),
+            "{v:?}: loss {} vs {loss}",
+            s.loss
+        );
         if v == HeadVariant::MlpOnly {
-            for r in [&l.codebook_ins, &l.codebook_lang, &l.k_norm[0], &l.v_norm[1]] {
+            for r in [
+                &l.codebook_ins,
+                &l.codebook_lang,
+                &l.k_norm[0],
+                &l.v_norm[1],
+            ] {
                 assert!(g[r.clone()].iter().all(|&x| x == 0.0));
             }
         }
@@ -151,7 +163,7 @@ fn gpu_loss_finite_differences() {
         let (p, ms, ts) = problem(&l, 9, b);
         for v in VARIANTS {
             let mut head = GpuHead::new(&ctx, &l, &p, opts(v)).unwrap();
-            head.loss_grad(&ctx, &ms, &ts).unwrap();
+            let l0 = head.loss_grad(&ctx, &ms, &ts).unwrap().loss as f32;
             let g = head.grads(&ctx).unwrap();
             let mut worst = 0f32;
             for (name, _, r) in l.tensors() {
@@ -162,7 +174,7 @@ fn gpu_loss_finite_differences() {
                 if g[i] == 0.0 {
                     continue; // MlpOnly's codebooks and k/v norms
                 }
-                let h = 1e-2 * p[i].abs().max(1.0);
+                let h = 1e-3 * p[i].abs().max(1.0);
                 let mut pp = p.clone();
                 pp[i] = p[i] + h;
                 head.set_params(&ctx, &pp).unwrap();
@@ -172,16 +184,19 @@ fn gpu_loss_finite_differences() {
                 let lm = head.loss_grad(&ctx, &ms, &ts).unwrap().loss;
                 let fd = ((lp - lm) / (2.0 * h as f64)) as f32;
                 let e = (fd - g[i]).abs();
+                // f32 loss rounding, ~4 ulps of the loss over 2h.
+                let noise = 4.0 * f32::EPSILON * (1.0 + l0.abs()) / (2.0 * h);
+                eprintln!("  {v:?} {name}: g {} fd {fd} noise {noise:.1e}", g[i]);
                 assert!(
-                    e <= 5e-2 * g[i].abs() + 2e-5,
-                    "{v:?} {name}[{}]: fd {fd} gpu {}",
+                    e <= 2e-2 * g[i].abs() + noise,
+                    "{v:?} {name}[{}]: fd {fd} gpu {} (noise {noise:e})",
                     i - r.start,
                     g[i]
                 );
-                worst = worst.max(e / g[i].abs());
+                worst = worst.max(e / (2e-2 * g[i].abs() + noise));
             }
             eprintln!(
-                "{v:?} widths {:?}: worst |fd − g|/|g| {worst:.2e}",
+                "{v:?} widths {:?}: worst |fd − g| / tolerance {worst:.2}",
                 l.widths
             );
         }
@@ -215,7 +230,8 @@ fn adam_matches_twin() {
     eprintln!("Adam after 3 steps: worst |Δp|/(1+|p|) {worst:.2e}");
     // Resetting moments zeroes exactly the given rows.
     let r = l.codebook_ins.start..l.codebook_ins.start + 16;
-    head.reset_adam_rows(&ctx, std::slice::from_ref(&r)).unwrap();
+    head.reset_adam_rows(&ctx, std::slice::from_ref(&r))
+        .unwrap();
     let (m, v) = head.adam_moments(&ctx).unwrap();
     assert!(m[r.clone()].iter().chain(&v[r.clone()]).all(|&x| x == 0.0));
     assert!(m[r.end..r.end + 16].iter().any(|&x| x != 0.0));
@@ -245,7 +261,10 @@ fn pool_training_follows_twin() {
         .collect();
     for v in VARIANTS {
         let p = l.init(2);
-        let o = GpuHeadOptions { lr: 1e-2, ..opts(v) };
+        let o = GpuHeadOptions {
+            lr: 1e-2,
+            ..opts(v)
+        };
         let mut head = GpuHead::new(&ctx, &l, &p, o).unwrap();
         head.set_data(&ctx, &pool, &pixel_row, &table).unwrap();
         let mut cpu = p.clone();
@@ -276,14 +295,8 @@ fn pool_training_follows_twin() {
                 }
                 assert_eq!(head.usage(&ctx).unwrap(), counts, "{v:?} usage");
             }
-            let (lc, g) = head_loss_grad_variant(
-                &l,
-                &cpu,
-                &ms,
-                &ts,
-                HeadLoss { lambda_ent: LAMBDA },
-                v,
-            );
+            let (lc, g) =
+                head_loss_grad_variant(&l, &cpu, &ms, &ts, HeadLoss { lambda_ent: LAMBDA }, v);
             opt.step(&mut cpu, &g);
             assert!(
                 (s.loss - lc).abs() <= 2e-3,
@@ -294,8 +307,14 @@ fn pool_training_follows_twin() {
             last = (s.loss, lc);
         }
         let first = first.unwrap();
-        eprintln!("{v:?}: loss gpu {} → {}, cpu {} → {}", first.0, last.0, first.1, last.1);
-        assert!(last.0 < 0.8 * first.0 && last.1 < 0.8 * first.1, "{v:?}: {first:?} → {last:?}");
+        eprintln!(
+            "{v:?}: loss gpu {} → {}, cpu {} → {}",
+            first.0, last.0, first.1, last.1
+        );
+        assert!(
+            last.0 < 0.8 * first.0 && last.1 < 0.8 * first.1,
+            "{v:?}: {first:?} → {last:?}"
+        );
     }
     gpu::assert_clean(&ctx);
 }

@@ -682,7 +682,11 @@ fn attention_backward<T: Real>(
     };
     let mut dp = vec![z; n];
     // MlpOnly: a = q, nothing flows into P, K or V.
-    let n = if variant == HeadVariant::MlpOnly { 0 } else { n };
+    let n = if variant == HeadVariant::MlpOnly {
+        0
+    } else {
+        n
+    };
     for j in 0..n {
         let mut s = z;
         for i in 0..d {
@@ -826,7 +830,9 @@ mod tests {
             assert!(g[r.clone()].iter().all(|&x| x == 0.0));
         }
         let mut p2 = p.clone();
-        p2[l.codebook_lang.clone()].iter_mut().for_each(|x| *x += 1.0);
+        p2[l.codebook_lang.clone()]
+            .iter_mut()
+            .for_each(|x| *x += 1.0);
         let a = head_forward_variant(&l, &p, &ms[..4], HeadVariant::MlpOnly).0;
         let b = head_forward_variant(&l, &p2, &ms[..4], HeadVariant::MlpOnly).0;
         assert_eq!(a, b);

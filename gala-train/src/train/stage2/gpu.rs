@@ -252,6 +252,7 @@ pub struct GpuHead {
     max_micro: u32,
     step: u32,
     device_ms: Option<f64>,
+    timings: gpu::Timings,
 }
 
 impl GpuHead {
@@ -286,11 +287,18 @@ impl GpuHead {
         // ops' Mlp reads its layers (W [out][in] then b, layer after layer).
         for (layer, r) in mlp.layers().iter().zip(&l.lift) {
             if layer.w_off as usize != r[0].start || layer.b_off as usize != r[1].start {
-                return Err(Error::invalid("GPU head: lift layout differs from the MLP's"));
+                return Err(Error::invalid(
+                    "GPU head: lift layout differs from the MLP's",
+                ));
             }
         }
         // The largest micro-batch whose weight-gradient scratch fits one binding.
-        let widest = mlp.layers().iter().map(|x| x.param_count()).max().unwrap_or(1) as u64;
+        let widest = mlp
+            .layers()
+            .iter()
+            .map(|x| x.param_count())
+            .max()
+            .unwrap_or(1) as u64;
         let limit = ctx.info().max_storage_buffer_range;
         let chunks = (limit / (4 * widest)).clamp(1, 1024);
         let micro = ((chunks * 64) as u32).min(MAX_MICRO);
@@ -314,6 +322,7 @@ impl GpuHead {
             max_micro: micro,
             step: 0,
             device_ms: None,
+            timings: gpu::Timings::default(),
         })
     }
 
@@ -353,6 +362,21 @@ impl GpuHead {
     /// without timestamp support).
     pub fn last_device_ms(&self) -> Option<f64> {
         self.device_ms
+    }
+
+    /// Device time per phase of the last submission, summed over micro-batches:
+    /// `(phase, ms)` for codes, attention, mlp forward, loss, mlp backward, attention
+    /// backward, reductions, codes backward, adam (empty without timestamp support).
+    pub fn last_phases(&self) -> Vec<(String, f64)> {
+        let mut out: Vec<(String, f64)> = Vec::new();
+        for w in self.timings.marks.windows(2) {
+            let ms = w[1].1 - w[0].1;
+            match out.iter_mut().find(|(n, _)| *n == w[1].0) {
+                Some(e) => e.1 += ms,
+                None => out.push((w[1].0.clone(), ms)),
+            }
+        }
+        out
     }
 
     /// Downloads the flat parameter vector `[layout.len]` (the [`HeadLayout`] order).
@@ -595,7 +619,8 @@ impl GpuHead {
         rec.timestamp("start");
         self.record(&mut rec, batch, direct, adam)?;
         rec.timestamp("end");
-        self.device_ms = rec.submit_wait()?.between("start", "end");
+        self.timings = rec.submit_wait()?;
+        self.device_ms = self.timings.between("start", "end");
         let s = self.stats.read_range(ctx, 0, 3)?;
         Ok(HeadStats {
             loss: s[0] as f64,
@@ -642,6 +667,7 @@ impl GpuHead {
         if !attend {
             rec.fill(&self.dkv, 0);
         }
+        rec.timestamp("codes");
         let mut base = 0u32;
         while base < batch {
             let micro = (batch - base).min(self.micro);
@@ -665,8 +691,10 @@ impl GpuHead {
                 &p,
                 gpu::groups_for(micro, WG),
             )?;
+            rec.timestamp("attention");
             self.mlp
                 .record_forward(rec, &self.params, &bt.a, &bt.ws, micro)?;
+            rec.timestamp("mlp forward");
             let lbind = [
                 bt.ws.output().bind(),
                 data.table.bind(),
@@ -679,6 +707,7 @@ impl GpuHead {
             ];
             rec.dispatch(&loss, &lbind, &p, gpu::groups_for(micro, WG))?;
             rec.dispatch(&total, &lbind, &p, [1, 1, 1])?;
+            rec.timestamp("loss");
             if acc {
                 // The MLP backward adds into dx when accumulating.
                 rec.fill(&bt.da, 0);
@@ -694,6 +723,7 @@ impl GpuHead {
                 micro,
                 acc,
             )?;
+            rec.timestamp("mlp backward");
             rec.dispatch(
                 &attn_bwd,
                 &[
@@ -710,6 +740,7 @@ impl GpuHead {
                 &p,
                 gpu::groups_for(micro, WG),
             )?;
+            rec.timestamp("attention backward");
             if attend {
                 for (t, x, dy) in [(0, &bt.q, &bt.ds), (1, &bt.da, &bt.probs)] {
                     let layer = code_linear(l, t);
@@ -760,6 +791,7 @@ impl GpuHead {
                 &p,
                 gpu::groups_for(n, WG),
             )?;
+            rec.timestamp("reductions");
             base += micro;
         }
         let cbind = [
@@ -770,6 +802,7 @@ impl GpuHead {
         ];
         rec.dispatch(&rows_bwd, &cbind, &p0, gpu::groups_for(2 * n, WG))?;
         rec.dispatch(&aff_bwd, &cbind, &p0, gpu::groups_for(2 * d, WG))?;
+        rec.timestamp("codes backward");
         if adam {
             self.adam.record_step(
                 rec,
@@ -781,6 +814,7 @@ impl GpuHead {
                 self.step,
                 &self.opts.adam,
             )?;
+            rec.timestamp("adam");
         }
         Ok(())
     }
@@ -889,7 +923,9 @@ pub fn bench_stage2(ctx: &Context, batches: &[u32], iters: u32) -> Result<Vec<St
             memory: ctx.memory_used(),
         };
         eprintln!(
-            "stage-2 step, head 16→128→256→512 / 64 codes, B={b}: GPU {:.1} ms (device {:.1}),              CPU twin {:.1} ms ({} threads), CPU/GPU {:.2}; device memory {:.1} MiB live,              {:.1} MiB peak",
+            "stage-2 step, head 16→128→256→512 / 64 codes, B={b}: GPU {:.1} ms (device {:.1}), \
+             CPU twin {:.1} ms ({} threads), CPU/GPU {:.2}; device memory {:.1} MiB live, \
+             {:.1} MiB peak",
             t.gpu_ms,
             t.gpu_device_ms,
             t.cpu_ms,
@@ -898,6 +934,12 @@ pub fn bench_stage2(ctx: &Context, batches: &[u32], iters: u32) -> Result<Vec<St
             t.memory.0 as f64 / 1048576.0,
             t.memory.1 as f64 / 1048576.0
         );
+        let phases: Vec<String> = head
+            .last_phases()
+            .iter()
+            .map(|(n, ms)| format!("{n} {ms:.1}"))
+            .collect();
+        eprintln!("  GPU phases of the last step (ms): {}", phases.join(", "));
         out.push(t);
     }
     Ok(out)
