@@ -1,6 +1,7 @@
 // Attention-head forward up to the MLP input (train/stage2/gpu.rs; CPU twin
 // train::head::head_forward_variant), one invocation per sample b:
-//   m = pool[index[b]]                       (gathered on the device; stored for dW_q)
+//   m = pool[index[base + b]]                (gathered on the device, f32 or f16; stored
+//                                            for dW_q)
 //   q = LN_q(W_q·m + b_q)                    (q, q̂ and 1/σ stored for the backward)
 //   P = softmax(q·Kᵀ / √d)                   (stored; also its entropy and argmax)
 //   a = P·V + q | q | P·V                    (pc.variant), the MLP input
@@ -11,7 +12,7 @@
 
 @group(0) @binding(0) var<storage, read> params: array<f32>;
 @group(0) @binding(1) var<storage, read> codes: array<f32>;
-@group(0) @binding(2) var<storage, read> pool: array<f32>;        // [P][d]
+@group(0) @binding(2) var<storage, read> pool: array<u32>;        // [P][d] f32 bits or f16 pairs
 @group(0) @binding(3) var<storage, read> index: array<u32>;       // [base + b]: rows of pool
 @group(0) @binding(4) var<storage, read_write> m: array<f32>;     // [B][d]
 @group(0) @binding(5) var<storage, read_write> q: array<f32>;     // [B][d]
@@ -31,8 +32,19 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let src = index[pc.base + b] * d;
     let row = b * d;
     var mv: array<f32, MAXD>;
+    if pc.pool_f16 != 0u {
+        // d is even here: row r's pair k sits in word r·d/2 + k.
+        for (var i = 0u; i < d; i += 2u) {
+            let two = unpack2x16float(pool[(src + i) / 2u]);
+            mv[i] = two.x;
+            mv[i + 1u] = two.y;
+        }
+    } else {
+        for (var i = 0u; i < d; i++) {
+            mv[i] = bitcast<f32>(pool[src + i]);
+        }
+    }
     for (var i = 0u; i < d; i++) {
-        mv[i] = pool[src + i];
         m[row + i] = mv[i];
     }
     var zq: array<f32, MAXD>;

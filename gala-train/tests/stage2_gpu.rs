@@ -318,3 +318,50 @@ fn pool_training_follows_twin() {
     }
     gpu::assert_clean(&ctx);
 }
+
+/// An f16 pool gives the twin's loss and gradient on the f16-rounded features.
+#[test]
+fn f16_pool_matches_twin_on_rounded_features() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let l = HeadLayout::new(16, 64, &[16, 128, 256, 512]).unwrap();
+    let (p, pool, ts) = problem(&l, 12, 300);
+    let pixel_row: Vec<u32> = (0..300).collect();
+    let mut rng = Rng(3);
+    let idx: Vec<u32> = (0..150).map(|_| rng.next_u32() % 300).collect();
+    let rounded: Vec<f32> = pool
+        .iter()
+        .map(|&x| half::f16::from_f32(x).to_f32())
+        .collect();
+    let (mut ms, mut tt) = (Vec::new(), Vec::new());
+    for &i in &idx {
+        let i = i as usize;
+        ms.extend_from_slice(&rounded[i * 16..(i + 1) * 16]);
+        tt.extend_from_slice(&ts[i * 512..(i + 1) * 512]);
+    }
+    let mut head = GpuHead::new(&ctx, &l, &p, opts(HeadVariant::Full)).unwrap();
+    head.set_data_with(&ctx, &pool, &pixel_row, &ts, true)
+        .unwrap();
+    let s = head.loss_grad_pool(&ctx, &idx).unwrap();
+    let g = head.grads(&ctx).unwrap();
+    let (loss, gc) = head_loss_grad_variant(
+        &l,
+        &p,
+        &ms,
+        &tt,
+        HeadLoss { lambda_ent: LAMBDA },
+        HeadVariant::Full,
+    );
+    assert!(
+        (s.loss - loss).abs() <= 2e-6 * (1.0 + loss.abs()),
+        "{} vs {loss}",
+        s.loss
+    );
+    let worst = assert_grads_close("f16 pool", &l, &g, &gc);
+    eprintln!(
+        "f16 pool: loss |Δ| {:.2e}, worst gradient error {worst:.2e}",
+        (s.loss - loss).abs()
+    );
+    gpu::assert_clean(&ctx);
+}

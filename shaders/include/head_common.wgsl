@@ -22,6 +22,7 @@ struct Params {
     c_lang: u32,         // codebook_lang [n_c][d]
     rows_per_chunk: u32, // two-pass reductions: rows per chunk
     chunks: u32,         // number of chunks
+    pool_f16: u32,       // 1: the pool holds f16 pairs packed in u32 words, 0: f32 bits
 }
 
 var<immediate> pc: Params;

@@ -81,6 +81,7 @@ struct HeadParams {
     c_lang: u32,
     rows_per_chunk: u32,
     chunks: u32,
+    pool_f16: u32,
 }
 
 /// Push constants of `shaders/head_affine_grad.wgsl`.
@@ -141,7 +142,9 @@ pub struct HeadStats {
 
 /// Pool, pixel → table row map and table on the device.
 struct Data {
-    pool: Buffer<f32>,
+    /// `[P][d]` f32 bits, or f16 pairs packed two to a word (`f16`).
+    pool: Buffer<u32>,
+    f16: bool,
     pixel_row: Buffer<u32>,
     table: Buffer<f32>,
     pixels: usize,
@@ -441,14 +444,29 @@ impl GpuHead {
     }
 
     /// Uploads the sampling pool once: `pool [P, d]` instance features of the masked
-    /// pixels, `pixel_row [P]` the table row of each, `table [N, d_lang]` CLIP features
-    /// (each row normalised here; zero rows stay zero).
+    /// pixels (stored as f32), `pixel_row [P]` the table row of each, `table [N, d_lang]`
+    /// CLIP features (each row normalised here; zero rows stay zero).
     pub fn set_data(
         &mut self,
         ctx: &Context,
         pool: &[f32],
         pixel_row: &[u32],
         table: &[f32],
+    ) -> Result<()> {
+        self.set_data_with(ctx, pool, pixel_row, table, false)
+    }
+
+    /// [`GpuHead::set_data`] with the pool stored as f16 when `as_f16` (even `d` only): half
+    /// the memory (a binding holds 4.2M pixels of 16 features instead of 2.1M on lavapipe),
+    /// features rounded to f16 — the twin then sees the rounded values
+    /// ([`half::f16`] round-to-nearest-even, as `unpack2x16float` reads them back).
+    pub fn set_data_with(
+        &mut self,
+        ctx: &Context,
+        pool: &[f32],
+        pixel_row: &[u32],
+        table: &[f32],
+        as_f16: bool,
     ) -> Result<()> {
         let (d, dl) = (self.layout.d, self.layout.d_lang());
         let p = pixel_row.len();
@@ -473,8 +491,40 @@ impl GpuHead {
                 row.iter_mut().for_each(|x| *x /= n);
             }
         }
+        if as_f16 && d % 2 != 0 {
+            return Err(Error::invalid(format!(
+                "GPU head: an f16 pool needs an even d_ins (got {d})"
+            )));
+        }
+        let words: Vec<u32> = if as_f16 {
+            pool.chunks(2)
+                .map(|w| {
+                    let lo = half::f16::from_f32(w[0]).to_bits() as u32;
+                    let hi = half::f16::from_f32(w[1]).to_bits() as u32;
+                    lo | hi << 16
+                })
+                .collect()
+        } else {
+            pool.iter().map(|x| x.to_bits()).collect()
+        };
+        let limit = ctx.info().max_storage_buffer_range;
+        if words.len() as u64 * 4 > limit {
+            return Err(Error::invalid(format!(
+                "GPU head: a pool of {p} pixels × {d} {} is {} MiB, past this device's \
+                 {} MiB binding limit{}",
+                if as_f16 { "f16" } else { "f32" },
+                (words.len() * 4) >> 20,
+                limit >> 20,
+                if as_f16 {
+                    ""
+                } else {
+                    "; store it as f16 (set_data_with)"
+                }
+            )));
+        }
         self.data = Some(Data {
-            pool: ctx.upload(pool)?,
+            pool: ctx.upload(&words)?,
+            f16: as_f16,
             pixel_row: ctx.upload(pixel_row)?,
             table: ctx.upload(&t)?,
             pixels: p,
@@ -545,13 +595,14 @@ impl GpuHead {
             let ident: Vec<u32> = (0..cap as u32).collect();
             self.direct = Some(Data {
                 pool: ctx.buffer_uninit(cap * d)?,
+                f16: false,
                 pixel_row: ctx.upload(&ident)?,
                 table: ctx.buffer_uninit(cap * dl)?,
                 pixels: cap,
             });
         }
         let x = self.direct.as_ref().expect("direct buffers");
-        x.pool.write(ctx, ms)?;
+        x.pool.write(ctx, bytemuck::cast_slice(ms))?;
         x.table.write(ctx, targets)?;
         let ident: Vec<u32> = (0..b as u32).collect();
         self.upload_index(ctx, &ident)?;
@@ -594,6 +645,7 @@ impl GpuHead {
             c_lang: u(&l.codebook_lang),
             rows_per_chunk: 0,
             chunks: 0,
+            pool_f16: 0,
         }
     }
 
@@ -657,7 +709,10 @@ impl GpuHead {
         let aff_r = ctx.kernel::<AffineParams>(gpu::shaders::HEAD_AFFINE_GRAD, "reduce", 4)?;
         let attend = self.opts.variant != HeadVariant::MlpOnly;
 
-        let p0 = self.params_for(batch, 0, batch);
+        let p0 = HeadParams {
+            pool_f16: data.f16 as u32,
+            ..self.params_for(batch, 0, batch)
+        };
         rec.dispatch(
             &codes,
             &[self.params.bind(), self.codes.bind()],
@@ -672,7 +727,10 @@ impl GpuHead {
         while base < batch {
             let micro = (batch - base).min(self.micro);
             let acc = base > 0;
-            let p = self.params_for(batch, base, micro);
+            let p = HeadParams {
+                pool_f16: data.f16 as u32,
+                ..self.params_for(batch, base, micro)
+            };
             rec.dispatch(
                 &attn,
                 &[
