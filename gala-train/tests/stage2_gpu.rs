@@ -14,8 +14,9 @@
 //!   MlpOnly/NoEntropy runs (L ≈ 1, noise ~5e-4) then check within 2–3 %);
 //! * Adam: params, m, v after three steps within 1e-6·(1 + |cpu|) of the twin's `Adam`
 //!   applied to the GPU's gradients;
-//! * training: 30 steps on the same batches, |loss_gpu − loss_cpu| ≤ 2e-3 at every step
-//!   and both fall by at least 20 %.
+//! * training: 30 steps (lr 1e-2) on the same batches, |loss_gpu − loss_cpu| ≤
+//!   1e-4·(1 + |loss|) at every step and both fall by at least 20 %;
+//! * f16 pool: as the gradient check, against the twin fed the f16-rounded features.
 
 use gala_train::gpu::{self, Context};
 use gala_train::train::head::{
@@ -270,7 +271,7 @@ fn pool_training_follows_twin() {
         let mut cpu = p.clone();
         let mut opt = Adam::new(l.len, 1e-2);
         let mut rng = Rng(5);
-        let (mut first, mut last) = (None, (0.0, 0.0));
+        let (mut first, mut last, mut worst) = (None, (0.0, 0.0), 0f64);
         for step in 0..30 {
             let idx: Vec<u32> = (0..77).map(|_| rng.next_u32() % pixels as u32).collect();
             let mut ms = Vec::new();
@@ -298,11 +299,9 @@ fn pool_training_follows_twin() {
             let (lc, g) =
                 head_loss_grad_variant(&l, &cpu, &ms, &ts, HeadLoss { lambda_ent: LAMBDA }, v);
             opt.step(&mut cpu, &g);
-            assert!(
-                (s.loss - lc).abs() <= 2e-3,
-                "{v:?} step {step}: gpu {} cpu {lc}",
-                s.loss
-            );
+            let e = (s.loss - lc).abs() / (1.0 + lc.abs());
+            assert!(e <= 1e-4, "{v:?} step {step}: gpu {} cpu {lc}", s.loss);
+            worst = worst.max(e);
             first.get_or_insert((s.loss, lc));
             last = (s.loss, lc);
         }

@@ -664,14 +664,14 @@ impl GpuHead {
                 rows.max(grown).min(self.micro),
             )?);
         }
+        let mut rec = ctx.record()?;
+        rec.timestamp("start");
+        self.record(&mut rec, batch, direct, adam.then_some(self.step + 1))?;
+        rec.timestamp("end");
+        self.timings = rec.submit_wait()?;
         if adam {
             self.step += 1;
         }
-        let mut rec = ctx.record()?;
-        rec.timestamp("start");
-        self.record(&mut rec, batch, direct, adam)?;
-        rec.timestamp("end");
-        self.timings = rec.submit_wait()?;
         self.device_ms = self.timings.between("start", "end");
         let s = self.stats.read_range(ctx, 0, 3)?;
         Ok(HeadStats {
@@ -686,7 +686,7 @@ impl GpuHead {
         rec: &mut Recorder<'a>,
         batch: u32,
         direct: bool,
-        adam: bool,
+        adam_step: Option<u32>,
     ) -> Result<()> {
         let l = &self.layout;
         let bt = self.batch.as_ref().expect("batch buffers");
@@ -723,6 +723,8 @@ impl GpuHead {
             rec.fill(&self.dkv, 0);
         }
         rec.timestamp("codes");
+        // Per-phase marks only while they fit the recorder's 256 timestamps.
+        let marks = batch.div_ceil(self.micro) <= 16;
         let mut base = 0u32;
         while base < batch {
             let micro = (batch - base).min(self.micro);
@@ -749,10 +751,14 @@ impl GpuHead {
                 &p,
                 gpu::groups_for(micro, WG),
             )?;
-            rec.timestamp("attention");
+            if marks {
+                rec.timestamp("attention");
+            }
             self.mlp
                 .record_forward(rec, &self.params, &bt.a, &bt.ws, micro)?;
-            rec.timestamp("mlp forward");
+            if marks {
+                rec.timestamp("mlp forward");
+            }
             let lbind = [
                 bt.ws.output().bind(),
                 data.table.bind(),
@@ -765,7 +771,9 @@ impl GpuHead {
             ];
             rec.dispatch(&loss, &lbind, &p, gpu::groups_for(micro, WG))?;
             rec.dispatch(&total, &lbind, &p, [1, 1, 1])?;
-            rec.timestamp("loss");
+            if marks {
+                rec.timestamp("loss");
+            }
             if acc {
                 // The MLP backward adds into dx when accumulating.
                 rec.fill(&bt.da, 0);
@@ -781,7 +789,9 @@ impl GpuHead {
                 micro,
                 acc,
             )?;
-            rec.timestamp("mlp backward");
+            if marks {
+                rec.timestamp("mlp backward");
+            }
             rec.dispatch(
                 &attn_bwd,
                 &[
@@ -798,7 +808,9 @@ impl GpuHead {
                 &p,
                 gpu::groups_for(micro, WG),
             )?;
-            rec.timestamp("attention backward");
+            if marks {
+                rec.timestamp("attention backward");
+            }
             if attend {
                 for (t, x, dy) in [(0, &bt.q, &bt.ds), (1, &bt.da, &bt.probs)] {
                     let layer = code_linear(l, t);
@@ -849,7 +861,9 @@ impl GpuHead {
                 &p,
                 gpu::groups_for(n, WG),
             )?;
-            rec.timestamp("reductions");
+            if marks {
+                rec.timestamp("reductions");
+            }
             base += micro;
         }
         let cbind = [
@@ -861,7 +875,7 @@ impl GpuHead {
         rec.dispatch(&rows_bwd, &cbind, &p0, gpu::groups_for(2 * n, WG))?;
         rec.dispatch(&aff_bwd, &cbind, &p0, gpu::groups_for(2 * d, WG))?;
         rec.timestamp("codes backward");
-        if adam {
+        if let Some(step) = adam_step {
             self.adam.record_step(
                 rec,
                 &self.params,
@@ -869,7 +883,7 @@ impl GpuHead {
                 0,
                 l.len as u32,
                 self.opts.lr,
-                self.step,
+                step,
                 &self.opts.adam,
             )?;
             rec.timestamp("adam");
