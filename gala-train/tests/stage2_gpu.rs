@@ -307,7 +307,7 @@ fn pool_training_follows_twin() {
         }
         let first = first.unwrap();
         eprintln!(
-            "{v:?}: loss gpu {} → {}, cpu {} → {}",
+            "{v:?}: loss gpu {} → {}, cpu {} → {}; worst |Δ|/(1 + |L|) {worst:.1e}",
             first.0, last.0, first.1, last.1
         );
         assert!(
