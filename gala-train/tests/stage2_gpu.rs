@@ -364,3 +364,50 @@ fn f16_pool_matches_twin_on_rounded_features() {
     );
     gpu::assert_clean(&ctx);
 }
+
+/// The pool holds exactly the masked pixels, in view and pixel order.
+#[test]
+fn pool_from_views_keeps_masked_pixels() {
+    use gala_train::train::stage2::gpu::pool_from_views;
+    use gala_train::train::stage2::Stage2View;
+    let v = Stage2View {
+        width: 3,
+        height: 1,
+        features: vec![0.0, 1.0, 2.0, 3.0, 4.0, 5.0],
+        mask_ids: vec![4, -1, 7],
+    };
+    let (pool, rows) = pool_from_views(&[v.clone(), v.clone()], 2).unwrap();
+    assert_eq!(pool, [0.0, 1.0, 4.0, 5.0, 0.0, 1.0, 4.0, 5.0]);
+    assert_eq!(rows, [4, 7, 4, 7]);
+    assert!(pool_from_views(&[v], 3).is_err());
+}
+
+/// Bad shapes and indices are errors, not undefined device reads.
+#[test]
+fn rejects_bad_input() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let wide = HeadLayout::new(40, 4, &[40, 8]).unwrap();
+    assert!(GpuHead::new(&ctx, &wide, &wide.init(0), opts(HeadVariant::Full)).is_err());
+    let l = HeadLayout::new(4, 4, &[4, 8, 6]).unwrap();
+    let mut head = GpuHead::new(&ctx, &l, &l.init(0), opts(HeadVariant::Full)).unwrap();
+    assert!(head.step_pool(&ctx, &[0]).is_err(), "no pool yet");
+    let pool = vec![0.5f32; 3 * 4];
+    assert!(
+        head.set_data(&ctx, &pool, &[0, 1, 2], &[1.0; 12]).is_err(),
+        "row 2 ≥ 2"
+    );
+    head.set_data(&ctx, &pool, &[0, 1, 1], &[1.0; 12]).unwrap();
+    assert!(head.step_pool(&ctx, &[3]).is_err(), "index past the pool");
+    assert!(head.step_pool(&ctx, &[]).is_err(), "empty batch");
+    assert!(
+        head.step(&ctx, &[0.0; 5], &[0.0; 6]).is_err(),
+        "ms not [B, d]"
+    );
+    assert!(head.set_params(&ctx, &[0.0; 3]).is_err());
+    assert!(head.reset_adam_rows(&ctx, &[0..l.len + 1]).is_err());
+    let s = head.step_pool(&ctx, &[0, 2, 1]).unwrap();
+    assert!(s.loss.is_finite() && head.steps() == 1);
+    gpu::assert_clean(&ctx);
+}
