@@ -406,7 +406,10 @@ fn rejects_bad_input() {
         "ms not [B, d]"
     );
     assert!(head.set_params(&ctx, &[0.0; 3]).is_err());
-    assert!(head.reset_adam_rows(&ctx, &[0..l.len + 1]).is_err());
+    let past = 0..l.len + 1;
+    assert!(head
+        .reset_adam_rows(&ctx, std::slice::from_ref(&past))
+        .is_err());
     let s = head.step_pool(&ctx, &[0, 2, 1]).unwrap();
     assert!(s.loss.is_finite() && head.steps() == 1);
     gpu::assert_clean(&ctx);
