@@ -7,6 +7,7 @@
 
 pub mod config;
 pub mod dataset;
+pub mod gpu;
 
 pub use config::{HeadVariant, Stage2Backend, Stage2Config};
 
