@@ -28,7 +28,9 @@ use crate::raster::pipeline::{encode_png, GpuRasterizer};
 use crate::raster::points::read_colmap_points;
 use crate::synth::{self, rng::Rng, SynthConfig};
 use crate::train::stage1::config::{LearningRates, Stage1Config};
-use crate::train::stage2::{head_to_safetensors, train_stage2, Stage2Config, Stage2View};
+use crate::train::stage2::{
+    code_table, head_to_safetensors, train_stage2, Stage2Config, Stage2View,
+};
 use crate::{Camera, Error, Gaussians, Result};
 use gala_formats::Precision;
 use gala_infer::{f16, Mode, Simd};
@@ -413,64 +415,6 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
         }
     }
     Ok(report)
-}
-
-/// The per-code language table of codebook mode, from data: for each code, the
-/// normalised mean of the exact-mode embeddings of the training pixels (with a mask)
-/// whose attention argmax is that code. DESIGN's "lifted `V_k` alone" drops the residual
-/// `q`, which after training carries most of the instance identity (measured: 2% top-query
-/// agreement with exact mode); codes no training pixel picks keep that lifted `V_k`.
-/// Returns the `[N_c, d_lang]` table and the number of codes used.
-fn code_table(spec: &ModelSpec, views: &[Stage2View]) -> Result<(Vec<f32>, usize)> {
-    let bytes = spec.encode(Precision::F32)?;
-    let model = crate::model::decode(&bytes, Path::new("head"))?;
-    let (n, dl) = (spec.head.n_codes, spec.head.d_lang);
-    let mut sum = vec![0f64; n * dl];
-    let mut count = vec![0usize; n];
-    for v in views {
-        let feats = NpyArray {
-            shape: vec![v.mask_ids.len(), D_INS],
-            data: NpyData::F32(v.features.clone()),
-        };
-        let eo = EvalOptions {
-            mode: Mode::Exact,
-            text: None,
-            negatives: None,
-            simd: Simd::detect(),
-        };
-        let r = evaluate(&model, &feats, Path::new("training view"), &eo)?;
-        for (p, &id) in v.mask_ids.iter().enumerate() {
-            if id < 0 {
-                continue;
-            }
-            let k = r.codes[p] as usize;
-            count[k] += 1;
-            for (s, &x) in sum[k * dl..(k + 1) * dl]
-                .iter_mut()
-                .zip(&r.lang[p * dl..(p + 1) * dl])
-            {
-                *s += x as f64;
-            }
-        }
-    }
-    let lifted = crate::model::reference::Reference::new(&spec.head);
-    let mut table = vec![0f32; n * dl];
-    for k in 0..n {
-        let row = &mut table[k * dl..(k + 1) * dl];
-        let norm = sum[k * dl..(k + 1) * dl]
-            .iter()
-            .map(|x| x * x)
-            .sum::<f64>()
-            .sqrt();
-        if count[k] > 0 && norm > 0.0 {
-            for (t, &x) in row.iter_mut().zip(&sum[k * dl..(k + 1) * dl]) {
-                *t = (x / norm) as f32;
-            }
-        } else {
-            row.copy_from_slice(lifted.code_lang(k));
-        }
-    }
-    Ok((table, count.iter().filter(|&&c| c > 0).count()))
 }
 
 /// 3D queries: the head on every Gaussian's own feature, scored with LERF-OVS 3D (the

@@ -2,6 +2,8 @@
 //! part of `RUN/config.json` (serde) and the trainer's input. Defaults are the paper's
 //! (15k iterations, lr 1e-3, λ_ent = 10, N_c = 64) with the 16→128→256→512 lifting MLP.
 
+pub use super::codebook::CodebookInit;
+
 /// The head variants of the paper's ablation (Table 5).
 #[derive(
     Clone,
@@ -86,6 +88,28 @@ pub struct Stage2Config {
     /// Where the head trains.
     #[arg(long = "stage2-backend", value_enum, default_value_t = Stage2Backend::Gpu)]
     pub backend: Stage2Backend,
+    /// How the codebooks start: `kmeans` puts the keys on clusters of the training
+    /// pixels' queries so every instance owns a code from step 0 (`stage2::codebook`);
+    /// `random` is N(0, 1), which lets a few codes win every pixel.
+    #[arg(long = "codebook-init", value_enum, default_value_t = CodebookInit::Kmeans)]
+    pub codebook_init: CodebookInit,
+    /// Masked pixels sampled for the k-means initialisation and for each restart.
+    #[arg(long = "codebook-pixels", default_value_t = 16_384)]
+    pub codebook_pixels: u32,
+    /// Lloyd iterations of the k-means initialisation.
+    #[arg(long = "codebook-kmeans-iters", default_value_t = 10)]
+    pub kmeans_iters: u32,
+    /// Steps per usage window: codes no sampled pixel picked in a window are restarted
+    /// on badly served pixels (0 = never restart; usage is then reported per 50 steps).
+    #[arg(long = "codebook-restart-every", default_value_t = 50)]
+    pub restart_every: u32,
+    /// Fraction of the steps after which codes are no longer restarted, so the last
+    /// assignment has time to settle.
+    #[arg(long = "codebook-restart-until", default_value_t = 0.8)]
+    pub restart_until: f64,
+    /// Steps over which λ_ent ramps linearly from 0 to its value (0 = from the start).
+    #[arg(long = "entropy-warmup", default_value_t = 0)]
+    pub entropy_warmup: u32,
 }
 
 impl Default for Stage2Config {
@@ -99,6 +123,12 @@ impl Default for Stage2Config {
             hidden: vec![128, 256, 512],
             head: HeadVariant::Full,
             backend: Stage2Backend::Gpu,
+            codebook_init: CodebookInit::Kmeans,
+            codebook_pixels: 16_384,
+            kmeans_iters: 10,
+            restart_every: 50,
+            restart_until: 0.8,
+            entropy_warmup: 0,
         }
     }
 }
@@ -126,6 +156,12 @@ impl Stage2Config {
             return bad(format!(
                 "--head-widths {:?}: 1..=8192 each, at least one",
                 self.hidden
+            ));
+        }
+        if !(self.restart_until.is_finite() && (0.0..=1.0).contains(&self.restart_until)) {
+            return bad(format!(
+                "--codebook-restart-until {} must be in [0, 1]",
+                self.restart_until
             ));
         }
         Ok(())

@@ -3,15 +3,20 @@
 //! Input per view: the rendered instance map M̂ `[H, W, d]` and LangSplat's level-3 mask
 //! ids `[H, W]` (−1 = no mask) into one shared table of mask CLIP features `[N, d_lang]`.
 //! Each step samples `batch` masked pixels uniformly over all views and takes one Adam
-//! step on `1 − cos(L̂, L) + λ_ent · entropy(P)` (DESIGN §1).
+//! step on `1 − cos(L̂, L) + λ_ent · entropy(P)` (DESIGN §1). The codebooks start from
+//! the data and dead codes are restarted (`codebook`), so that codebook mode keeps
+//! instances apart.
 
+pub mod codebook;
 pub mod config;
 
+pub use codebook::{code_table, CodebookInit, UsageWindow};
 pub use config::{HeadVariant, Stage2Backend, Stage2Config};
 
 use super::head::{head_loss_grad, Adam, HeadLayout, HeadLoss};
 use crate::synth::rng::Rng;
 use crate::{Error, Result};
+use std::ops::Range;
 
 /// One training view of stage 2.
 #[derive(Clone, Debug)]
@@ -35,6 +40,49 @@ pub struct Stage2Result {
     pub params: Vec<f32>,
     /// Loss per step.
     pub losses: Vec<f64>,
+    /// Codebook usage per window of `restart_every` steps (50 when restarts are off).
+    pub usage: Vec<UsageWindow>,
+}
+
+/// Adam over the flat head vector with its own state per codebook row, so that a
+/// restarted code's moments (and bias-correction step count) can be forgotten through
+/// the public [`Adam`] alone. Adam is element-wise, so this is the same update as one
+/// [`Adam`] over everything until a row is reset.
+struct RowAdam {
+    /// Disjoint ranges covering the parameter vector in order, one optimiser each.
+    parts: Vec<(Range<usize>, Adam)>,
+    lr: f32,
+}
+
+impl RowAdam {
+    fn new(l: &HeadLayout, lr: f32) -> Self {
+        let mut cuts = vec![0, l.len];
+        for cb in [&l.codebook_ins, &l.codebook_lang] {
+            cuts.extend((0..=l.n_c).map(|j| cb.start + j * l.d));
+        }
+        cuts.sort_unstable();
+        cuts.dedup();
+        let parts = cuts
+            .windows(2)
+            .map(|w| (w[0]..w[1], Adam::new(w[1] - w[0], lr)))
+            .collect();
+        RowAdam { parts, lr }
+    }
+    fn step(&mut self, p: &mut [f32], g: &[f32]) {
+        for (r, a) in &mut self.parts {
+            a.step(&mut p[r.clone()], &g[r.clone()]);
+        }
+    }
+}
+
+impl codebook::MomentReset for RowAdam {
+    fn reset_moments(&mut self, range: Range<usize>) {
+        for (r, a) in &mut self.parts {
+            if r.start >= range.start && r.end <= range.end {
+                *a = Adam::new(r.len(), self.lr);
+            }
+        }
+    }
 }
 
 /// Trains the head. `table [N, d_lang]` holds unit (or any non-zero) CLIP features;
@@ -89,21 +137,14 @@ pub fn train_stage2(
     }
     let layout = HeadLayout::new(d, cfg.n_codes as usize, &widths)?;
     let mut params = layout.init(seed);
-    let mut opt = Adam::new(layout.len, cfg.lr);
-    let loss = HeadLoss {
-        lambda_ent: cfg.head.lambda_ent(cfg.lambda_ent),
-    };
+    let mut opt = RowAdam::new(&layout, cfg.lr);
+    let lambda_ent = cfg.head.lambda_ent(cfg.lambda_ent);
     let mut rng = Rng::fork(seed, 2);
-    let batch = (cfg.batch as usize).max(1);
-    let (mut ms, mut ts) = (
-        Vec::with_capacity(batch * d),
-        Vec::with_capacity(batch * d_lang),
-    );
-    let mut losses = Vec::with_capacity(cfg.steps as usize);
-    for step in 0..cfg.steps {
+    // Draws `n` masked pixels: features `[n, d]` and unit targets `[n, d_lang]`.
+    let draw = |rng: &mut Rng, n: usize, ms: &mut Vec<f32>, ts: &mut Vec<f32>| {
         ms.clear();
         ts.clear();
-        for _ in 0..batch {
+        for _ in 0..n {
             let (vi, pi) = pool[rng.below(pool.len())];
             let v = &views[vi as usize];
             let pi = pi as usize;
@@ -113,6 +154,47 @@ pub fn train_stage2(
             let n = t.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
             ts.extend(t.iter().map(|x| x / n));
         }
+    };
+    // The MLP-only variant never reads the codebooks: leave them as they are.
+    let uses_codes = cfg.head != HeadVariant::MlpOnly;
+    let mut crng = Rng::fork(seed, 3);
+    let (mut cms, mut cts) = (Vec::new(), Vec::new());
+    if uses_codes && cfg.codebook_init == CodebookInit::Kmeans {
+        draw(
+            &mut crng,
+            cfg.codebook_pixels.max(1) as usize,
+            &mut cms,
+            &mut cts,
+        );
+        codebook::init_codebook(&layout, &mut params, &cms, cfg.kmeans_iters, &mut crng);
+    }
+    let window = if cfg.restart_every > 0 {
+        cfg.restart_every
+    } else {
+        50
+    };
+    let restart_end = (cfg.steps as f64 * cfg.restart_until) as u32;
+    let mut usage = codebook::Usage::new(layout.n_c, d_lang);
+    let mut windows = Vec::new();
+    let batch = (cfg.batch as usize).max(1);
+    let (mut ms, mut ts) = (
+        Vec::with_capacity(batch * d),
+        Vec::with_capacity(batch * d_lang),
+    );
+    let mut losses = Vec::with_capacity(cfg.steps as usize);
+    for step in 0..cfg.steps {
+        draw(&mut rng, batch, &mut ms, &mut ts);
+        // λ_ent ramp: sharpening P before the keys have found the data freezes whatever
+        // assignment the first steps give (see `codebook`).
+        let ramp = if cfg.entropy_warmup > 0 {
+            ((step + 1) as f64 / cfg.entropy_warmup as f64).min(1.0)
+        } else {
+            1.0
+        };
+        let loss = HeadLoss {
+            lambda_ent: lambda_ent * ramp,
+        };
+        usage.add(&codebook::assign(&layout, &params, &ms), &ts);
         let (l, g) = head_loss_grad(&layout, &params, &ms, &ts, loss);
         if !l.is_finite() {
             return Err(Error::invalid(format!(
@@ -122,11 +204,40 @@ pub fn train_stage2(
         opt.step(&mut params, &g);
         losses.push(l);
         progress(step, l);
+        if (step + 1) % window == 0 || step + 1 == cfg.steps {
+            let mut w = UsageWindow {
+                start: (step / window) * window,
+                end: step + 1,
+                codes_used: usage.used(),
+                restarted: 0,
+            };
+            if uses_codes && cfg.restart_every > 0 && step + 1 < restart_end {
+                draw(
+                    &mut crng,
+                    cfg.codebook_pixels.max(1) as usize,
+                    &mut cms,
+                    &mut cts,
+                );
+                w.restarted = codebook::restart_dead_codes(
+                    &layout,
+                    &mut params,
+                    &usage,
+                    &cms,
+                    &cts,
+                    &mut opt,
+                    &mut crng,
+                )
+                .len();
+            }
+            windows.push(w);
+            usage.clear();
+        }
     }
     Ok(Stage2Result {
         layout,
         params,
         losses,
+        usage: windows,
     })
 }
 
