@@ -399,6 +399,162 @@ pub fn restart_dead_codes(
     restarted
 }
 
+/// LayerNorm that also returns `(x̂, 1/σ)` for the backward pass.
+fn layer_norm_keep(x: &[f32], g: &[f32], b: &[f32], xhat: &mut [f32], out: &mut [f32]) -> f32 {
+    let n = x.len() as f32;
+    let mu = x.iter().sum::<f32>() / n;
+    let var = x.iter().map(|v| (v - mu) * (v - mu)).sum::<f32>() / n;
+    let inv = 1.0 / (var + LN_EPS as f32).sqrt();
+    for i in 0..x.len() {
+        xhat[i] = (x[i] - mu) * inv;
+        out[i] = g[i] * xhat[i] + b[i];
+    }
+    inv
+}
+
+/// Backward of `y = g ⊙ LN(x) + b`: accumulates `dg`, `db` (at `gi`, `bi` in `grad`)
+/// and returns `dx`.
+fn layer_norm_back(
+    dy: &[f32],
+    xhat: &[f32],
+    inv: f32,
+    g: &[f32],
+    grad: &mut [f32],
+    gi: usize,
+    bi: usize,
+) -> Vec<f32> {
+    let n = dy.len() as f32;
+    let (mut m1, mut m2) = (0f32, 0f32);
+    for i in 0..dy.len() {
+        let dxh = dy[i] * g[i];
+        m1 += dxh;
+        m2 += dxh * xhat[i];
+        grad[gi + i] += dy[i] * xhat[i];
+        grad[bi + i] += dy[i];
+    }
+    let (m1, m2) = (m1 / n, m2 / n);
+    (0..dy.len())
+        .map(|i| inv * (dy[i] * g[i] - m1 - xhat[i] * m2))
+        .collect()
+}
+
+/// The usage (balance) term and its gradient, added into `grad`: `−weight · H(p̄)` with
+/// `p̄ = mean_i P_i` the batch's mean attention over the features `ms [B, d]`.
+///
+/// Why: stage 2's `λ_ent · mean_i H(P_i)` is minimised not only by confident
+/// assignments but, more cheaply, by moving every query next to one key far from the
+/// others — with LayerNorm'd keys of fixed norm, queries that sit between several nearby
+/// keys have high entropy, and the residual `q` keeps the language loss indifferent to
+/// which code a pixel takes. Measured on the demo: 31 codes win a pixel at step 0 and 4
+/// by step 300. Subtracting `H(p̄)` turns the entropy term into (minus) the mutual
+/// information between pixels and codes, `λ_ent · (mean_i H(P_i) − H(p̄))`, the
+/// information-maximisation objective of discriminative clustering: confident *and*
+/// spread assignments. It touches only the attention (`W_q`, `b_q`, `LN_q`, `LN_k`,
+/// `C_ins`), so it is computed here, beside the head's own backward. Returns `H(p̄)`.
+pub fn balance_grad(l: &HeadLayout, p: &[f32], ms: &[f32], weight: f32, grad: &mut [f32]) -> f64 {
+    let (d, n) = (l.d, l.n_c);
+    let b = ms.len() / d;
+    if b == 0 || weight == 0.0 {
+        return 0.0;
+    }
+    let scale = 1.0 / (d as f32).sqrt();
+    let (kg, kb) = (&p[l.k_norm[0].clone()], &p[l.k_norm[1].clone()]);
+    let (mut k_hat, mut k) = (vec![0f32; n * d], vec![0f32; n * d]);
+    let mut k_inv = vec![0f32; n];
+    let ci = &p[l.codebook_ins.clone()];
+    for j in 0..n {
+        let r = j * d..(j + 1) * d;
+        k_inv[j] = layer_norm_keep(&ci[r.clone()], kg, kb, &mut k_hat[r.clone()], &mut k[r]);
+    }
+    let (wq, bq) = (&p[l.w_q.clone()], &p[l.b_q.clone()]);
+    let (qg, qb) = (&p[l.q_norm[0].clone()], &p[l.q_norm[1].clone()]);
+    let (mut q_hat, mut q) = (vec![0f32; b * d], vec![0f32; b * d]);
+    let mut q_inv = vec![0f32; b];
+    let mut probs = vec![0f32; b * n];
+    let mut z = vec![0f32; d];
+    for s in 0..b {
+        let m = &ms[s * d..(s + 1) * d];
+        for o in 0..d {
+            z[o] = bq[o] + (0..d).map(|i| wq[o * d + i] * m[i]).sum::<f32>();
+        }
+        let r = s * d..(s + 1) * d;
+        q_inv[s] = layer_norm_keep(&z, qg, qb, &mut q_hat[r.clone()], &mut q[r.clone()]);
+        let pr = &mut probs[s * n..(s + 1) * n];
+        for j in 0..n {
+            pr[j] = scale * (0..d).map(|i| q[r.start + i] * k[j * d + i]).sum::<f32>();
+        }
+        let mx = pr.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0f32;
+        for x in pr.iter_mut() {
+            *x = (*x - mx).exp();
+            sum += *x;
+        }
+        pr.iter_mut().for_each(|x| *x /= sum);
+    }
+    let mut mean = vec![0f64; n];
+    for pr in probs.chunks_exact(n) {
+        for j in 0..n {
+            mean[j] += pr[j] as f64 / b as f64;
+        }
+    }
+    let h: f64 = -mean
+        .iter()
+        .filter(|&&x| x > 0.0)
+        .map(|x| x * x.ln())
+        .sum::<f64>();
+    // d(−w·H(p̄))/dP_ij = w · (ln p̄_j + 1) / B.
+    let dpbar: Vec<f32> = mean
+        .iter()
+        .map(|&x| (weight as f64 * (x.max(1e-30).ln() + 1.0) / b as f64) as f32)
+        .collect();
+    let mut dk = vec![0f32; n * d];
+    for s in 0..b {
+        let pr = &probs[s * n..(s + 1) * n];
+        let pdp: f32 = pr.iter().zip(&dpbar).map(|(a, b)| a * b).sum();
+        let mut dq = vec![0f32; d];
+        let qs = &q[s * d..(s + 1) * d];
+        for j in 0..n {
+            let ds = pr[j] * (dpbar[j] - pdp) * scale;
+            for i in 0..d {
+                dq[i] += ds * k[j * d + i];
+                dk[j * d + i] += ds * qs[i];
+            }
+        }
+        let dz = layer_norm_back(
+            &dq,
+            &q_hat[s * d..(s + 1) * d],
+            q_inv[s],
+            qg,
+            grad,
+            l.q_norm[0].start,
+            l.q_norm[1].start,
+        );
+        let m = &ms[s * d..(s + 1) * d];
+        for o in 0..d {
+            grad[l.b_q.start + o] += dz[o];
+            for i in 0..d {
+                grad[l.w_q.start + o * d + i] += dz[o] * m[i];
+            }
+        }
+    }
+    for j in 0..n {
+        let r = j * d..(j + 1) * d;
+        let dc = layer_norm_back(
+            &dk[r.clone()],
+            &k_hat[r],
+            k_inv[j],
+            kg,
+            grad,
+            l.k_norm[0].start,
+            l.k_norm[1].start,
+        );
+        for i in 0..d {
+            grad[l.codebook_ins.start + j * d + i] += dc[i];
+        }
+    }
+    h
+}
+
 /// The per-code language table of codebook mode, from data: for each code, the
 /// normalised mean of the exact-mode embeddings of the training pixels (with a mask)
 /// whose attention argmax is that code. DESIGN's "lifted `V_k` alone" drops the residual
@@ -456,4 +612,273 @@ pub fn code_table(spec: &ModelSpec, views: &[Stage2View]) -> Result<(Vec<f32>, u
         }
     }
     Ok((table, count.iter().filter(|&&c| c > 0).count()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::head::head_forward;
+    use crate::train::stage2::{train_stage2, Stage2Config};
+
+    /// `n` instances whose features sit in a narrow cone (as rendered instance features
+    /// of one scene do: a shared offset plus a small per-instance direction), each with
+    /// its own unit target; one view, `per` pixels per instance.
+    fn toy(n: usize, per: usize, dl: usize, seed: u64) -> (Vec<Stage2View>, Vec<f32>, Vec<usize>) {
+        let d = 16;
+        let mut rng = Rng::new(seed);
+        let base: Vec<f32> = (0..d).map(|_| rng.normal()).collect();
+        let dirs: Vec<Vec<f32>> = (0..n)
+            .map(|_| (0..d).map(|_| 0.35 * rng.normal()).collect())
+            .collect();
+        let mut table = vec![0f32; n * dl];
+        for row in table.chunks_mut(dl) {
+            row.iter_mut().for_each(|x| *x = rng.normal());
+        }
+        let (mut features, mut mask_ids, mut inst) = (vec![], vec![], vec![]);
+        for k in 0..n {
+            for _ in 0..per {
+                features.extend((0..d).map(|i| base[i] + dirs[k][i] + 0.03 * rng.normal()));
+                mask_ids.push(k as i32);
+                inst.push(k);
+            }
+        }
+        let v = Stage2View {
+            width: (n * per) as u32,
+            height: 1,
+            features,
+            mask_ids,
+        };
+        (vec![v], table, inst)
+    }
+
+    /// Trains on the toy and returns (codes used, fraction of pixels whose codebook-mode
+    /// answer — the mean exact embedding of the pixel's code — picks the same target as
+    /// the exact answer).
+    fn usage_and_agreement(cfg: &Stage2Config) -> (usize, f64) {
+        let (n, dl) = (10, 24);
+        let (views, table, _) = toy(n, 40, dl, 5);
+        let r = train_stage2(&views, &table, dl, cfg, 3, |_, _| {}).unwrap();
+        let d = r.layout.d;
+        let v = &views[0];
+        let codes = assign(&r.layout, &r.params, &v.features);
+        let exact: Vec<Vec<f32>> = v
+            .features
+            .chunks(d)
+            .map(|m| head_forward(&r.layout, &r.params, m).0)
+            .collect();
+        let mut mean = vec![vec![0f32; dl]; r.layout.n_c];
+        for (c, e) in codes.iter().zip(&exact) {
+            mean[*c as usize]
+                .iter_mut()
+                .zip(e)
+                .for_each(|(s, x)| *s += x);
+        }
+        let top = |l: &[f32]| {
+            (0..n)
+                .max_by(|&a, &b| {
+                    let s = |k: usize| -> f32 {
+                        table[k * dl..(k + 1) * dl]
+                            .iter()
+                            .zip(l)
+                            .map(|(x, y)| x * y)
+                            .sum()
+                    };
+                    s(a).total_cmp(&s(b))
+                })
+                .unwrap()
+        };
+        let same = codes
+            .iter()
+            .zip(&exact)
+            .filter(|(c, e)| top(&mean[**c as usize]) == top(e))
+            .count();
+        let mut used = codes.clone();
+        used.sort_unstable();
+        used.dedup();
+        (used.len(), same as f64 / codes.len() as f64)
+    }
+
+    fn toy_cfg() -> Stage2Config {
+        Stage2Config {
+            steps: 120,
+            batch: 128,
+            lr: 5e-3,
+            n_codes: 32,
+            hidden: vec![32, 24],
+            codebook_pixels: 400,
+            restart_every: 20,
+            ..Default::default()
+        }
+    }
+
+    /// Ten well-separated instances in a narrow cone: with the default (k-means init +
+    /// restarts) every instance keeps a code of its own and codebook mode answers as
+    /// exact mode does. With the paper's settings (random keys, no usage term, no restarts) a
+    /// few codes take every pixel: `paper_settings_collapse` records the failure this
+    /// test guards against.
+    #[test]
+    fn codebook_separates_instances() {
+        let (used, agree) = usage_and_agreement(&toy_cfg());
+        assert!(used >= 10, "codes used {used}");
+        assert!(agree >= 0.9, "codebook/exact agreement {agree}");
+    }
+
+    #[test]
+    fn paper_settings_collapse() {
+        let cfg = Stage2Config {
+            codebook_init: CodebookInit::Random,
+            restart_every: 0,
+            balance: 0.0,
+            ..toy_cfg()
+        };
+        let (used, agree) = usage_and_agreement(&cfg);
+        assert!(used < 10 || agree < 0.9, "used {used}, agreement {agree}");
+    }
+
+    /// The balance term's gradient matches finite differences of `−w·H(p̄)`.
+    #[test]
+    fn balance_gradient_matches_finite_differences() {
+        let l = HeadLayout::new(4, 5, &[4, 3]).unwrap();
+        let mut p = l.init(7);
+        for (i, x) in p.iter_mut().enumerate() {
+            *x += 0.1 * ((i as f32) * 0.7).sin();
+        }
+        let mut rng = Rng::new(2);
+        let ms: Vec<f32> = (0..6 * 4).map(|_| rng.normal()).collect();
+        let f = |p: &[f32]| -> f64 {
+            let mut g = vec![0f32; l.len];
+            -0.7 * balance_grad(&l, p, &ms, 0.7, &mut g)
+        };
+        let mut g = vec![0f32; l.len];
+        balance_grad(&l, &p, &ms, 0.7, &mut g);
+        let ranges = [
+            l.w_q.clone(),
+            l.b_q.clone(),
+            l.q_norm[0].clone(),
+            l.q_norm[1].clone(),
+            l.k_norm[0].clone(),
+            l.k_norm[1].clone(),
+            l.codebook_ins.clone(),
+        ];
+        for r in ranges {
+            for i in r {
+                let e = 1e-2f32;
+                let (mut a, mut b) = (p.clone(), p.clone());
+                a[i] += e;
+                b[i] -= e;
+                let fd = (f(&a) - f(&b)) / (2.0 * e as f64);
+                assert!(
+                    (fd - g[i] as f64).abs() < 2e-3 + 0.05 * fd.abs(),
+                    "param {i}: fd {fd} vs {}",
+                    g[i]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn kmeans_finds_separated_clusters() {
+        let mut rng = Rng::new(1);
+        let d = 8;
+        let centres: Vec<Vec<f32>> = (0..5)
+            .map(|_| (0..d).map(|_| rng.normal()).collect())
+            .collect();
+        let mut x = vec![];
+        for i in 0..500 {
+            x.extend(centres[i % 5].iter().map(|c| c + 0.02 * rng.normal()));
+        }
+        let cent = spherical_kmeans(&x, d, 5, 10, &mut rng);
+        let mut hit: Vec<usize> = centres.iter().map(|c| best(c, &cent).0).collect();
+        hit.sort_unstable();
+        hit.dedup();
+        assert_eq!(hit.len(), 5, "each cluster has its own centroid");
+    }
+
+    /// A code that no pixel picked is moved onto a badly served pixel (which it then
+    /// wins), its value copies the donor code's, its Adam rows are reset; live codes stay.
+    #[test]
+    fn dead_code_is_reseeded() {
+        let (views, table, inst) = toy(4, 30, 12, 9);
+        let l = HeadLayout::new(16, 6, &[16, 12]).unwrap();
+        let mut p = l.init(2);
+        let v = &views[0];
+        let ts: Vec<f32> = v
+            .mask_ids
+            .iter()
+            .flat_map(|&m| {
+                let t = &table[m as usize * 12..(m as usize + 1) * 12];
+                let n = t.iter().map(|x| x * x).sum::<f32>().sqrt();
+                t.iter().map(move |x| x / n)
+            })
+            .collect();
+        // All pixels on code 0 and 1 (keys at instance 0's and 1's queries): instances
+        // 2 and 3 are served by the wrong targets.
+        let q = queries(&l, &p, &v.features);
+        for (j, k) in [(0usize, 0usize), (1, 1)] {
+            let i = inst.iter().position(|&x| x == k).unwrap();
+            set_key(&l, &mut p, j, &q[i * 16..(i + 1) * 16].to_vec());
+        }
+        let far: Vec<f32> = (0..16)
+            .map(|i| if i % 2 == 0 { 4.0 } else { -4.0 })
+            .collect();
+        for j in 2..6 {
+            set_key(&l, &mut p, j, &far);
+        }
+        let codes = assign(&l, &p, &v.features);
+        assert!(codes.iter().all(|&c| c < 2), "setup: {codes:?}");
+        let mut usage = Usage::new(6, 12);
+        usage.add(&codes, &ts);
+        let before = p.clone();
+        let mut reset = vec![];
+        let mut rng = Rng::new(4);
+        let done = restart_dead_codes(
+            &l,
+            &mut p,
+            &usage,
+            &v.features,
+            &ts,
+            &mut |r: Range<usize>| reset.push(r),
+            &mut rng,
+        );
+        assert!(!done.is_empty() && done.iter().all(|&j| j >= 2), "{done:?}");
+        for &j in &done {
+            let ki = l.codebook_ins.start + j * 16..l.codebook_ins.start + (j + 1) * 16;
+            let vi = l.codebook_lang.start + j * 16..l.codebook_lang.start + (j + 1) * 16;
+            assert_ne!(p[ki.clone()], before[ki.clone()]);
+            assert!(reset.contains(&ki) && reset.contains(&vi), "{reset:?}");
+        }
+        assert_eq!(reset.len(), 2 * done.len());
+        for j in 0..2 {
+            let ki = l.codebook_ins.start + j * 16..l.codebook_ins.start + (j + 1) * 16;
+            assert_eq!(p[ki.clone()], before[ki]);
+        }
+        // The merged code is split: the four instances now have more distinct codes
+        // (their majority codes) than the two they shared.
+        let after = assign(&l, &p, &v.features);
+        let mut major: Vec<u32> = (0..4)
+            .map(|k| {
+                let mut h = [0usize; 6];
+                for (c, _) in after.iter().zip(&inst).filter(|(_, &i)| i == k) {
+                    h[*c as usize] += 1;
+                }
+                (0..6).max_by_key(|&c| h[c]).unwrap() as u32
+            })
+            .collect();
+        major.sort_unstable();
+        major.dedup();
+        assert!(major.len() >= 3, "{after:?}");
+        // Nothing is dead: nothing restarts.
+        let mut full = Usage::new(6, 12);
+        full.add(&[0, 1, 2, 3, 4, 5], &ts[..6 * 12]);
+        let n = restart_dead_codes(
+            &l,
+            &mut p,
+            &full,
+            &v.features,
+            &ts,
+            &mut |_: Range<usize>| {},
+            &mut rng,
+        );
+        assert!(n.is_empty());
+    }
 }

@@ -107,6 +107,12 @@ pub struct Stage2Config {
     /// assignment has time to settle.
     #[arg(long = "codebook-restart-until", default_value_t = 0.8)]
     pub restart_until: f64,
+    /// Weight of the codebook-usage term `−H(mean P)` relative to λ_ent: 1 makes the
+    /// entropy term `λ_ent · (mean H(P) − H(mean P))`, minus the pixel–code mutual
+    /// information, so sharpening P no longer pays for collapsing onto a few codes
+    /// (`stage2::codebook::balance_grad`); 0 = the paper's term alone.
+    #[arg(long = "codebook-balance", default_value_t = 1.0)]
+    pub balance: f64,
     /// Steps over which λ_ent ramps linearly from 0 to its value (0 = from the start).
     #[arg(long = "entropy-warmup", default_value_t = 0)]
     pub entropy_warmup: u32,
@@ -128,6 +134,7 @@ impl Default for Stage2Config {
             kmeans_iters: 10,
             restart_every: 50,
             restart_until: 0.8,
+            balance: 1.0,
             entropy_warmup: 0,
         }
     }
@@ -157,6 +164,9 @@ impl Stage2Config {
                 "--head-widths {:?}: 1..=8192 each, at least one",
                 self.hidden
             ));
+        }
+        if !(self.balance.is_finite() && self.balance >= 0.0) {
+            return bad(format!("--codebook-balance {} must be ≥ 0", self.balance));
         }
         if !(self.restart_until.is_finite() && (0.0..=1.0).contains(&self.restart_until)) {
             return bad(format!(

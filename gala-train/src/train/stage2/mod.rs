@@ -195,7 +195,11 @@ pub fn train_stage2(
             lambda_ent: lambda_ent * ramp,
         };
         usage.add(&codebook::assign(&layout, &params, &ms), &ts);
-        let (l, g) = head_loss_grad(&layout, &params, &ms, &ts, loss);
+        let (l, mut g) = head_loss_grad(&layout, &params, &ms, &ts, loss);
+        if uses_codes && cfg.balance > 0.0 {
+            let w = (cfg.balance * loss.lambda_ent) as f32;
+            codebook::balance_grad(&layout, &params, &ms, w, &mut g);
+        }
         if !l.is_finite() {
             return Err(Error::invalid(format!(
                 "stage 2: loss became {l} at step {step}"
@@ -330,6 +334,39 @@ mod tests {
         let parsed = safetensors::SafeTensors::deserialize(&st).unwrap();
         assert_eq!(parsed.tensor("lift.1.weight").unwrap().shape(), &[dl, 16]);
         assert_eq!(parsed.tensor("codebook_ins").unwrap().shape(), &[6, 4]);
+    }
+
+    /// Per-row Adam is one Adam until a row is reset; a reset row restarts as a fresh
+    /// Adam (first step = lr · sign(g)) while the other rows keep their state.
+    #[test]
+    fn row_adam_matches_adam_and_resets_rows() {
+        use codebook::MomentReset;
+        let l = HeadLayout::new(4, 3, &[4, 5]).unwrap();
+        let mut rng = Rng::new(3);
+        let mut p0: Vec<f32> = (0..l.len).map(|_| rng.normal()).collect();
+        let mut p1 = p0.clone();
+        let (mut a0, mut a1) = (Adam::new(l.len, 1e-2), RowAdam::new(&l, 1e-2));
+        let grads: Vec<Vec<f32>> = (0..5)
+            .map(|_| (0..l.len).map(|_| rng.normal()).collect())
+            .collect();
+        for g in &grads {
+            a0.step(&mut p0, g);
+            a1.step(&mut p1, g);
+        }
+        assert_eq!(p0, p1);
+        let row = l.codebook_lang.start + l.d..l.codebook_lang.start + 2 * l.d;
+        a1.reset_moments(row.clone());
+        let before = p1.clone();
+        a0.step(&mut p0, &grads[0]);
+        a1.step(&mut p1, &grads[0]);
+        for i in 0..l.len {
+            if row.contains(&i) {
+                let fresh = before[i] - 1e-2 * grads[0][i].signum();
+                assert!((p1[i] - fresh).abs() < 1e-6, "reset row {i}");
+            } else {
+                assert_eq!(p1[i], p0[i], "untouched {i}");
+            }
+        }
     }
 
     #[test]
