@@ -816,7 +816,7 @@ mod tests {
         let q = queries(&l, &p, &v.features);
         for (j, k) in [(0usize, 0usize), (1, 1)] {
             let i = inst.iter().position(|&x| x == k).unwrap();
-            set_key(&l, &mut p, j, &q[i * 16..(i + 1) * 16].to_vec());
+            set_key(&l, &mut p, j, &q[i * 16..(i + 1) * 16]);
         }
         let far: Vec<f32> = (0..16)
             .map(|i| if i % 2 == 0 { 4.0 } else { -4.0 })
