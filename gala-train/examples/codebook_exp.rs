@@ -194,6 +194,7 @@ fn main() -> Result<()> {
             "codes_used": codes_used,
             "instances": hist.len(),
             "merged": merged,
+            "majority_code": hist.keys().zip(&major).map(|(i, c)| format!("{i}:{c}")).collect::<Vec<_>>().join(" "),
             "agreement": agree,
             "miou_exact": out[0].0.miou, "macc_exact": out[0].0.macc,
             "miou_codebook": out[1].0.miou, "macc_codebook": out[1].0.macc,

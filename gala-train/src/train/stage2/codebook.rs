@@ -451,11 +451,28 @@ fn layer_norm_back(
 /// information-maximisation objective of discriminative clustering: confident *and*
 /// spread assignments. It touches only the attention (`W_q`, `b_q`, `LN_q`, `LN_k`,
 /// `C_ins`), so it is computed here, beside the head's own backward. Returns `H(p̄)`.
-pub fn balance_grad(l: &HeadLayout, p: &[f32], ms: &[f32], weight: f32, grad: &mut [f32]) -> f64 {
+///
+/// `entropy_on_queries`: when positive, also adds `+entropy_on_queries · ∂mean_i H(P_i)`
+/// to the queries' and codes' own parameters (`W_q`, `b_q`, `LN_q`, `C_ins`) — with the
+/// head's `λ_ent` this cancels the entropy term there, so sharpening acts only through
+/// the keys' shared LayerNorm (`LN_k`'s gain is the attention's temperature). Measured:
+/// with it on queries, the entropy drags queries of different instances onto one code;
+/// on the codes, it pushes every key that loses its pixels away from all queries (a
+/// losing key far away lowers every pixel's entropy), so codes die in tens of steps even
+/// with the usage term (64 → 27 codes between steps 50 and 100). Returns
+/// `(H(p̄), mean_i H(P_i))`.
+pub fn balance_grad(
+    l: &HeadLayout,
+    p: &[f32],
+    ms: &[f32],
+    weight: f32,
+    entropy_on_queries: f32,
+    grad: &mut [f32],
+) -> (f64, f64) {
     let (d, n) = (l.d, l.n_c);
     let b = ms.len() / d;
-    if b == 0 || weight == 0.0 {
-        return 0.0;
+    if b == 0 || (weight == 0.0 && entropy_on_queries == 0.0) {
+        return (0.0, 0.0);
     }
     let scale = 1.0 / (d as f32).sqrt();
     let (kg, kb) = (&p[l.k_norm[0].clone()], &p[l.k_norm[1].clone()]);
@@ -508,16 +525,32 @@ pub fn balance_grad(l: &HeadLayout, p: &[f32], ms: &[f32], weight: f32, grad: &m
         .map(|&x| (weight as f64 * (x.max(1e-30).ln() + 1.0) / b as f64) as f32)
         .collect();
     let mut dk = vec![0f32; n * d];
+    let mut mean_h = 0f64;
+    // d(+c·mean_i H(P_i))/dP_ij = −c · (ln P_ij + 1) / B.
+    let ce = entropy_on_queries / b as f32;
+    let mut de = vec![0f32; n];
     for s in 0..b {
         let pr = &probs[s * n..(s + 1) * n];
         let pdp: f32 = pr.iter().zip(&dpbar).map(|(a, b)| a * b).sum();
+        for j in 0..n {
+            de[j] = if pr[j] > 0.0 {
+                -ce * (pr[j].ln() + 1.0)
+            } else {
+                0.0
+            };
+            if pr[j] > 0.0 {
+                mean_h -= (pr[j] * pr[j].ln()) as f64 / b as f64;
+            }
+        }
+        let pde: f32 = pr.iter().zip(&de).map(|(a, b)| a * b).sum();
         let mut dq = vec![0f32; d];
         let qs = &q[s * d..(s + 1) * d];
         for j in 0..n {
             let ds = pr[j] * (dpbar[j] - pdp) * scale;
+            let dse = pr[j] * (de[j] - pde) * scale;
             for i in 0..d {
-                dq[i] += ds * k[j * d + i];
-                dk[j * d + i] += ds * qs[i];
+                dq[i] += (ds + dse) * k[j * d + i];
+                dk[j * d + i] += (ds + dse) * qs[i];
             }
         }
         let dz = layer_norm_back(
@@ -552,7 +585,7 @@ pub fn balance_grad(l: &HeadLayout, p: &[f32], ms: &[f32], weight: f32, grad: &m
             grad[l.codebook_ins.start + j * d + i] += dc[i];
         }
     }
-    h
+    (h, mean_h)
 }
 
 /// The per-code language table of codebook mode, from data: for each code, the
@@ -745,12 +778,16 @@ mod tests {
         }
         let mut rng = Rng::new(2);
         let ms: Vec<f32> = (0..6 * 4).map(|_| rng.normal()).collect();
-        let f = |p: &[f32]| -> f64 {
+        // −0.7·H(p̄) everywhere, +0.4·mean H(P_i) through the query and code parameters.
+        let f = |p: &[f32]| -> (f64, f64) {
             let mut g = vec![0f32; l.len];
-            -0.7 * balance_grad(&l, p, &ms, 0.7, &mut g)
+            let (h, mh) = balance_grad(&l, p, &ms, 0.7, 0.4, &mut g);
+            (-0.7 * h, 0.4 * mh)
         };
         let mut g = vec![0f32; l.len];
-        balance_grad(&l, &p, &ms, 0.7, &mut g);
+        balance_grad(&l, &p, &ms, 0.7, 0.4, &mut g);
+        let own =
+            |i: usize| (l.w_q.start..l.q_norm[1].end).contains(&i) || l.codebook_ins.contains(&i);
         let ranges = [
             l.w_q.clone(),
             l.b_q.clone(),
@@ -766,7 +803,9 @@ mod tests {
                 let (mut a, mut b) = (p.clone(), p.clone());
                 a[i] += e;
                 b[i] -= e;
-                let fd = (f(&a) - f(&b)) / (2.0 * e as f64);
+                let ((ba, ea), (bb, eb)) = (f(&a), f(&b));
+                let on_q = if own(i) { ea - eb } else { 0.0 };
+                let fd = (ba - bb + on_q) / (2.0 * e as f64);
                 assert!(
                     (fd - g[i] as f64).abs() < 2e-3 + 0.05 * fd.abs(),
                     "param {i}: fd {fd} vs {}",

@@ -113,6 +113,13 @@ pub struct Stage2Config {
     /// (`stage2::codebook::balance_grad`); 0 = the paper's term alone.
     #[arg(long = "codebook-balance", default_value_t = 1.0)]
     pub balance: f64,
+    /// Let the entropy term move the queries (`W_q`, `b_q`, `LN_q`) and the codes
+    /// (`C_ins`) as the paper's loss does. Off (default): it sharpens P only through the
+    /// keys' LayerNorm (the temperature), so it can neither pull different instances'
+    /// queries onto one code nor push losing codes away from every pixel
+    /// (`stage2::codebook::balance_grad`).
+    #[arg(long = "entropy-on-queries", default_value_t = false, action = clap::ArgAction::Set)]
+    pub entropy_on_queries: bool,
     /// Steps over which λ_ent ramps linearly from 0 to its value (0 = from the start).
     #[arg(long = "entropy-warmup", default_value_t = 0)]
     pub entropy_warmup: u32,
@@ -135,6 +142,7 @@ impl Default for Stage2Config {
             restart_every: 50,
             restart_until: 0.8,
             balance: 1.0,
+            entropy_on_queries: false,
             entropy_warmup: 0,
         }
     }

@@ -196,9 +196,14 @@ pub fn train_stage2(
         };
         usage.add(&codebook::assign(&layout, &params, &ms), &ts);
         let (l, mut g) = head_loss_grad(&layout, &params, &ms, &ts, loss);
-        if uses_codes && cfg.balance > 0.0 {
+        let cancel = if cfg.entropy_on_queries {
+            0.0
+        } else {
+            loss.lambda_ent as f32
+        };
+        if uses_codes && (cfg.balance > 0.0 || cancel > 0.0) {
             let w = (cfg.balance * loss.lambda_ent) as f32;
-            codebook::balance_grad(&layout, &params, &ms, w, &mut g);
+            codebook::balance_grad(&layout, &params, &ms, w, cancel, &mut g);
         }
         if !l.is_finite() {
             return Err(Error::invalid(format!(
