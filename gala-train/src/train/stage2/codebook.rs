@@ -524,7 +524,10 @@ pub fn balance_grad(
         .iter()
         .map(|&x| (weight as f64 * (x.max(1e-30).ln() + 1.0) / b as f64) as f32)
         .collect();
+    // Key gradients of the usage term (through LN_k) and of the entropy cancellation
+    // (to C_ins only: LN_k keeps the entropy's pull as the temperature).
     let mut dk = vec![0f32; n * d];
+    let mut dke = vec![0f32; n * d];
     let mut mean_h = 0f64;
     // d(+c·mean_i H(P_i))/dP_ij = −c · (ln P_ij + 1) / B.
     let ce = entropy_on_queries / b as f32;
@@ -550,7 +553,8 @@ pub fn balance_grad(
             let dse = pr[j] * (de[j] - pde) * scale;
             for i in 0..d {
                 dq[i] += (ds + dse) * k[j * d + i];
-                dk[j * d + i] += (ds + dse) * qs[i];
+                dk[j * d + i] += ds * qs[i];
+                dke[j * d + i] += dse * qs[i];
             }
         }
         let dz = layer_norm_back(
@@ -581,8 +585,19 @@ pub fn balance_grad(
             l.k_norm[0].start,
             l.k_norm[1].start,
         );
+        // The same LayerNorm backward for the entropy part, its LN_k share discarded.
+        let mut scratch = vec![0f32; 2 * d];
+        let dce = layer_norm_back(
+            &dke[j * d..(j + 1) * d],
+            &k_hat[j * d..(j + 1) * d],
+            k_inv[j],
+            kg,
+            &mut scratch,
+            0,
+            d,
+        );
         for i in 0..d {
-            grad[l.codebook_ins.start + j * d + i] += dc[i];
+            grad[l.codebook_ins.start + j * d + i] += dc[i] + dce[i];
         }
     }
     (h, mean_h)

@@ -114,11 +114,11 @@ pub struct Stage2Config {
     #[arg(long = "codebook-balance", default_value_t = 1.0)]
     pub balance: f64,
     /// Let the entropy term move the queries (`W_q`, `b_q`, `LN_q`) and the codes
-    /// (`C_ins`) as the paper's loss does. Off (default): it sharpens P only through the
-    /// keys' LayerNorm (the temperature), so it can neither pull different instances'
-    /// queries onto one code nor push losing codes away from every pixel
-    /// (`stage2::codebook::balance_grad`).
-    #[arg(long = "entropy-on-queries", default_value_t = false, action = clap::ArgAction::Set)]
+    /// (`C_ins`), as the paper's loss does (default). `false` cancels it there so that it
+    /// sharpens P only through `LN_k` (`stage2::codebook::balance_grad`) — measured on the
+    /// demo it raised codebook mIoU on one seed but a ten-instance toy then collapsed
+    /// onto one code, so it stays an experiment (docs/stage2-codebook.md).
+    #[arg(long = "entropy-on-queries", default_value_t = true, action = clap::ArgAction::Set)]
     pub entropy_on_queries: bool,
     /// Steps over which λ_ent ramps linearly from 0 to its value (0 = from the start).
     #[arg(long = "entropy-warmup", default_value_t = 0)]
@@ -142,7 +142,7 @@ impl Default for Stage2Config {
             restart_every: 50,
             restart_until: 0.8,
             balance: 1.0,
-            entropy_on_queries: false,
+            entropy_on_queries: true,
             entropy_warmup: 0,
         }
     }
