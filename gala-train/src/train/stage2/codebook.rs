@@ -399,6 +399,30 @@ pub fn restart_dead_codes(
     restarted
 }
 
+/// Which entropy of the batch's mean attention `p̄` the usage term rewards.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum UsageEntropy {
+    /// Shannon `H(p̄)`: the mutual-information form. Its gradient `ln p̄_j` also pushes
+    /// every small code to grow towards `1/N_c`, so a small object's code absorbs its
+    /// neighbours' pixels.
+    #[default]
+    Shannon,
+    /// Rényi-2 `−ln Σ p̄²`: its gradient `∝ p̄_j` acts on the over-used codes (the
+    /// collapse) and barely on small ones, so small objects keep codes of their own.
+    Renyi2,
+}
+
 /// LayerNorm that also returns `(x̂, 1/σ)` for the backward pass.
 fn layer_norm_keep(x: &[f32], g: &[f32], b: &[f32], xhat: &mut [f32], out: &mut [f32]) -> f32 {
     let n = x.len() as f32;
@@ -466,6 +490,7 @@ pub fn balance_grad(
     p: &[f32],
     ms: &[f32],
     weight: f32,
+    kind: UsageEntropy,
     entropy_on_queries: f32,
     grad: &mut [f32],
 ) -> (f64, f64) {
@@ -514,16 +539,29 @@ pub fn balance_grad(
             mean[j] += pr[j] as f64 / b as f64;
         }
     }
-    let h: f64 = -mean
-        .iter()
-        .filter(|&&x| x > 0.0)
-        .map(|x| x * x.ln())
-        .sum::<f64>();
-    // d(−w·H(p̄))/dP_ij = w · (ln p̄_j + 1) / B.
-    let dpbar: Vec<f32> = mean
-        .iter()
-        .map(|&x| (weight as f64 * (x.max(1e-30).ln() + 1.0) / b as f64) as f32)
-        .collect();
+    let (h, dpbar): (f64, Vec<f32>) = match kind {
+        UsageEntropy::Shannon => (
+            -mean
+                .iter()
+                .filter(|&&x| x > 0.0)
+                .map(|x| x * x.ln())
+                .sum::<f64>(),
+            // d(−w·H(p̄))/dP_ij = w · (ln p̄_j + 1) / B.
+            mean.iter()
+                .map(|&x| (weight as f64 * (x.max(1e-30).ln() + 1.0) / b as f64) as f32)
+                .collect(),
+        ),
+        UsageEntropy::Renyi2 => {
+            let c: f64 = mean.iter().map(|x| x * x).sum::<f64>().max(1e-30);
+            // H₂ = −ln Σ p̄²; d(−w·H₂)/dP_ij = w · 2 p̄_j / (Σ p̄² · B).
+            (
+                -c.ln(),
+                mean.iter()
+                    .map(|&x| (weight as f64 * 2.0 * x / (c * b as f64)) as f32)
+                    .collect(),
+            )
+        }
+    };
     // Key gradients of the usage term (through LN_k) and of the entropy cancellation
     // (to C_ins only: LN_k keeps the entropy's pull as the temperature).
     let mut dk = vec![0f32; n * d];
@@ -794,38 +832,41 @@ mod tests {
         let mut rng = Rng::new(2);
         let ms: Vec<f32> = (0..6 * 4).map(|_| rng.normal()).collect();
         // −0.7·H(p̄) everywhere, +0.4·mean H(P_i) through the query and code parameters.
-        let f = |p: &[f32]| -> (f64, f64) {
+        for kind in [UsageEntropy::Shannon, UsageEntropy::Renyi2] {
+            let f = |p: &[f32]| -> (f64, f64) {
+                let mut g = vec![0f32; l.len];
+                let (h, mh) = balance_grad(&l, p, &ms, 0.7, kind, 0.4, &mut g);
+                (-0.7 * h, 0.4 * mh)
+            };
             let mut g = vec![0f32; l.len];
-            let (h, mh) = balance_grad(&l, p, &ms, 0.7, 0.4, &mut g);
-            (-0.7 * h, 0.4 * mh)
-        };
-        let mut g = vec![0f32; l.len];
-        balance_grad(&l, &p, &ms, 0.7, 0.4, &mut g);
-        let own =
-            |i: usize| (l.w_q.start..l.q_norm[1].end).contains(&i) || l.codebook_ins.contains(&i);
-        let ranges = [
-            l.w_q.clone(),
-            l.b_q.clone(),
-            l.q_norm[0].clone(),
-            l.q_norm[1].clone(),
-            l.k_norm[0].clone(),
-            l.k_norm[1].clone(),
-            l.codebook_ins.clone(),
-        ];
-        for r in ranges {
-            for i in r {
-                let e = 1e-2f32;
-                let (mut a, mut b) = (p.clone(), p.clone());
-                a[i] += e;
-                b[i] -= e;
-                let ((ba, ea), (bb, eb)) = (f(&a), f(&b));
-                let on_q = if own(i) { ea - eb } else { 0.0 };
-                let fd = (ba - bb + on_q) / (2.0 * e as f64);
-                assert!(
-                    (fd - g[i] as f64).abs() < 2e-3 + 0.05 * fd.abs(),
-                    "param {i}: fd {fd} vs {}",
-                    g[i]
-                );
+            balance_grad(&l, &p, &ms, 0.7, kind, 0.4, &mut g);
+            let own = |i: usize| {
+                (l.w_q.start..l.q_norm[1].end).contains(&i) || l.codebook_ins.contains(&i)
+            };
+            let ranges = [
+                l.w_q.clone(),
+                l.b_q.clone(),
+                l.q_norm[0].clone(),
+                l.q_norm[1].clone(),
+                l.k_norm[0].clone(),
+                l.k_norm[1].clone(),
+                l.codebook_ins.clone(),
+            ];
+            for r in ranges {
+                for i in r {
+                    let e = 1e-2f32;
+                    let (mut a, mut b) = (p.clone(), p.clone());
+                    a[i] += e;
+                    b[i] -= e;
+                    let ((ba, ea), (bb, eb)) = (f(&a), f(&b));
+                    let on_q = if own(i) { ea - eb } else { 0.0 };
+                    let fd = (ba - bb + on_q) / (2.0 * e as f64);
+                    assert!(
+                        (fd - g[i] as f64).abs() < 2e-3 + 0.05 * fd.abs(),
+                        "{kind:?} param {i}: fd {fd} vs {}",
+                        g[i]
+                    );
+                }
             }
         }
     }

@@ -2,7 +2,7 @@
 //! part of `RUN/config.json` (serde) and the trainer's input. Defaults are the paper's
 //! (15k iterations, lr 1e-3, λ_ent = 10, N_c = 64) with the 16→128→256→512 lifting MLP.
 
-pub use super::codebook::CodebookInit;
+pub use super::codebook::{CodebookInit, UsageEntropy};
 
 /// The head variants of the paper's ablation (Table 5).
 #[derive(
@@ -113,6 +113,10 @@ pub struct Stage2Config {
     /// (`stage2::codebook::balance_grad`); 0 = the paper's term alone.
     #[arg(long = "codebook-balance", default_value_t = 1.0)]
     pub balance: f64,
+    /// The entropy of the mean attention the usage term rewards (`shannon`: mutual
+    /// information; `renyi2`: penalises over-used codes without pushing small ones to grow).
+    #[arg(long = "codebook-balance-kind", value_enum, default_value_t = UsageEntropy::Shannon)]
+    pub balance_kind: UsageEntropy,
     /// Let the entropy term move the queries (`W_q`, `b_q`, `LN_q`) and the codes
     /// (`C_ins`), as the paper's loss does (default). `false` cancels it there so that it
     /// sharpens P only through `LN_k` (`stage2::codebook::balance_grad`) — measured on the
@@ -142,6 +146,7 @@ impl Default for Stage2Config {
             restart_every: 50,
             restart_until: 0.8,
             balance: 1.0,
+            balance_kind: UsageEntropy::Shannon,
             entropy_on_queries: true,
             entropy_warmup: 0,
         }

@@ -203,7 +203,7 @@ pub fn train_stage2(
         };
         if uses_codes && (cfg.balance > 0.0 || cancel > 0.0) {
             let w = (cfg.balance * loss.lambda_ent) as f32;
-            codebook::balance_grad(&layout, &params, &ms, w, cancel, &mut g);
+            codebook::balance_grad(&layout, &params, &ms, w, cfg.balance_kind, cancel, &mut g);
         }
         if !l.is_finite() {
             return Err(Error::invalid(format!(
