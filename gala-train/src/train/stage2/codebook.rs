@@ -16,8 +16,12 @@
 //!   alone carries the identity into the MLP, so the language loss is indifferent to
 //!   whether two instances share a code.
 //!
-//! The remedies here keep the head's architecture and loss unchanged:
+//! The remedies here keep the head's architecture unchanged:
 //!
+//! * [`balance_grad`]: a usage term `−λ_ent · H(p̄)` on the batch's mean attention turns
+//!   the entropy term into minus the pixel–code mutual information, so sharpening no longer
+//!   pays for collapsing (the largest single gain measured; without it k-means keys and
+//!   restarts only slow the collapse down).
 //! * [`init_codebook`]: the keys start at spherical k-means centroids (k-means++ seeding)
 //!   of the LN'd queries of training pixels, so every cluster of queries — in practice
 //!   every instance of the scene — owns a code from step 0, and the entropy term then
