@@ -2,6 +2,8 @@
 //! part of `RUN/config.json` (serde) and the trainer's input. Defaults are the paper's
 //! (15k iterations, lr 1e-3, λ_ent = 10, N_c = 64) with the 16→128→256→512 lifting MLP.
 
+pub use super::codebook::{CodebookInit, UsageEntropy};
+
 /// The head variants of the paper's ablation (Table 5).
 #[derive(
     Clone,
@@ -91,6 +93,45 @@ pub struct Stage2Config {
     /// full-resolution scenes: 64 B per pixel).
     #[arg(long = "stage2-pixels-per-view", default_value_t = 65_536)]
     pub pixels_per_view: u32,
+    /// How the codebooks start: `kmeans` puts the keys on clusters of the training
+    /// pixels' queries so every instance owns a code from step 0 (`stage2::codebook`);
+    /// `random` is N(0, 1), which lets a few codes win every pixel.
+    #[arg(long = "codebook-init", value_enum, default_value_t = CodebookInit::Kmeans)]
+    pub codebook_init: CodebookInit,
+    /// Masked pixels sampled for the k-means initialisation and for each restart.
+    #[arg(long = "codebook-pixels", default_value_t = 16_384)]
+    pub codebook_pixels: u32,
+    /// Lloyd iterations of the k-means initialisation.
+    #[arg(long = "codebook-kmeans-iters", default_value_t = 10)]
+    pub kmeans_iters: u32,
+    /// Steps per usage window: codes no sampled pixel picked in a window are restarted
+    /// on badly served pixels (0 = never restart; usage is then reported per 50 steps).
+    #[arg(long = "codebook-restart-every", default_value_t = 50)]
+    pub restart_every: u32,
+    /// Fraction of the steps after which codes are no longer restarted, so the last
+    /// assignment has time to settle.
+    #[arg(long = "codebook-restart-until", default_value_t = 0.8)]
+    pub restart_until: f64,
+    /// Weight of the codebook-usage term `−H(mean P)` relative to λ_ent: 1 makes the
+    /// entropy term `λ_ent · (mean H(P) − H(mean P))`, minus the pixel–code mutual
+    /// information, so sharpening P no longer pays for collapsing onto a few codes
+    /// (`stage2::codebook::balance_grad`); 0 = the paper's term alone.
+    #[arg(long = "codebook-balance", default_value_t = 1.0)]
+    pub balance: f64,
+    /// The entropy of the mean attention the usage term rewards (`shannon`: mutual
+    /// information; `renyi2`: penalises over-used codes without pushing small ones to grow).
+    #[arg(long = "codebook-balance-kind", value_enum, default_value_t = UsageEntropy::Shannon)]
+    pub balance_kind: UsageEntropy,
+    /// Let the entropy term move the queries (`W_q`, `b_q`, `LN_q`) and the codes
+    /// (`C_ins`), as the paper's loss does (default). `false` cancels it there so that it
+    /// sharpens P only through `LN_k` (`stage2::codebook::balance_grad`) — measured on the
+    /// demo it raised codebook mIoU on one seed but a ten-instance toy then collapsed
+    /// onto one code, so it stays an experiment (docs/stage2-codebook.md).
+    #[arg(long = "entropy-on-queries", default_value_t = true, action = clap::ArgAction::Set)]
+    pub entropy_on_queries: bool,
+    /// Steps over which λ_ent ramps linearly from 0 to its value (0 = from the start).
+    #[arg(long = "entropy-warmup", default_value_t = 0)]
+    pub entropy_warmup: u32,
 }
 
 impl Default for Stage2Config {
@@ -105,6 +146,15 @@ impl Default for Stage2Config {
             head: HeadVariant::Full,
             backend: Stage2Backend::Gpu,
             pixels_per_view: 65_536,
+            codebook_init: CodebookInit::Kmeans,
+            codebook_pixels: 16_384,
+            kmeans_iters: 10,
+            restart_every: 50,
+            restart_until: 0.8,
+            balance: 1.0,
+            balance_kind: UsageEntropy::Shannon,
+            entropy_on_queries: true,
+            entropy_warmup: 0,
         }
     }
 }
@@ -130,6 +180,15 @@ impl Stage2Config {
         }
         if self.hidden.contains(&0) || self.hidden.iter().any(|&w| w > 8192) {
             return bad(format!("--head-widths {:?}: 1..=8192 each", self.hidden));
+        }
+        if !(self.balance.is_finite() && self.balance >= 0.0) {
+            return bad(format!("--codebook-balance {} must be ≥ 0", self.balance));
+        }
+        if !(self.restart_until.is_finite() && (0.0..=1.0).contains(&self.restart_until)) {
+            return bad(format!(
+                "--codebook-restart-until {} must be in [0, 1]",
+                self.restart_until
+            ));
         }
         Ok(())
     }
