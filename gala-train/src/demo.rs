@@ -1,38 +1,34 @@
-//! `gala-train demo`: the GALA pipeline end to end on a synthetic scene, in minutes on a CPU.
+//! `gala-train demo`: the GALA pipeline end to end on a synthetic scene, in minutes on a CPU,
+//! composed of the library calls behind the commands:
 //!
-//! 1. `synth` writes a room with ground truth in the formats of real data.
-//! 2. Gaussians are initialised from the scene's SfM points (as 3DGS does). Their geometry
-//!    and colours stay at this initialisation: stage 1's photometric training and anchor
-//!    growing are not built yet.
-//! 3. Instance field: each Gaussian's 16-d feature is trained with GALA's SAM-mask contrast
-//!    loss (`train::instance`) through the Vulkan rasterizer's forward and backward passes on
-//!    detached geometry — from the flawed, view-inconsistent SAM-like masks only, never from
-//!    ground-truth instances.
-//! 4. Stage 2 fits the attention head on the rendered instance maps against the LangSplat
-//!    level-3 CLIP targets (`train::stage2`).
-//! 5. The head is exported to `.gala` (f32 and int8), queried on held-out labelled views
-//!    through `gala-infer`, and scored with the LERF-OVS 2D protocol.
-//!
-//! Labelled views are held out of both training stages.
+//! 1. `synth` writes a room with ground truth in the formats of real data (COLMAP, images,
+//!    LangSplat-format SAM masks and CLIP features, LERF-OVS labels).
+//! 2. `fit` (short budget, the labelled views held out): stage 1 trains Scaffold-GS with the
+//!    instance field (from the flawed, view-inconsistent SAM-like masks only, never from
+//!    ground-truth instances), stage 2 the attention head on its rendered instance maps;
+//!    the run gets `model.gala`.
+//! 3. `export` at f32 and int8; `query` / `eval lerf-ovs --run` on the held-out labelled
+//!    views through the `no_std` core (exact, int8, codebook mode); `eval lerf-ovs-3d`.
+//! 4. Pictures (colour, instance maps, relevancy heatmaps, a 3D selection) and a report.
 
 use crate::data::embeddings::Embeddings;
-use crate::data::langsplat::{read_features, GALA_LEVEL};
-use crate::data::npy::{write_npy, NpyArray, NpyData};
+use crate::data::npy::write_npy;
 use crate::error::write_atomic;
-use crate::eval::lerf_ovs::{self, Metrics};
-use crate::fit::{fit_run, FitConfig};
+use crate::eval::lerf_ovs;
+use crate::fit::stage2::ends;
+use crate::fit::{fit_run, write_json_atomic, FitConfig, Stages};
 use crate::gpu::Context;
-use crate::model::eval::{evaluate, EvalOptions};
-use crate::model::ModelSpec;
+use crate::query::renderer::RunRenderer;
+use crate::query::run::{export_model, find_view, label_relevancy, run_cameras, score_maps};
+use crate::query::TextTable;
 use crate::raster::pipeline::{encode_png, GpuRasterizer};
-use crate::raster::points::read_colmap_points;
 use crate::rng::Rng;
 use crate::synth::{self, SynthConfig};
 use crate::train::stage1::config::{LearningRates, Stage1Config};
-use crate::train::stage2::{head_to_safetensors, train_stage2, Stage2Config, Stage2View};
+use crate::train::stage2::Stage2Config;
 use crate::{Camera, Error, Gaussians, Result};
 use gala_formats::Precision;
-use gala_infer::{Mode, Simd};
+use gala_infer::Mode;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
 
@@ -93,7 +89,7 @@ pub struct DemoReport {
     /// Training / held-out views.
     pub views: (usize, usize),
     /// Instance loss, mean of the first and last 10% of steps.
-    pub instance_loss: (f32, f32),
+    pub instance_loss: (f64, f64),
     /// Stage 1's held-out PSNR (dB) on the labelled views.
     pub stage1_psnr: f64,
     /// Stage 1's instance field on the labelled views: mean cosine within / across
@@ -125,7 +121,7 @@ pub struct DemoReport {
     pub codes_used: usize,
     /// File sizes of the f32 and int8 models, bytes.
     pub model_bytes: (usize, usize),
-    /// Wall-clock seconds of: synth, instance field, stage 2, export + query + eval.
+    /// Wall-clock seconds of: synth, stage 1, stage 2, export + query + eval.
     pub seconds: [f64; 4],
 }
 
@@ -140,33 +136,12 @@ fn bar(len: u64, what: &str) -> ProgressBar {
     pb
 }
 
-fn mean(v: &[f64]) -> f64 {
-    v.iter().sum::<f64>() / v.len().max(1) as f64
-}
-
-/// First and last 10% means of a loss curve.
-fn ends(v: &[f64]) -> (f64, f64) {
-    let k = (v.len() / 10).max(1).min(v.len());
-    (mean(&v[..k]), mean(&v[v.len() - k..]))
-}
-
-/// A view with its masks, offset into the shared CLIP table.
-struct View {
-    cam: Camera,
-    mask_ids: Vec<i32>,
-    labelled: bool,
-}
-
 /// Runs the demo on the Vulkan device of `ctx`; returns what it measured (also written to
-/// `out/report.json`).
+/// `out/report.json`). Every step is the library call of a command: `synth`, `fit`,
+/// `export`, `query` / `eval lerf-ovs --run`, `eval lerf-ovs-3d --run`.
 pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
     let out = &opts.out;
-    let mut clock = std::time::Instant::now();
-    let mut seconds = [0f64; 4];
-    let mut lap = |i: usize| {
-        seconds[i] = clock.elapsed().as_secs_f64();
-        clock = std::time::Instant::now();
-    };
+    let t0 = std::time::Instant::now();
     let scene_dir = out.join("scene");
     let cfg = SynthConfig {
         seed: opts.seed,
@@ -178,29 +153,18 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
         "scene: {} views, {} objects, {} SfM points",
         summary.views, summary.objects, summary.points
     );
+    let synth_s = t0.elapsed().as_secs_f64();
 
-    let pts = read_colmap_points(&scene_dir)?;
-    let embeddings = Embeddings::load(scene_dir.join("embeddings.json"))?;
+    // fit: stage 1 (Scaffold-GS + instance field) and stage 2, the labelled views held
+    // out of both.
     let labels = crate::data::lerf::read_label_dir(scene_dir.join("label"))?;
-    let (views, table) = load_views(&scene_dir, &pts.cameras, &labels)?;
-    let d_lang = embeddings.dim;
-    let train: Vec<&View> = views.iter().filter(|v| !v.labelled).collect();
-    let held: Vec<&View> = views.iter().filter(|v| v.labelled).collect();
-    if train.is_empty() || held.is_empty() {
-        return Err(Error::invalid(
-            "demo: the scene needs both training and labelled views",
-        ));
-    }
-
-    lap(0);
-    // Stage 1 (Scaffold-GS + instance field) with the labelled views held out.
     let run = out.join("run");
     if run.join("config.json").is_file() {
         // The demo's own intermediate run from an earlier demo in this folder.
         std::fs::remove_dir_all(&run).map_err(|e| Error::io(&run, e))?;
     }
     let holdout = out.join("holdout.txt");
-    let names: Vec<&str> = held.iter().map(|v| v.cam.name.as_str()).collect();
+    let names: Vec<&str> = labels.iter().map(|(n, _)| n.as_str()).collect();
     write_atomic(&holdout, names.join("\n").as_bytes())?;
     let fit_cfg = FitConfig {
         scene: scene_dir.clone(),
@@ -223,88 +187,46 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
             checkpoint_every: 0,
             ..Default::default()
         },
-        stage2: Default::default(),
+        stage2: Stage2Config {
+            steps: opts.stage2_steps,
+            batch: opts.stage2_batch,
+            lr: opts.stage2_lr,
+            ..Default::default()
+        },
     };
     let mut obs = DemoObserver {
         bar: bar(opts.stage1_steps as u64, "stage 1"),
         instance: Vec::new(),
+        stage2: None,
     };
-    let (fit_metrics, trainer) = fit_run(
-        &fit_cfg,
-        false,
-        crate::fit::Stages::Stage1Only,
-        ctx,
-        &mut obs,
-    )?;
+    let (fit_metrics, mut renderer) = fit_run(&fit_cfg, false, Stages::Both, ctx, &mut obs)?;
     obs.bar.finish();
-    let inst_losses = obs.instance;
-    let g = crate::data::ply::read_ply(run.join("point_cloud.ply"))?;
-    if g.feature_dim as usize != D_INS {
-        return Err(Error::invalid(
-            "demo: the baked run has no instance features",
-        ));
+    if let Some(b) = &obs.stage2 {
+        b.finish();
     }
-    let mut gpu = trainer.into_rasterizer();
-    let device = gpu.ctx().info().name.clone();
+    let s2 = fit_metrics
+        .stage2
+        .clone()
+        .ok_or_else(|| Error::invalid("demo: stage 2 did not run"))?;
+    let device = renderer.ctx().info().name.clone();
     eprintln!(
-        "vulkan device: {device}; stage 1: held-out PSNR {:.2} dB, {} baked Gaussians",
-        fit_metrics.psnr,
-        g.len()
+        "vulkan device: {device}; stage 1: held-out PSNR {:.2} dB; stage 2: loss {:.4} → {:.4}, {} codes used",
+        fit_metrics.psnr, s2.loss.0, s2.loss.1, s2.codes_used
     );
-    let renders = out.join("renders");
-    write_rgb_renders(&mut gpu, &g, &views, &renders)?;
-    let instance_loss = ends(&inst_losses);
-    lap(1);
+    let t_eval = std::time::Instant::now();
 
-    // Stage 2 on rendered instance maps.
-    let scene = gpu.upload(&g)?;
-    let mut s2views = Vec::new();
-    for v in &train {
-        let img = gpu.render(&scene, &v.cam, [0.0; 3])?;
-        s2views.push(Stage2View {
-            width: v.cam.width,
-            height: v.cam.height,
-            features: img.features,
-            mask_ids: v.mask_ids.clone(),
-        });
-    }
-    write_instance_pictures(&mut gpu, &scene, &views, &renders)?;
-    let s2cfg = Stage2Config {
-        steps: opts.stage2_steps,
-        batch: opts.stage2_batch,
-        lr: opts.stage2_lr,
-        backend: crate::train::stage2::Stage2Backend::Cpu,
-        ..Default::default()
-    };
-    let pb = bar(opts.stage2_steps as u64, "stage 2");
-    let trained = train_stage2(&s2views, &table, d_lang, &s2cfg, opts.seed, |_, l| {
-        pb.set_message(format!("loss {l:.4}"));
-        pb.inc(1);
-    })?;
-    pb.finish();
-    let stage2_loss = ends(&trained.losses);
-    lap(2);
-
-    // Export through the same import path users take (safetensors → .gala).
-    let st = head_to_safetensors(&trained.layout, &trained.params)?;
-    write_atomic(out.join("head.safetensors"), &st)?;
-    let head = crate::model::safetensors_io::import(&st, &out.join("head.safetensors"))?;
-    let mut spec = ModelSpec {
-        head,
-        negatives: embeddings.negative_vectors(),
-        vocab: embeddings.vocabulary(),
-        scene: format!("synth seed {}", opts.seed),
-        source: "gala-train demo".into(),
-    };
-    // Codebook mode's per-code table, learned from the training views (see `code_table`).
-    let (table, codes_used) = code_table(&spec, &s2views)?;
-    spec.head.code_lang = Some(table);
-    let f32_bytes = spec.encode(Precision::F32)?;
-    let int8_bytes = spec.encode(Precision::I8)?;
+    // export: the run's f32 model and its int8 twin.
+    let f32_bytes = export_model(&run, Precision::F32, None)?;
+    let int8_bytes = export_model(&run, Precision::I8, None)?;
     write_atomic(out.join("model.gala"), &f32_bytes)?;
     write_atomic(out.join("model-int8.gala"), &int8_bytes)?;
 
-    // Query the held-out views and score them.
+    // query + eval lerf-ovs on the held-out labelled views, in three configurations.
+    let cams = run_cameras(&fit_cfg, None)?;
+    let emb_path = scene_dir.join("embeddings.json");
+    let table = TextTable::from_embeddings(&Embeddings::load(&emb_path)?, &emb_path);
+    let negatives = table.negatives.clone();
+    let renders = out.join("renders");
     let mut metrics = Vec::new();
     let mut all_maps = Vec::new();
     let runs = [
@@ -312,69 +234,57 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
         ("int8", &int8_bytes, Mode::Exact),
         ("codebook", &f32_bytes, Mode::Codebook),
     ];
-    let table =
-        crate::query::TextTable::from_embeddings(&embeddings, &scene_dir.join("embeddings.json"));
-    let negatives = table.negatives.clone();
     for (name, bytes, mode) in runs {
         let model = crate::model::decode(bytes, Path::new(name))?;
-        let rel_dir = out.join(format!("relevancy-{name}"));
-        let mut render = |c: &Camera| gpu.render(&scene, c, [0.0; 3]);
-        let maps = crate::query::run::label_relevancy(
+        let mut render = |c: &Camera| renderer.render(c, [0.0; 3]);
+        let maps = label_relevancy(
             &mut render,
             &model,
             &table,
             &negatives,
-            &pts.cameras,
+            &cams,
             &labels,
             mode,
         )?;
+        let rel_dir = out.join(format!("relevancy-{name}"));
         for (f, c, r, w, h) in &maps {
             let dir = crate::data::names::path_inside(&rel_dir, f, "")?;
-            write_npy(
-                crate::data::names::path_inside(&dir, c, ".npy")?,
-                &[*h as usize, *w as usize],
-                r,
-            )?;
+            let path = crate::data::names::path_inside(&dir, c, ".npy")?;
+            write_npy(path, &[*h as usize, *w as usize], r)?;
         }
-        let m: Metrics = crate::query::run::score_maps(
-            &labels,
-            &maps,
-            lerf_ovs::MASK_THRESH,
-            Default::default(),
-        )?;
-        write_atomic(
-            out.join(format!("metrics-{name}.json")),
-            serde_json::to_string_pretty(&m)
-                .map_err(|e| Error::invalid(e.to_string()))?
-                .as_bytes(),
-        )?;
+        let m = score_maps(&labels, &maps, lerf_ovs::MASK_THRESH, Default::default())?;
+        write_json_atomic(&out.join(format!("metrics-{name}.json")), &m)?;
         if name == "f32" {
             for (f, c, r, w, h) in maps.iter().take(6) {
-                let color = match pts.cameras.iter().find(|cam| &cam.name == f) {
-                    Some(cam) => gpu.render(&scene, cam, [0.0; 3])?.color,
-                    None => Vec::new(),
-                };
+                let cam = find_view(&cams, f)?;
+                let color = renderer.render(cam, [0.0; 3])?.color;
                 let png = crate::query::heatmap::heatmap_png(*w, *h, r, &color)?;
-                write_atomic(
-                    renders.join(format!("{f}_{}.png", c.replace(' ', "_"))),
-                    &png,
-                )?;
+                let file = crate::data::names::path_inside(&renders, &format!("{f}_{c}"), ".png")?;
+                write_atomic(file, &png)?;
             }
         }
         metrics.push(m);
         all_maps.push(maps);
     }
     let codebook_agreement = top_query_agreement(&all_maps[0], &all_maps[2]);
-    let m3 = evaluate_3d(&mut gpu, &g, &f32_bytes, &table, &pts.cameras, &labels, out)?;
-    lap(3);
+    write_pictures(&mut renderer, &cams, &renders)?;
+
+    // eval lerf-ovs-3d: the head on every baked Gaussian's own feature.
+    let g = crate::data::ply::read_ply(run.join("point_cloud.ply"))?;
+    let mut gpu = renderer.into_rasterizer();
+    let m3 = evaluate_3d(&mut gpu, &g, &f32_bytes, &table, &cams, &labels, out)?;
+    let eval_s = t_eval.elapsed().as_secs_f64();
     let report = DemoReport {
         device,
         gaussians: g.len(),
-        views: (train.len(), held.len()),
-        instance_loss: (instance_loss.0 as f32, instance_loss.1 as f32),
+        views: (
+            summary.views as usize - labels.len(),
+            fit_metrics.views.len(),
+        ),
+        instance_loss: ends(&obs.instance),
         stage1_psnr: fit_metrics.psnr,
         instance_cos: fit_metrics.instance_cos,
-        stage2_loss,
+        stage2_loss: s2.loss,
         miou: metrics[0].miou,
         macc: metrics[0].macc,
         miou_int8: metrics[1].miou,
@@ -382,18 +292,13 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
         miou_codebook: metrics[2].miou,
         macc_codebook: metrics[2].macc,
         codebook_agreement,
-        codes_used,
+        codes_used: s2.codes_used,
         miou_3d: m3.miou,
         acc25_3d: m3.acc_025,
         model_bytes: (f32_bytes.len(), int8_bytes.len()),
-        seconds,
+        seconds: [synth_s, fit_metrics.train_seconds, s2.seconds, eval_s],
     };
-    write_atomic(
-        out.join("report.json"),
-        serde_json::to_string_pretty(&report)
-            .map_err(|e| Error::invalid(e.to_string()))?
-            .as_bytes(),
-    )?;
+    write_json_atomic(&out.join("report.json"), &report)?;
     if opts.validate {
         let msgs = gpu.ctx().take_validation_messages();
         if !msgs.is_empty() {
@@ -405,64 +310,6 @@ pub fn run_demo(opts: &DemoOptions, ctx: Context) -> Result<DemoReport> {
         }
     }
     Ok(report)
-}
-
-/// The per-code language table of codebook mode, from data: for each code, the
-/// normalised mean of the exact-mode embeddings of the training pixels (with a mask)
-/// whose attention argmax is that code. DESIGN's "lifted `V_k` alone" drops the residual
-/// `q`, which after training carries most of the instance identity (measured: 2% top-query
-/// agreement with exact mode); codes no training pixel picks keep that lifted `V_k`.
-/// Returns the `[N_c, d_lang]` table and the number of codes used.
-fn code_table(spec: &ModelSpec, views: &[Stage2View]) -> Result<(Vec<f32>, usize)> {
-    let bytes = spec.encode(Precision::F32)?;
-    let model = crate::model::decode(&bytes, Path::new("head"))?;
-    let (n, dl) = (spec.head.n_codes, spec.head.d_lang);
-    let mut sum = vec![0f64; n * dl];
-    let mut count = vec![0usize; n];
-    for v in views {
-        let feats = NpyArray {
-            shape: vec![v.mask_ids.len(), D_INS],
-            data: NpyData::F32(v.features.clone()),
-        };
-        let eo = EvalOptions {
-            mode: Mode::Exact,
-            text: None,
-            negatives: None,
-            simd: Simd::detect(),
-        };
-        let r = evaluate(&model, &feats, Path::new("training view"), &eo)?;
-        for (p, &id) in v.mask_ids.iter().enumerate() {
-            if id < 0 {
-                continue;
-            }
-            let k = r.codes[p] as usize;
-            count[k] += 1;
-            for (s, &x) in sum[k * dl..(k + 1) * dl]
-                .iter_mut()
-                .zip(&r.lang[p * dl..(p + 1) * dl])
-            {
-                *s += x as f64;
-            }
-        }
-    }
-    let lifted = crate::model::reference::Reference::new(&spec.head);
-    let mut table = vec![0f32; n * dl];
-    for k in 0..n {
-        let row = &mut table[k * dl..(k + 1) * dl];
-        let norm = sum[k * dl..(k + 1) * dl]
-            .iter()
-            .map(|x| x * x)
-            .sum::<f64>()
-            .sqrt();
-        if count[k] > 0 && norm > 0.0 {
-            for (t, &x) in row.iter_mut().zip(&sum[k * dl..(k + 1) * dl]) {
-                *t = (x / norm) as f32;
-            }
-        } else {
-            row.copy_from_slice(lifted.code_lang(k));
-        }
-    }
-    Ok((table, count.iter().filter(|&&c| c > 0).count()))
 }
 
 /// 3D queries (library: [`crate::query::select`]) scored with LERF-OVS 3D; writes the
@@ -553,44 +400,11 @@ fn top_query_agreement(a: &Maps, b: &Maps) -> f64 {
     same as f64 / total.max(1) as f64
 }
 
-/// Loads every view's level-3 masks; mask ids are offset into one shared CLIP table.
-fn load_views(
-    scene: &Path,
-    cams: &[Camera],
-    labels: &[(String, crate::data::lerf::LabelFrame)],
-) -> Result<(Vec<View>, Vec<f32>)> {
-    let dir = scene.join("language_features");
-    let mut views = Vec::new();
-    let mut table = Vec::new();
-    let mut rows = 0i32;
-    for cam in cams {
-        let lf = read_features(&dir, &cam.name)?;
-        if (lf.width, lf.height) != (cam.width as usize, cam.height as usize) {
-            return Err(Error::invalid(format!(
-                "{}: language features are {}x{}, camera {}x{}",
-                cam.name, lf.width, lf.height, cam.width, cam.height
-            )));
-        }
-        let mask_ids = lf
-            .level(GALA_LEVEL)
-            .iter()
-            .map(|&i| if i >= 0 { i + rows } else { -1 })
-            .collect();
-        rows += lf.rows() as i32;
-        table.extend_from_slice(&lf.features);
-        views.push(View {
-            cam: cam.clone(),
-            mask_ids,
-            labelled: labels.iter().any(|(s, _)| *s == cam.name),
-        });
-    }
-    Ok((views, table))
-}
-
-/// Collects stage 1's instance losses and draws its bar.
+/// Collects stage 1's instance losses and draws the two stages' bars.
 struct DemoObserver {
     bar: ProgressBar,
     instance: Vec<f64>,
+    stage2: Option<ProgressBar>,
 }
 
 impl crate::fit::Observer for DemoObserver {
@@ -605,43 +419,29 @@ impl crate::fit::Observer for DemoObserver {
             self.bar.suspend(|| eprintln!("{line}"));
         }
     }
-}
-
-/// Colour renders of the baked stage-1 Gaussians for every sixth view (`<view>_rgb.png`).
-fn write_rgb_renders(
-    gpu: &mut GpuRasterizer,
-    g: &Gaussians,
-    views: &[View],
-    dir: &Path,
-) -> Result<()> {
-    let scene = gpu.upload(g)?;
-    for v in views.iter().step_by(6) {
-        let img = gpu.render(&scene, &v.cam, [0.0; 3])?;
-        write_atomic(
-            dir.join(format!("{}_rgb.png", v.cam.name)),
-            &encode_png(v.cam.width, v.cam.height, &img.color)?,
-        )?;
+    fn stage2_step(&mut self, _step: u32, total: u32, loss: f64) {
+        let b = self.stage2.get_or_insert_with(|| {
+            self.bar.finish();
+            bar(total as u64, "stage 2")
+        });
+        b.set_message(format!("loss {loss:.4}"));
+        b.inc(1);
     }
-    Ok(())
 }
 
-/// Instance maps as pictures: features projected on three fixed directions.
-fn write_instance_pictures(
-    gpu: &mut GpuRasterizer,
-    scene: &crate::raster::pipeline::GpuScene,
-    views: &[View],
-    dir: &Path,
-) -> Result<()> {
+/// Colour renders (`<view>_rgb.png`) and instance maps (`<view>_instance.png`, features
+/// projected on three fixed directions) of every sixth view, from the run's renderer.
+fn write_pictures(renderer: &mut RunRenderer, cams: &[Camera], dir: &Path) -> Result<()> {
     let mut rng = Rng::new(42);
     let proj: Vec<f32> = (0..3 * D_INS).map(|_| rng.normal()).collect();
-    let proj = &proj;
-    for v in views.iter().step_by(6) {
-        let img = gpu.render(scene, &v.cam, [0.0; 3])?;
+    for cam in cams.iter().step_by(6) {
+        let img = renderer.render(cam, [0.0; 3])?;
         let rgb: Vec<f32> = img
             .features
             .chunks(D_INS)
             .flat_map(|f| {
                 let n = f.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-6);
+                let proj = &proj;
                 (0..3).map(move |c| {
                     0.5 + 0.35
                         * (0..D_INS)
@@ -650,10 +450,14 @@ fn write_instance_pictures(
                 })
             })
             .collect();
+        let name = |suffix: &str| {
+            crate::data::names::path_inside(dir, &format!("{}_{suffix}", cam.name), ".png")
+        };
         write_atomic(
-            dir.join(format!("{}_instance.png", v.cam.name)),
-            &encode_png(v.cam.width, v.cam.height, &rgb)?,
+            name("rgb")?,
+            &encode_png(cam.width, cam.height, &img.color)?,
         )?;
+        write_atomic(name("instance")?, &encode_png(cam.width, cam.height, &rgb)?)?;
     }
     Ok(())
 }

@@ -414,3 +414,68 @@ fn rejects_bad_input() {
     assert!(s.loss.is_finite() && head.steps() == 1);
     gpu::assert_clean(&ctx);
 }
+
+/// The stage-2 trainer (`train_stage2_on`: k-means init, usage term, restarts, host Adam)
+/// follows the same loss curve with the GPU computing each step's loss and gradient as
+/// with the twin, same seed and batches: |ΔL| ≤ 1e-3·(1+|L|) over 40 steps (f32 sums
+/// in another order, fed back through Adam), every variant.
+#[test]
+fn trainer_on_the_device_follows_the_twin() {
+    use gala_train::train::stage2::{train_stage2_on, Stage2Backend, Stage2Config, Stage2View};
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let (d, dl) = (16usize, 24usize);
+    let mut rng = Rng(77);
+    let centers: Vec<Vec<f32>> = (0..5)
+        .map(|_| (0..d).map(|_| rng.range(-1.0, 1.0)).collect())
+        .collect();
+    let table: Vec<f32> = (0..5 * dl).map(|_| rng.range(-1.0, 1.0)).collect();
+    let views: Vec<Stage2View> = (0..2)
+        .map(|_| {
+            let n = 300;
+            let mut features = Vec::new();
+            let mut mask_ids = Vec::new();
+            for p in 0..n {
+                let k = p % 6;
+                let c = &centers[k.min(4)];
+                features.extend(c.iter().map(|x| x + 0.1 * rng.range(-1.0, 1.0)));
+                mask_ids.push(if k == 5 { -1 } else { k as i32 });
+            }
+            Stage2View {
+                width: n as u32,
+                height: 1,
+                features,
+                mask_ids,
+            }
+        })
+        .collect();
+    for variant in [
+        HeadVariant::Full,
+        HeadVariant::MlpOnly,
+        HeadVariant::AttnNoResidual,
+    ] {
+        let cfg = |backend| Stage2Config {
+            steps: 40,
+            batch: 128,
+            lr: 5e-3,
+            n_codes: 8,
+            hidden: vec![32],
+            head: variant,
+            backend,
+            codebook_pixels: 256,
+            restart_every: 10,
+            ..Default::default()
+        };
+        let run =
+            |b| train_stage2_on(&views, &table, dl, &cfg(b), 5, Some(&ctx), |_, _| true).unwrap();
+        let (g, c) = (run(Stage2Backend::Gpu), run(Stage2Backend::Cpu));
+        for (s, (a, b)) in g.losses.iter().zip(&c.losses).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-3 * (1.0 + b.abs()),
+                "{variant:?} step {s}: GPU {a} vs twin {b}"
+            );
+        }
+        assert!(g.losses[39] < g.losses[0], "{variant:?} learns");
+    }
+}

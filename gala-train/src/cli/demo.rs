@@ -59,7 +59,7 @@ pub fn run(args: Args) -> crate::Result<()> {
     );
     let t = r.seconds;
     println!(
-        "time: synth {:.1} s, instance field {:.1} s, stage 2 {:.1} s, export+query+eval {:.1} s",
+        "time: synth {:.1} s, stage 1 {:.1} s, stage 2 {:.1} s, export+query+eval {:.1} s",
         t[0], t[1], t[2], t[3]
     );
     println!("results in {}", opts.out.display());

@@ -385,7 +385,9 @@ pub fn fit_run(
             s2.views.iter().map(|v| v.mask_ids.len()).sum::<usize>(),
             s2.masked_pixels
         ));
-        let (_, summary) = stage2::train_and_write(&s2, &cfg.stage2, cfg.seed, &data, &run, obs)?;
+        let ctx = model.ctx();
+        let (_, summary) =
+            stage2::train_and_write(&s2, &cfg.stage2, cfg.seed, &data, &run, ctx, obs)?;
         metrics.stage2 = Some(summary);
         write_json_atomic(&run.metrics(), &metrics)?;
     }

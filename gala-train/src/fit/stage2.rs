@@ -6,10 +6,14 @@ use super::{Observer, RunDir};
 use crate::data::dataset::Dataset;
 use crate::data::embeddings::Embeddings;
 use crate::error::write_atomic;
+use crate::gpu::Context;
 use crate::model::ModelSpec;
 use crate::query::renderer::RunRenderer;
+use crate::train::stage2::codebook::code_table;
 use crate::train::stage2::dataset::{collect, Stage2Data};
-use crate::train::stage2::{head_to_safetensors, train_stage2, Stage2Config, Stage2Result};
+use crate::train::stage2::{
+    head_to_safetensors, train_stage2_on, uses_device, Stage2Config, Stage2Result,
+};
 use crate::{Error, Result};
 use gala_formats::Precision;
 use std::io::Write as _;
@@ -30,6 +34,13 @@ pub struct Stage2Summary {
     pub masks: usize,
     /// Loss, mean of the first and last 10 % of steps.
     pub loss: (f64, f64),
+    /// Codes that win the attention on at least one kept training pixel (codebook mode
+    /// separates instances only as far as this allows).
+    pub codes_used: usize,
+    /// Per usage window: (last step, codes used, codes restarted).
+    pub usage: Vec<(u32, usize, usize)>,
+    /// Whether the head's forward and backward ran on the Vulkan device.
+    pub on_device: bool,
     /// Seconds of stage 2 (data collection included).
     pub seconds: f64,
     /// Milliseconds per optimisation step.
@@ -66,13 +77,16 @@ pub fn stage2_data(
     )
 }
 
-/// Trains the head on `s2` and writes `RUN/model.gala`; logs to `RUN/log.jsonl`.
+/// Trains the head on `s2` (on `ctx`'s device when `cfg.backend` says so) and writes
+/// `RUN/model.gala` with codebook mode's per-code table; logs to `RUN/log.jsonl`.
+#[allow(clippy::too_many_arguments)]
 pub fn train_and_write(
     s2: &Stage2Data,
     cfg: &Stage2Config,
     seed: u64,
     data: &Dataset,
     run: &RunDir,
+    ctx: &Context,
     obs: &mut dyn Observer,
 ) -> Result<(Stage2Result, Stage2Summary)> {
     cfg.validate()?;
@@ -84,20 +98,32 @@ pub fn train_and_write(
         .map_err(|e| Error::io(run.log(), e))?;
     let every = (cfg.steps / 50).max(1);
     let mut io_error = None;
-    let trained = train_stage2(&s2.views, &s2.table, s2.d_lang, cfg, seed, |step, loss| {
-        obs.stage2_step(step, cfg.steps, loss);
-        if (step + 1) % every == 0 || step + 1 == cfg.steps {
-            let line = serde_json::json!({"stage": 2, "step": step + 1, "loss": loss});
-            if let Err(e) = writeln!(log, "{line}") {
-                io_error.get_or_insert(e);
+    let on_device = uses_device(cfg.backend, Some(ctx))?;
+    let trained = train_stage2_on(
+        &s2.views,
+        &s2.table,
+        s2.d_lang,
+        cfg,
+        seed,
+        Some(ctx),
+        |step, loss| {
+            obs.stage2_step(step, cfg.steps, loss);
+            if (step + 1) % every == 0 || step + 1 == cfg.steps {
+                let line = serde_json::json!({"stage": 2, "step": step + 1, "loss": loss});
+                if let Err(e) = writeln!(log, "{line}") {
+                    io_error.get_or_insert(e);
+                }
             }
-        }
-    })?;
+            !obs.should_stop()
+        },
+    )?;
     if let Some(e) = io_error {
         return Err(Error::io(run.log(), e));
     }
     let train_s = t0.elapsed().as_secs_f64();
-    let spec = model_spec(&trained, data)?;
+    let mut spec = model_spec(&trained, data)?;
+    let (code_lang, codes_used) = code_table(&spec, &s2.views)?;
+    spec.head.code_lang = Some(code_lang);
     write_atomic(run.model(), &spec.encode(Precision::F32)?)?;
     let kept: usize = s2.views.iter().map(|v| v.mask_ids.len()).sum();
     let summary = Stage2Summary {
@@ -107,6 +133,13 @@ pub fn train_and_write(
         pixels: (s2.masked_pixels, kept),
         masks: s2.table.len() / s2.d_lang.max(1),
         loss: ends(&trained.losses),
+        codes_used,
+        usage: trained
+            .usage
+            .iter()
+            .map(|w| (w.end, w.codes_used, w.restarted))
+            .collect(),
+        on_device,
         seconds: t0.elapsed().as_secs_f64(),
         ms_per_step: train_s * 1e3 / cfg.steps.max(1) as f64,
     };

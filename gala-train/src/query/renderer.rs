@@ -71,6 +71,14 @@ impl RunRenderer {
         }
     }
 
+    /// The Vulkan context it renders on.
+    pub fn ctx(&self) -> &Context {
+        match self {
+            RunRenderer::Live(t) => t.ctx(),
+            RunRenderer::Baked(b) => b.gpu.ctx(),
+        }
+    }
+
     /// The GPU rasterizer on the same device (for rendering selections).
     pub fn into_rasterizer(self) -> GpuRasterizer {
         match self {

@@ -53,8 +53,11 @@ impl HeadVariant {
 )]
 #[serde(rename_all = "kebab-case")]
 pub enum Stage2Backend {
-    /// Vulkan compute (lavapipe without a GPU).
+    /// The GPU on a GPU; on a CPU Vulkan device (lavapipe) the twin, which measured 3×
+    /// faster there (`bench stage2`).
     #[default]
+    Auto,
+    /// Vulkan compute (lavapipe without a GPU).
     Gpu,
     /// The plain-Rust twin (`train::head`), multithreaded.
     Cpu,
@@ -87,7 +90,7 @@ pub struct Stage2Config {
     #[arg(long = "head", value_enum, default_value_t = HeadVariant::Full)]
     pub head: HeadVariant,
     /// Where the head trains.
-    #[arg(long = "stage2-backend", value_enum, default_value_t = Stage2Backend::Gpu)]
+    #[arg(long = "stage2-backend", value_enum, default_value_t = Stage2Backend::Auto)]
     pub backend: Stage2Backend,
     /// Masked pixels kept per training view (drawn once, uniformly; bounds memory on
     /// full-resolution scenes: 64 B per pixel).
@@ -144,7 +147,7 @@ impl Default for Stage2Config {
             n_codes: 64,
             hidden: vec![128, 256],
             head: HeadVariant::Full,
-            backend: Stage2Backend::Gpu,
+            backend: Stage2Backend::Auto,
             pixels_per_view: 65_536,
             codebook_init: CodebookInit::Kmeans,
             codebook_pixels: 16_384,

@@ -344,6 +344,12 @@ impl GpuHead {
         self.opts.lr = lr;
     }
 
+    /// Sets the configured entropy weight (a warm-up ramps it); the variant still decides
+    /// whether it applies.
+    pub fn set_lambda_ent(&mut self, lambda_ent: f64) {
+        self.opts.lambda_ent = lambda_ent;
+    }
+
     /// Adam steps taken so far (bias corrections use `step + 1` next).
     pub fn steps(&self) -> u32 {
         self.step

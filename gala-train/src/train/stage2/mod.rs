@@ -15,7 +15,8 @@ pub mod gpu;
 pub use codebook::{code_table, CodebookInit, UsageWindow};
 pub use config::{HeadVariant, Stage2Backend, Stage2Config};
 
-use super::head::{head_loss_grad, Adam, HeadLayout, HeadLoss};
+use super::head::{head_loss_grad_variant, Adam, HeadLayout, HeadLoss};
+use crate::gpu::Context;
 use crate::rng::Rng;
 use crate::{Error, Result};
 use std::ops::Range;
@@ -87,8 +88,7 @@ impl codebook::MomentReset for RowAdam {
     }
 }
 
-/// Trains the head. `table [N, d_lang]` holds unit (or any non-zero) CLIP features;
-/// `progress(step, loss)` is called after every step.
+/// Trains the head on the CPU twin (see [`train_stage2_on`]).
 pub fn train_stage2(
     views: &[Stage2View],
     table: &[f32],
@@ -96,6 +96,42 @@ pub fn train_stage2(
     cfg: &Stage2Config,
     seed: u64,
     mut progress: impl FnMut(u32, f64),
+) -> Result<Stage2Result> {
+    train_stage2_on(views, table, d_lang, cfg, seed, None, |s, l| {
+        progress(s, l);
+        true
+    })
+}
+
+/// Whether `backend` runs on the device of `ctx` (`Auto`: on a GPU, not on a CPU
+/// device such as lavapipe, where the multithreaded twin measured 3× faster: `bench
+/// stage2`, docs/stage2.md).
+pub fn uses_device(backend: Stage2Backend, ctx: Option<&Context>) -> Result<bool> {
+    match (backend, ctx) {
+        (Stage2Backend::Cpu, _) | (Stage2Backend::Auto, None) => Ok(false),
+        (Stage2Backend::Gpu, None) => Err(Error::invalid(
+            "stage 2: --stage2-backend gpu needs a Vulkan device",
+        )),
+        (Stage2Backend::Gpu, Some(_)) => Ok(true),
+        (Stage2Backend::Auto, Some(c)) => Ok(c.info().kind != crate::gpu::DeviceKind::Cpu),
+    }
+}
+
+/// Trains the head. `table [N, d_lang]` holds unit (or any non-zero) CLIP features.
+/// The loss and gradient of each step come from the GPU (`gpu::GpuHead`, the pixel pool
+/// uploaded once, B indices per step) when [`uses_device`] says so, else from the twin;
+/// the codebook terms, restarts and Adam run on the host over the same flat vector
+/// either way (0.7 MB up and down per step on the GPU path).
+/// `progress(step, loss)` is called after every step; returning `false` stops training
+/// with an error.
+pub fn train_stage2_on(
+    views: &[Stage2View],
+    table: &[f32],
+    d_lang: usize,
+    cfg: &Stage2Config,
+    seed: u64,
+    ctx: Option<&Context>,
+    mut progress: impl FnMut(u32, f64) -> bool,
 ) -> Result<Stage2Result> {
     let d = views
         .first()
@@ -139,33 +175,53 @@ pub fn train_stage2(
     let lambda_ent = cfg.head.lambda_ent(cfg.lambda_ent);
     let mut rng = Rng::fork(seed, 2);
     // Draws `n` masked pixels: features `[n, d]` and unit targets `[n, d_lang]`.
-    let draw = |rng: &mut Rng, n: usize, ms: &mut Vec<f32>, ts: &mut Vec<f32>| {
-        ms.clear();
-        ts.clear();
-        for _ in 0..n {
-            let (vi, pi) = pool[rng.below(pool.len())];
-            let v = &views[vi as usize];
-            let pi = pi as usize;
-            ms.extend_from_slice(&v.features[pi * d..(pi + 1) * d]);
-            let row = v.mask_ids[pi] as usize;
-            let t = &table[row * d_lang..(row + 1) * d_lang];
-            let n = t.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
-            ts.extend(t.iter().map(|x| x / n));
-        }
-    };
+    let draw =
+        |rng: &mut Rng, n: usize, ms: &mut Vec<f32>, ts: &mut Vec<f32>, picked: &mut Vec<u32>| {
+            ms.clear();
+            ts.clear();
+            picked.clear();
+            for _ in 0..n {
+                let k = rng.below(pool.len());
+                picked.push(k as u32);
+                let (vi, pi) = pool[k];
+                let v = &views[vi as usize];
+                let pi = pi as usize;
+                ms.extend_from_slice(&v.features[pi * d..(pi + 1) * d]);
+                let row = v.mask_ids[pi] as usize;
+                let t = &table[row * d_lang..(row + 1) * d_lang];
+                let n = t.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+                ts.extend(t.iter().map(|x| x / n));
+            }
+        };
     // The MLP-only variant never reads the codebooks: leave them as they are.
     let uses_codes = cfg.head != HeadVariant::MlpOnly;
     let mut crng = Rng::fork(seed, 3);
-    let (mut cms, mut cts) = (Vec::new(), Vec::new());
+    let (mut cms, mut cts, mut cpicked) = (Vec::new(), Vec::new(), Vec::new());
+    let mut picked = Vec::new();
     if uses_codes && cfg.codebook_init == CodebookInit::Kmeans {
         draw(
             &mut crng,
             cfg.codebook_pixels.max(1) as usize,
             &mut cms,
             &mut cts,
+            &mut cpicked,
         );
         codebook::init_codebook(&layout, &mut params, &cms, cfg.kmeans_iters, &mut crng);
     }
+    // The device path: pool and table uploaded once.
+    let mut device = match ctx {
+        Some(ctx) if uses_device(cfg.backend, Some(ctx))? => {
+            let mut head =
+                gpu::GpuHead::new(ctx, &layout, &params, gpu::GpuHeadOptions::from_config(cfg))?;
+            let (pool_f, rows) = gpu::pool_from_views(views, d)?;
+            head.set_data(ctx, &pool_f, &rows, table)?;
+            Some((ctx, head))
+        }
+        _ => {
+            uses_device(cfg.backend, ctx)?;
+            None
+        }
+    };
     let window = if cfg.restart_every > 0 {
         cfg.restart_every
     } else {
@@ -181,7 +237,7 @@ pub fn train_stage2(
     );
     let mut losses = Vec::with_capacity(cfg.steps as usize);
     for step in 0..cfg.steps {
-        draw(&mut rng, batch, &mut ms, &mut ts);
+        draw(&mut rng, batch, &mut ms, &mut ts, &mut picked);
         // λ_ent ramp: sharpening P before the keys have found the data freezes whatever
         // assignment the first steps give (see `codebook`).
         let ramp = if cfg.entropy_warmup > 0 {
@@ -193,7 +249,15 @@ pub fn train_stage2(
             lambda_ent: lambda_ent * ramp,
         };
         usage.add(&codebook::assign(&layout, &params, &ms), &ts);
-        let (l, mut g) = head_loss_grad(&layout, &params, &ms, &ts, loss);
+        let (l, mut g) = match &mut device {
+            Some((ctx, head)) => {
+                head.set_params(ctx, &params)?;
+                head.set_lambda_ent(loss.lambda_ent);
+                let stats = head.loss_grad_pool(ctx, &picked)?;
+                (stats.loss, head.grads(ctx)?)
+            }
+            None => head_loss_grad_variant(&layout, &params, &ms, &ts, loss, cfg.head),
+        };
         let cancel = if cfg.entropy_on_queries {
             0.0
         } else {
@@ -210,7 +274,13 @@ pub fn train_stage2(
         }
         opt.step(&mut params, &g);
         losses.push(l);
-        progress(step, l);
+        if !progress(step, l) && step + 1 < cfg.steps {
+            return Err(Error::invalid(format!(
+                "stage 2 stopped at step {} of {}",
+                step + 1,
+                cfg.steps
+            )));
+        }
         if (step + 1) % window == 0 || step + 1 == cfg.steps {
             let mut w = UsageWindow {
                 start: (step / window) * window,
@@ -224,6 +294,7 @@ pub fn train_stage2(
                     cfg.codebook_pixels.max(1) as usize,
                     &mut cms,
                     &mut cts,
+                    &mut cpicked,
                 );
                 w.restarted = codebook::restart_dead_codes(
                     &layout,
