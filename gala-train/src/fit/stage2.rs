@@ -66,7 +66,7 @@ pub fn stage2_data(
         seed,
         |cam| {
             let out = model.render(cam, background)?;
-            if out.feature_dim as usize != d {
+            if out.feature_dim != d {
                 return Err(Error::invalid(format!(
                     "the run renders {}-d instance features, stage 2 needs {d}",
                     out.feature_dim
