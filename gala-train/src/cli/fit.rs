@@ -12,8 +12,8 @@ pub struct Args {
     /// The configuration (every field is a flag; `--config` replaces the defaults).
     #[command(flatten)]
     pub cfg: FitConfig,
-    /// A JSON configuration (a `RUN/config.json`) to start from; `--scene` and `--out` from
-    /// the command line still apply.
+    /// A JSON configuration (a `RUN/config.json`) to start from; the flags given on the
+    /// command line apply over it (`--scene` and `--out` always).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Continue the run in `--out` from its last checkpoint with its saved configuration.
@@ -97,17 +97,25 @@ pub fn run(args: Args) -> Result<()> {
     } else {
         Stages::Both
     };
+    let given = given_flags();
     if args.stage2_only {
-        let mut saved = crate::fit::read_run_config(&cfg.out)?;
-        saved.out = cfg.out.clone();
-        saved.stage2 = cfg.stage2.clone();
-        cfg = saved;
+        // The run's configuration, with the stage-2 flags given now.
+        let saved = crate::fit::read_run_config(&cfg.out)?;
+        let stage2: Vec<String> = given
+            .iter()
+            .filter(|id| arg_ids::<crate::train::stage2::Stage2Config>().contains(id))
+            .cloned()
+            .collect();
+        let mut merged = overlay(&saved, &cfg, &stage2)?;
+        merged.out = cfg.out.clone();
+        cfg = merged;
     } else if args.resume {
         let mut saved = crate::fit::read_run_config(&cfg.out)?;
         saved.out = cfg.out.clone();
         cfg = saved;
     } else if let Some(path) = &args.config {
-        let mut from = crate::fit::read_config(path)?;
+        // The file, with every flag given on the command line applied over it.
+        let mut from = overlay(&crate::fit::read_config(path)?, &cfg, &given)?;
         from.scene = cfg.scene.clone();
         from.out = cfg.out.clone();
         cfg = from;
@@ -152,4 +160,131 @@ pub fn run(args: Args) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// The ids of the `fit` flags given on this process's command line (clap's value source),
+/// so a saved configuration can take exactly those — including a value set back to its
+/// default.
+fn given_flags() -> Vec<String> {
+    use clap::CommandFactory;
+    let Ok(m) = super::Cli::command().try_get_matches_from(std::env::args_os()) else {
+        return Vec::new();
+    };
+    let Some(("fit", m)) = m.subcommand() else {
+        return Vec::new();
+    };
+    m.ids()
+        .filter(|id| m.value_source(id.as_str()) == Some(clap::parser::ValueSource::CommandLine))
+        .map(|id| id.as_str().to_string())
+        .collect()
+}
+
+/// The flag ids of one configuration struct (its fields, flattened ones included).
+fn arg_ids<T: clap::Args>() -> Vec<String> {
+    T::augment_args(clap::Command::new("ids"))
+        .get_arguments()
+        .map(|a| a.get_id().as_str().to_string())
+        .collect()
+}
+
+/// `base` with the fields named by `given` (flag ids = field names) taken from `cli`. Each
+/// id belongs to one of the three structs (the stage sections, else the top level), so
+/// same-named fields of another section stay untouched.
+pub fn overlay(base: &FitConfig, cli: &FitConfig, given: &[String]) -> Result<FitConfig> {
+    use crate::train::stage1::config::Stage1Config;
+    use crate::train::stage2::Stage2Config;
+    let json = |c: &FitConfig| {
+        serde_json::to_value(c).map_err(|e| crate::Error::invalid(format!("config: {e}")))
+    };
+    let (mut out, from) = (json(base)?, json(cli)?);
+    let (s1, s2) = (arg_ids::<Stage1Config>(), arg_ids::<Stage2Config>());
+    for id in given {
+        let section = if s2.contains(id) {
+            Some("stage2")
+        } else if s1.contains(id) {
+            Some("stage1")
+        } else {
+            None
+        };
+        let pick = |v: &serde_json::Value| match section {
+            Some(s) => v.get(s).and_then(|t| t.get(id)).cloned(),
+            None => v.get(id).cloned(),
+        };
+        let (Some(value), Some(obj)) = (
+            pick(&from),
+            match section {
+                Some(s) => out.get_mut(s).and_then(|t| t.as_object_mut()),
+                None => out.as_object_mut(),
+            },
+        ) else {
+            continue;
+        };
+        obj.insert(id.clone(), value);
+    }
+    serde_json::from_value(out).map_err(|e| crate::Error::invalid(format!("config: {e}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::stage1::config::Stage1Config;
+    use crate::train::stage2::Stage2Config;
+    use clap::Parser;
+
+    fn parse(args: &[&str]) -> FitConfig {
+        #[derive(clap::Parser)]
+        struct P {
+            #[command(flatten)]
+            cfg: FitConfig,
+        }
+        P::parse_from(std::iter::once("fit").chain(args.iter().copied())).cfg
+    }
+
+    /// Only the fields named are taken, in their own section; a flag set back to its
+    /// default wins over the saved value.
+    #[test]
+    fn overlay_takes_exactly_the_given_flags() {
+        let base = parse(&[
+            "--scene",
+            "s",
+            "--out",
+            "o",
+            "--stage1-iters",
+            "500",
+            "--stage2-iters",
+            "77",
+            "--stage2-lr",
+            "0.005",
+            "--seed",
+            "4",
+        ]);
+        let cli = parse(&[
+            "--scene",
+            "s2",
+            "--out",
+            "o2",
+            "--stage2-iters",
+            "15000",
+            "--head",
+            "mlp-only",
+        ]);
+        // Flag ids are the field names (what `given_flags` reports).
+        let (s1, s2) = (arg_ids::<Stage1Config>(), arg_ids::<Stage2Config>());
+        for id in ["steps", "head", "lr", "batch"] {
+            assert!(s2.contains(&id.to_string()), "{id} in {s2:?}");
+        }
+        assert!(s1.contains(&"iterations".to_string()) && s1.contains(&"seg".to_string()));
+        let given: Vec<String> = ["steps", "head"].map(String::from).to_vec();
+        let m = overlay(&base, &cli, &given).unwrap();
+        assert_eq!(m.stage2.steps, 15000, "set back to the default");
+        assert_eq!(m.stage2.head, crate::train::stage2::HeadVariant::MlpOnly);
+        assert_eq!(m.stage2.lr, 0.005, "not given: the saved value");
+        assert_eq!(m.stage1.iterations, 500);
+        assert_eq!(m.seed, 4);
+        assert_eq!(m.scene, std::path::PathBuf::from("s"));
+        let m = overlay(&base, &cli, &["seed".to_string(), "lr".to_string()]).unwrap();
+        assert_eq!(m.seed, 0);
+        assert_eq!(m.stage2.lr, 1e-3, "`lr` is stage 2's flag");
+        assert_eq!(m.stage1.lr, base.stage1.lr, "stage 1's rates untouched");
+    }
 }
