@@ -183,3 +183,68 @@ fn fit_trains_both_stages_and_retrains_the_head() {
     .to_string();
     assert!(e.contains("--stage2-only") && !e.contains('\n'), "{e}");
 }
+
+/// `gala-train fit --config FILE` takes the file's values and exactly the flags given on
+/// the command line over them (clap's value source), including one set to its default.
+#[test]
+fn cli_config_takes_the_given_flags() {
+    if gpu::test_context().is_none() {
+        return;
+    }
+    let dir = tmp("cli");
+    let scene = dir.join("scene");
+    let sc = SynthConfig {
+        width: 32,
+        height: 24,
+        views: 4,
+        points_per_view: 60,
+        dim: 16,
+        ..Default::default()
+    };
+    generate(&sc, &scene, false).unwrap();
+    let file = FitConfig {
+        scene: scene.clone(),
+        out: dir.join("unused"),
+        holdout_every: Some(4),
+        holdout: None,
+        images_scale: 1,
+        background: [0.0; 3],
+        seed: 9,
+        ply: None,
+        stage1: Stage1Config {
+            iterations: 6,
+            checkpoint_every: 0,
+            ..Default::default()
+        },
+        stage2: Stage2Config {
+            steps: 3,
+            lr: 5e-3,
+            backend: Stage2Backend::Cpu,
+            ..Default::default()
+        },
+    };
+    let cfg_path = dir.join("cfg.json");
+    std::fs::write(&cfg_path, serde_json::to_string(&file).unwrap()).unwrap();
+    let out = dir.join("run");
+    let st = std::process::Command::new(env!("CARGO_BIN_EXE_gala-train"))
+        .args(["fit", "--config"])
+        .arg(&cfg_path)
+        .arg("--scene")
+        .arg(&scene)
+        .arg("--out")
+        .arg(&out)
+        .args(["--stage1-only", "--stage2-iters", "15000", "--seed", "2"])
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let saved = gala_train::fit::read_run_config(&out).unwrap();
+    assert_eq!(saved.stage1.iterations, 6, "from the file");
+    assert_eq!(saved.stage2.lr, 5e-3, "from the file");
+    assert_eq!(saved.stage2.steps, 15_000, "given (= the default)");
+    assert_eq!(saved.seed, 2, "given");
+    assert_eq!(saved.out, out);
+}
