@@ -158,6 +158,22 @@ fn fit_trains_both_stages_and_retrains_the_head() {
         std::path::Path::new("m"),
     )
     .unwrap();
+    // `render --run` on a --ply run draws its Gaussians.
+    let cam = gala_train::data::dataset::load_dataset(&scene, &Default::default())
+        .unwrap()
+        .train[0]
+        .camera
+        .clone();
+    let files = gala_train::fit::render_run(
+        &ply_run.out,
+        std::slice::from_ref(&cam),
+        &dir.join("ply-render"),
+        gala_train::raster::pipeline::ImageFormat::Png,
+        [0.0; 3],
+        gpu::test_context().unwrap(),
+    )
+    .unwrap();
+    assert!(files[0].is_file());
     // --stage2-only on a --ply run renders its point_cloud.ply.
     fit(
         &ply_run,

@@ -765,8 +765,8 @@ pub fn load_run(run: &Path, ctx: Context) -> Result<(FitConfig, Stage1Trainer)> 
     Ok((cfg, t))
 }
 
-/// Renders a run with its live (view-dependent) decoders for `cams`: one
-/// `<image stem>.png|npy` per camera in `out`.
+/// Renders a run with its live (view-dependent) decoders (a `--ply` run: its Gaussians)
+/// for `cams`: one `<image stem>.png|npy` per camera in `out`.
 pub fn render_run(
     run: &Path,
     cams: &[crate::Camera],
@@ -775,7 +775,9 @@ pub fn render_run(
     background: [f32; 3],
     ctx: Context,
 ) -> Result<Vec<PathBuf>> {
-    let (_, mut t) = load_run(run, ctx)?;
+    read_run_config(run)?;
+    // Live decoders from the checkpoint, or the Gaussians of a `--ply` run.
+    let mut t = RunRenderer::open(run, ctx)?;
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     let mut written = Vec::new();
     for cam in cams {
