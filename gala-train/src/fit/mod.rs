@@ -568,7 +568,6 @@ fn stage1_ply(
     write_json_atomic(&run.config(), cfg)?;
     let s = &cfg.stage1;
     let pc = PlyFeatureConfig {
-        iterations: s.iterations,
         dim: s.ins_dim as u32,
         lr: s.ply_feature_lr,
         pixels: s.instance_pixels,

@@ -201,7 +201,7 @@ pub struct HeadLoss {
 }
 
 /// LayerNorm of one row: returns (normalised x̂, 1/σ) and writes `g·x̂ + b` to `out`.
-fn layer_norm<T: Real>(x: &[T], g: &[T], b: &[T], xhat: &mut [T], out: &mut [T]) -> T {
+pub(crate) fn layer_norm<T: Real>(x: &[T], g: &[T], b: &[T], xhat: &mut [T], out: &mut [T]) -> T {
     let n = T::of(x.len() as f64);
     let mut mu = T::of(0.0);
     for &v in x {
@@ -221,7 +221,7 @@ fn layer_norm<T: Real>(x: &[T], g: &[T], b: &[T], xhat: &mut [T], out: &mut [T])
 }
 
 /// Backward of [`layer_norm`]: accumulates dg, db and writes dx.
-fn layer_norm_backward<T: Real>(
+pub(crate) fn layer_norm_backward<T: Real>(
     dy: &[T],
     xhat: &[T],
     inv: T,
@@ -549,7 +549,7 @@ where
 }
 
 /// Two disjoint mutable sub-slices of `g` (`a` before `b`).
-fn split_two<'a, T>(
+pub(crate) fn split_two<'a, T>(
     g: &'a mut [T],
     a: &Range<usize>,
     b: &Range<usize>,

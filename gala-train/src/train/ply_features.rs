@@ -19,8 +19,6 @@ use crate::{Error, Gaussians, Result};
 /// Settings of the feature training.
 #[derive(Clone, Debug)]
 pub struct PlyFeatureConfig {
-    /// Steps (one training view each, in a fresh random order every epoch).
-    pub iterations: u32,
     /// Feature width d.
     pub dim: u32,
     /// Adam learning rate of the features.
@@ -72,7 +70,7 @@ impl PlyFeatureTrainer {
         })
     }
 
-    /// One step on the next training view; returns the instance loss (0 for a view
+    /// One step on the next training view (a fresh random order every epoch); returns the instance loss (0 for a view
     /// without masks).
     pub fn train_step(&mut self, views: &[TrainView<'_>], background: [f32; 3]) -> Result<f32> {
         if views.is_empty() {

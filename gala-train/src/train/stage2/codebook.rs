@@ -42,8 +42,8 @@ use std::path::Path;
 use super::Stage2View;
 use crate::model::eval::{evaluate, EvalOptions};
 use crate::model::ModelSpec;
-use crate::synth::rng::Rng;
-use crate::train::head::{HeadLayout, LN_EPS};
+use crate::rng::Rng;
+use crate::train::head::{self, HeadLayout};
 use crate::Result;
 use gala_formats::Precision;
 use gala_infer::{Mode, Simd};
@@ -84,14 +84,10 @@ impl<F: FnMut(Range<usize>)> MomentReset for F {
     }
 }
 
+/// `out = g ⊙ LN(x) + b` (the head's LayerNorm, normalised values not kept).
 fn layer_norm(x: &[f32], g: &[f32], b: &[f32], out: &mut [f32]) {
-    let n = x.len() as f32;
-    let mu = x.iter().sum::<f32>() / n;
-    let var = x.iter().map(|v| (v - mu) * (v - mu)).sum::<f32>() / n;
-    let inv = 1.0 / (var + LN_EPS as f32).sqrt();
-    for i in 0..x.len() {
-        out[i] = g[i] * (x[i] - mu) * inv + b[i];
-    }
+    let mut xhat = vec![0f32; x.len()];
+    head::layer_norm(x, g, b, &mut xhat, out);
 }
 
 /// The queries `q = LN_q(W_q·m + b_q)` of features `ms [B, d]`, `[B, d]`.
@@ -427,21 +423,8 @@ pub enum UsageEntropy {
     Renyi2,
 }
 
-/// LayerNorm that also returns `(x̂, 1/σ)` for the backward pass.
-fn layer_norm_keep(x: &[f32], g: &[f32], b: &[f32], xhat: &mut [f32], out: &mut [f32]) -> f32 {
-    let n = x.len() as f32;
-    let mu = x.iter().sum::<f32>() / n;
-    let var = x.iter().map(|v| (v - mu) * (v - mu)).sum::<f32>() / n;
-    let inv = 1.0 / (var + LN_EPS as f32).sqrt();
-    for i in 0..x.len() {
-        xhat[i] = (x[i] - mu) * inv;
-        out[i] = g[i] * xhat[i] + b[i];
-    }
-    inv
-}
-
-/// Backward of `y = g ⊙ LN(x) + b`: accumulates `dg`, `db` (at `gi`, `bi` in `grad`)
-/// and returns `dx`.
+/// The head's LayerNorm backward with `dg`, `db` accumulated at `gi`, `bi` of `grad`
+/// (gain before bias); returns `dx`.
 fn layer_norm_back(
     dy: &[f32],
     xhat: &[f32],
@@ -451,19 +434,11 @@ fn layer_norm_back(
     gi: usize,
     bi: usize,
 ) -> Vec<f32> {
-    let n = dy.len() as f32;
-    let (mut m1, mut m2) = (0f32, 0f32);
-    for i in 0..dy.len() {
-        let dxh = dy[i] * g[i];
-        m1 += dxh;
-        m2 += dxh * xhat[i];
-        grad[gi + i] += dy[i] * xhat[i];
-        grad[bi + i] += dy[i];
-    }
-    let (m1, m2) = (m1 / n, m2 / n);
-    (0..dy.len())
-        .map(|i| inv * (dy[i] * g[i] - m1 - xhat[i] * m2))
-        .collect()
+    let n = dy.len();
+    let mut dx = vec![0f32; n];
+    let (dg, db) = head::split_two(grad, &(gi..gi + n), &(bi..bi + n));
+    head::layer_norm_backward(dy, xhat, inv, g, dg, db, &mut dx);
+    dx
 }
 
 /// The usage (balance) term and its gradient, added into `grad`: `−weight · H(p̄)` with
@@ -510,7 +485,7 @@ pub fn balance_grad(
     let ci = &p[l.codebook_ins.clone()];
     for j in 0..n {
         let r = j * d..(j + 1) * d;
-        k_inv[j] = layer_norm_keep(&ci[r.clone()], kg, kb, &mut k_hat[r.clone()], &mut k[r]);
+        k_inv[j] = head::layer_norm(&ci[r.clone()], kg, kb, &mut k_hat[r.clone()], &mut k[r]);
     }
     let (wq, bq) = (&p[l.w_q.clone()], &p[l.b_q.clone()]);
     let (qg, qb) = (&p[l.q_norm[0].clone()], &p[l.q_norm[1].clone()]);
@@ -524,7 +499,7 @@ pub fn balance_grad(
             z[o] = bq[o] + (0..d).map(|i| wq[o * d + i] * m[i]).sum::<f32>();
         }
         let r = s * d..(s + 1) * d;
-        q_inv[s] = layer_norm_keep(&z, qg, qb, &mut q_hat[r.clone()], &mut q[r.clone()]);
+        q_inv[s] = head::layer_norm(&z, qg, qb, &mut q_hat[r.clone()], &mut q[r.clone()]);
         let pr = &mut probs[s * n..(s + 1) * n];
         for j in 0..n {
             pr[j] = scale * (0..d).map(|i| q[r.start + i] * k[j * d + i]).sum::<f32>();

@@ -213,7 +213,19 @@ pub fn train_stage2_on(
         Some(ctx) if uses_device(cfg.backend, Some(ctx))? => {
             let mut head =
                 gpu::GpuHead::new(ctx, &layout, &params, gpu::GpuHeadOptions::from_config(cfg))?;
-            let (pool_f, rows) = gpu::pool_from_views(views, d)?;
+            // The device pool in the order of `pool`, so a drawn index means the same
+            // pixel on both sides.
+            let pool_f: Vec<f32> = pool
+                .iter()
+                .flat_map(|&(vi, pi)| {
+                    let (v, p) = (&views[vi as usize], pi as usize);
+                    v.features[p * d..(p + 1) * d].iter().copied()
+                })
+                .collect();
+            let rows: Vec<u32> = pool
+                .iter()
+                .map(|&(vi, pi)| views[vi as usize].mask_ids[pi as usize] as u32)
+                .collect();
             head.set_data(ctx, &pool_f, &rows, table)?;
             Some((ctx, head))
         }
