@@ -1,6 +1,7 @@
 // Scaffold-GS densification statistics, accumulated per view: per neural Gaussian drawn
 // (radii > 0, opacity > 0), the norm of ∂L/∂mean2d in NDC units (pixels · W/2, H/2, the
-// statistic Scaffold-GS thresholds) and a count; per anchor in the view (centre in front of
+// statistic Scaffold-GS thresholds) — or, with stats_slot = 7, of the per-pixel absolute
+// sum (AbsGS) — and a count; per anchor in the view (centre in front of
 // the camera and inside the image), the sum of its positive opacities and a count.
 
 #include "scaffold_params.wgsl"
@@ -39,8 +40,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         osum += max(o, 0.0);
         let r = radii[g];
         if o > 0.0 && (r.x > 0 || r.y > 0) {
-            let gx = record[g * pc.grad_stride] * 0.5 * f32(pc.width);
-            let gy = record[g * pc.grad_stride + 1u] * 0.5 * f32(pc.height);
+            let gx = record[g * pc.grad_stride + pc.stats_slot] * 0.5 * f32(pc.width);
+            let gy = record[g * pc.grad_stride + pc.stats_slot + 1u] * 0.5 * f32(pc.height);
             grad_accum[g] += sqrt(gx * gx + gy * gy);
             grad_count[g] += 1.0;
         }

@@ -129,8 +129,10 @@ fn decode_kernels_match_twin() {
             opacity_accum: &s_oa,
             anchor_count: &s_ac,
         };
+        // Two views' worth: the Scaffold-GS statistic, then the absgrad one (AbsGS).
         dec::record_stats(&mut rec, &p, &b_anchors, &b_radii, &b_op, &b_rec, &sb).unwrap();
-        dec::record_stats(&mut rec, &p, &b_anchors, &b_radii, &b_op, &b_rec, &sb).unwrap();
+        let p_abs = p.with_stats_slot(dec::ABSGRAD_SLOT);
+        dec::record_stats(&mut rec, &p_abs, &b_anchors, &b_radii, &b_op, &b_rec, &sb).unwrap();
         rec.submit_wait().unwrap();
         let rd = |b: &gpu::Buffer<f32>, len: usize| b.read_range(&ctx, 0, len).unwrap();
 
@@ -175,10 +177,10 @@ fn decode_kernels_match_twin() {
         );
         let (mut ga, mut gc, mut oa, mut ac) =
             (vec![0.0; m], vec![0.0; m], vec![0.0; n], vec![0.0; n]);
-        for _ in 0..2 {
+        for slot in [0, dec::ABSGRAD_SLOT as usize] {
             r::accumulate_stats(
-                &dims, &cam, &anchors, &radii, &opacity, &record, stride, &mut ga, &mut gc,
-                &mut oa, &mut ac,
+                &dims, &cam, &anchors, &radii, &opacity, &record, stride, slot, &mut ga,
+                &mut gc, &mut oa, &mut ac,
             );
         }
         assert!(ac.iter().any(|&c| c > 0.0), "some anchors in view");

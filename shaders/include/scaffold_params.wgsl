@@ -16,6 +16,7 @@ struct Params {
     height: u32,
     grad_stride: u32,     // floats per Gaussian in the raster gradient record
     reg_scale: f32,       // ∂/∂Π(scale) of the volume regulariser per kept Gaussian
+    stats_slot: u32,      // record slot of the densification statistic (0 grad, 7 absgrad)
 }
 
 var<immediate> pc: Params;

@@ -17,7 +17,7 @@ use crate::gpu::Context;
 use crate::query::renderer::RunRenderer;
 use crate::raster::pipeline::GpuRasterizer;
 use crate::train::ply_features::{PlyFeatureConfig, PlyFeatureTrainer};
-use crate::train::stage1::anchors::{init_anchors, median_nn_distance};
+use crate::train::stage1::anchors::{background_points, init_anchors, median_nn_distance};
 use crate::train::stage1::checkpoint;
 use crate::train::stage1::config::Stage1Config;
 use crate::train::stage1::trainer::{Stage1Trainer, StepReport, TrainView};
@@ -451,6 +451,17 @@ fn stage1_scaffold(
                 extra,
                 cfg.seed ^ 0x5eed,
             ));
+        }
+        let behind = (cfg.stage1.background_anchors as f64 * data.points.len() as f64) as usize;
+        if behind > 0 {
+            let train_cams: Vec<crate::Camera> =
+                views.iter().map(|v| v.camera.clone()).collect();
+            let bg = background_points(&train_cams, &data.points, behind, cfg.seed ^ 0xbac6);
+            obs.note(&format!(
+                "{} background points behind the SfM content, on rays through image regions without points",
+                bg.len()
+            ));
+            points.extend(bg);
         }
         let s = &cfg.stage1;
         let anchors = init_anchors(&points, voxel, s.k, s.feat_dim, s.seg_dim, cfg.seed)?;

@@ -187,3 +187,168 @@ pub fn init_anchors(
             .collect(),
     })
 }
+
+/// Cells per image side of the coverage grid [`background_points`] draws rays from.
+pub const COVERAGE_GRID: u32 = 32;
+
+/// Points behind the scene's SfM content along the training cameras' rays through image
+/// regions SfM left empty (distant lawn, sky, textureless walls and tables): each image is
+/// split into a [`COVERAGE_GRID`]² grid, a cell no point projects into is *empty*, and
+/// each of the `n` points lies on the ray of a uniformly drawn pixel of a uniformly drawn
+/// empty cell (over all cameras), at a camera-space depth log-uniform in `[d₉₀, 4·d₉₀]`
+/// where `d₉₀` is the 90th percentile depth of the points that camera sees. Behind the
+/// content they cannot occlude it in a training view, unlike random points in the cameras'
+/// bounds (which become floaters); a scene SfM covers gets none, and anchors no view needs
+/// are pruned by Scaffold-GS's opacity rule.
+pub fn background_points(
+    cams: &[crate::Camera],
+    points: &[[f32; 3]],
+    n: usize,
+    seed: u64,
+) -> Vec<[f32; 3]> {
+    use glam::Vec3;
+    let g = COVERAGE_GRID as usize;
+    // Per camera: d₉₀ of the points in view and the empty cells (x0, y0, x1, y1) in pixels.
+    type Empty = (f32, f32, f32, f32);
+    let per_cam: Vec<(&crate::Camera, f32, Vec<Empty>)> = cams
+        .iter()
+        .filter(|c| c.width > 0 && c.height > 0 && c.fx > 0.0 && c.fy > 0.0)
+        .filter_map(|c| {
+            let (w, h) = (c.width as f32, c.height as f32);
+            let mut hit = vec![false; g * g];
+            let mut depths = Vec::new();
+            for p in points {
+                let q = c.world_to_camera.transform_point3(Vec3::from(*p));
+                if !(q.z > 0.0 && q.is_finite()) {
+                    continue;
+                }
+                let (u, v) = (c.fx * q.x / q.z + c.cx, c.fy * q.y / q.z + c.cy);
+                if u >= 0.0 && u < w && v >= 0.0 && v < h {
+                    let (i, j) = ((u / w * g as f32) as usize, (v / h * g as f32) as usize);
+                    hit[j.min(g - 1) * g + i.min(g - 1)] = true;
+                    depths.push(q.z);
+                }
+            }
+            if depths.is_empty() {
+                return None;
+            }
+            let k = (depths.len() * 9 / 10).min(depths.len() - 1);
+            depths.select_nth_unstable_by(k, f32::total_cmp);
+            let (cw, ch) = (w / g as f32, h / g as f32);
+            let empty: Vec<Empty> = (0..g * g)
+                .filter(|&i| !hit[i])
+                .map(|i| {
+                    let (x, y) = ((i % g) as f32, (i / g) as f32);
+                    (x * cw, y * ch, (x + 1.0) * cw, (y + 1.0) * ch)
+                })
+                .collect();
+            Some((c, depths[k], empty))
+        })
+        .collect();
+    let cells: Vec<(usize, Empty)> = per_cam
+        .iter()
+        .enumerate()
+        .flat_map(|(i, (_, _, e))| e.iter().map(move |&c| (i, c)))
+        .collect();
+    let total = per_cam.len() * g * g;
+    let n = (n as f64 * cells.len() as f64 / total.max(1) as f64).round() as usize;
+    if cells.is_empty() || n == 0 {
+        return Vec::new();
+    }
+    let to_world: Vec<glam::Mat4> = per_cam
+        .iter()
+        .map(|(c, _, _)| c.world_to_camera.inverse())
+        .collect();
+    let mut rng = Rng::fork(seed, 0xbac6_9a0d);
+    (0..n)
+        .filter_map(|_| {
+            let (i, (x0, y0, x1, y1)) = cells[rng.below(cells.len())];
+            let (c, d90, _) = &per_cam[i];
+            let (u, v) = (rng.range(x0, x1), rng.range(y0, y1));
+            let z = d90 * (rng.f32() * 4f32.ln()).exp();
+            let q = Vec3::new((u - c.cx) / c.fx * z, (v - c.cy) / c.fy * z, z);
+            let p = to_world[i].transform_point3(q);
+            p.is_finite().then(|| p.to_array())
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::{Mat4, Vec3};
+
+    fn camera(name: &str, center: Vec3) -> crate::Camera {
+        // Looking along +z from `center` (OpenCV axes = world axes).
+        crate::Camera {
+            name: name.into(),
+            width: 64,
+            height: 48,
+            fx: 60.0,
+            fy: 60.0,
+            cx: 32.0,
+            cy: 24.0,
+            world_to_camera: Mat4::from_translation(-center),
+        }
+    }
+
+    /// Every background point lies on a pixel ray of some camera, inside its image, at a
+    /// depth in [d₉₀, 4·d₉₀] of the points that camera sees; the draw is seeded.
+    #[test]
+    fn background_points_lie_behind_the_content_in_view() {
+        let cams = [camera("a", Vec3::ZERO), camera("b", Vec3::new(0.5, 0.0, 0.0))];
+        // Content: a slab at depth 2..3 in front of both cameras.
+        let mut rng = Rng::new(3);
+        let points: Vec<[f32; 3]> = (0..500)
+            .map(|_| [rng.range(-0.5, 1.0), rng.range(-0.5, 0.5), rng.range(2.0, 3.0)])
+            .collect();
+        let bg = background_points(&cams, &points, 600, 7);
+        assert!(bg.len() > 150 && bg.len() < 600, "{} points", bg.len());
+        assert_eq!(bg, background_points(&cams, &points, 600, 7));
+        let d90 = |c: &crate::Camera| {
+            let mut d: Vec<f32> = points
+                .iter()
+                .map(|p| c.world_to_camera.transform_point3(Vec3::from(*p)))
+                .filter(|q| {
+                    let (u, v) = (c.fx * q.x / q.z + c.cx, c.fy * q.y / q.z + c.cy);
+                    q.z > 0.0 && u >= 0.0 && u < 64.0 && v >= 0.0 && v < 48.0
+                })
+                .map(|q| q.z)
+                .collect();
+            d.sort_by(f32::total_cmp);
+            d[(d.len() * 9 / 10).min(d.len() - 1)]
+        };
+        let (da, db) = (d90(&cams[0]), d90(&cams[1]));
+        assert!(da > 2.5 && da < 3.0, "d90 {da}");
+        for p in &bg {
+            let ok = cams.iter().zip([da, db]).any(|(c, d)| {
+                let q = c.world_to_camera.transform_point3(Vec3::from(*p));
+                let (u, v) = (c.fx * q.x / q.z + c.cx, c.fy * q.y / q.z + c.cy);
+                q.z >= d * 0.999
+                    && q.z <= 4.0 * d * 1.001
+                    && (0.0..64.0).contains(&u)
+                    && (0.0..48.0).contains(&v)
+            });
+            assert!(ok, "{p:?} is not behind the content of any camera");
+        }
+        assert!(background_points(&[], &points, 10, 1).is_empty());
+        // Rays only through cells no point projects into: the slab covers x ≥ −0.5/2.5·60
+        // px left of the centre at most, so camera a's left border columns are empty...
+        let left = bg
+            .iter()
+            .map(|p| cams[0].world_to_camera.transform_point3(Vec3::from(*p)))
+            .filter(|q| q.x / q.z * 60.0 + 32.0 < 2.0)
+            .count();
+        assert!(left > 0, "empty border cells get rays");
+        // ...and a scene whose points cover every cell of every view gets no points.
+        let dense: Vec<[f32; 3]> = (0..COVERAGE_GRID * 4)
+            .flat_map(|i| (0..COVERAGE_GRID * 4).map(move |j| (i, j)))
+            .map(|(i, j)| {
+                let (u, v) = ((i as f32 + 0.5) / 2.0, (j as f32 + 0.5) * 0.375);
+                let z = 2.0;
+                [(u - 32.0) / 60.0 * z, (v - 24.0) / 60.0 * z, z]
+            })
+            .collect();
+        assert!(background_points(&cams[..1], &dense, 50, 1).is_empty());
+    }
+}

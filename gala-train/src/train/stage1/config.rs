@@ -17,6 +17,11 @@ pub struct Stage1Config {
     /// Extra random anchors in the cameras' bounds, as a fraction of the SfM points.
     #[arg(long, default_value_t = 0.0)]
     pub random_anchors: f32,
+    /// Extra anchors behind the SfM content on the training cameras' rays through image
+    /// regions no SfM point projects into, as a fraction of the SfM points scaled by the
+    /// empty fraction of the views (`anchors::background_points`; 0 = off).
+    #[arg(long, default_value_t = 2.0)]
+    pub background_anchors: f32,
     /// Neural Gaussians per anchor K.
     #[arg(long = "offsets", default_value_t = 3)]
     pub k: usize,
@@ -61,7 +66,7 @@ pub struct Stage1Config {
     #[arg(skip = 15_000u32)]
     pub update_until: u32,
     /// Growing/pruning thresholds.
-    #[arg(skip)]
+    #[command(flatten)]
     pub densify: DensifyParams,
     /// `fit --ply`: Adam learning rate of the per-Gaussian instance features (3DGS's
     /// colour-feature rate; the features are parameters themselves there).
@@ -138,6 +143,7 @@ impl Default for Stage1Config {
             iterations: 30_000,
             voxel: None,
             random_anchors: 0.0,
+            background_anchors: 2.0,
             k: 3,
             feat_dim: 16,
             seg_dim: 16,
@@ -203,11 +209,18 @@ impl Stage1Config {
         if self.k == 0 || self.k > 64 {
             return bad(format!("--offsets must be in 1..=64, got {}", self.k));
         }
-        if !(self.random_anchors.is_finite() && (0.0..=100.0).contains(&self.random_anchors)) {
-            return bad(format!(
-                "--random-anchors must be in [0, 100], got {}",
-                self.random_anchors
-            ));
+        for (name, v) in [
+            ("--random-anchors", self.random_anchors),
+            ("--background-anchors", self.background_anchors),
+        ] {
+            if !(v.is_finite() && (0.0..=100.0).contains(&v)) {
+                return bad(format!("{name} must be in [0, 100], got {v}"));
+            }
+        }
+        if let Some(v) = self.densify.grad_threshold {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(format!("--grow-grad must be positive and finite, got {v}"));
+            }
         }
         if let Some(v) = self.voxel {
             if !(v.is_finite() && v > 0.0) {

@@ -34,7 +34,14 @@ pub struct DecodeParams {
     pub grad_stride: u32,
     /// Weight of the volume regulariser per Gaussian (λ / number of Gaussians).
     pub reg_scale: f32,
+    /// Slot of the gradient record the densification statistic reads: 0 = ∂L/∂mean2d
+    /// (Scaffold-GS), [`ABSGRAD_SLOT`] = Σ|∂L_pixel/∂mean2d| (AbsGS / gsplat's absgrad).
+    pub stats_slot: u32,
+    _pad: [u32; 3],
 }
+
+/// Record slot of the per-pixel absolute mean2d gradient sum (raster::backward's layout).
+pub const ABSGRAD_SLOT: u32 = 7;
 
 impl DecodeParams {
     /// Parameters for `dims` seen from `cam`.
@@ -53,6 +60,15 @@ impl DecodeParams {
             height: cam.height,
             grad_stride,
             reg_scale,
+            stats_slot: 0,
+            _pad: [0; 3],
+        }
+    }
+    /// The same, with the densification statistic read from record slot `slot`.
+    pub fn with_stats_slot(self, slot: u32) -> Self {
+        DecodeParams {
+            stats_slot: slot,
+            ..self
         }
     }
     fn dims(&self) -> DecodeDims {

@@ -12,33 +12,72 @@ use super::anchors::{voxel_of, Anchors};
 use crate::rng::Rng;
 use std::collections::{HashMap, HashSet};
 
+/// The per-Gaussian screen-space statistic that decides growing.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum GrowStat {
+    /// ‖Σ_pixels ∂L/∂mean2d‖ (Scaffold-GS, 3DGS).
+    Grad,
+    /// ‖Σ_pixels |∂L_pixel/∂mean2d|‖ (AbsGS; gsplat's `absgrad`): large Gaussians whose
+    /// pixel gradients cancel (blurry background) still grow.
+    Absgrad,
+}
+
 /// Growing and pruning thresholds (Scaffold-GS's defaults).
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize, clap::Args)]
 #[serde(default)]
 pub struct DensifyParams {
-    /// Base gradient threshold (NDC units).
-    pub grad_threshold: f32,
+    /// Growing statistic.
+    #[arg(long = "grow-stat", value_enum, default_value_t = GrowStat::Grad)]
+    pub stat: GrowStat,
+    /// Base growing threshold in NDC units (default 2e-4 with `grad` as Scaffold-GS, 8e-4
+    /// with `absgrad` as gsplat).
+    #[arg(long = "grow-grad")]
+    pub grad_threshold: Option<f32>,
     /// Pruning threshold on the mean summed opacity per view.
+    #[arg(skip = 0.005f32)]
     pub min_opacity: f32,
     /// Fraction of the window's views a Gaussian/anchor must be seen in.
+    #[arg(skip = 0.8f32)]
     pub success_threshold: f32,
     /// Levels of growing.
+    #[arg(skip = 3u32)]
     pub update_depth: u32,
     /// Cell size of the coarsest level, in voxels.
+    #[arg(skip = 16u32)]
     pub update_init_factor: u32,
     /// Ratio of cell sizes between levels.
+    #[arg(skip = 4u32)]
     pub update_hierarchy_factor: u32,
 }
 
 impl Default for DensifyParams {
     fn default() -> Self {
         DensifyParams {
-            grad_threshold: 0.0002,
+            stat: GrowStat::Grad,
+            grad_threshold: None,
             min_opacity: 0.005,
             success_threshold: 0.8,
             update_depth: 3,
             update_init_factor: 16,
             update_hierarchy_factor: 4,
+        }
+    }
+}
+
+impl DensifyParams {
+    /// The base growing threshold in effect.
+    pub fn threshold(&self) -> f32 {
+        self.grad_threshold.unwrap_or(match self.stat {
+            GrowStat::Grad => 0.0002,
+            GrowStat::Absgrad => 0.0008,
+        })
+    }
+    /// The gradient-record slot the statistic reads (`decode::DecodeParams::stats_slot`).
+    pub fn record_slot(&self) -> u32 {
+        match self.stat {
+            GrowStat::Grad => 0,
+            GrowStat::Absgrad => super::decode::ABSGRAD_SLOT,
         }
     }
 }
@@ -96,7 +135,7 @@ pub fn refine(
     let mut sizes: Vec<f32> = Vec::new();
     for level in 0..p.update_depth {
         let threshold =
-            p.grad_threshold * ((p.update_hierarchy_factor / 2).max(1) as f32).powi(level as i32);
+            p.threshold() * ((p.update_hierarchy_factor / 2).max(1) as f32).powi(level as i32);
         let size = voxel * p.update_init_factor as f32
             / (p.update_hierarchy_factor as f32).powi(level as i32);
         let size = size.max(voxel * 1e-3);

@@ -198,7 +198,8 @@ pub fn inputs_backward<T: Real>(dims: &DecodeDims, d_inputs: &[&[T]]) -> Vec<T> 
 }
 
 /// Densification statistics of one view (see `shaders/scaffold_stats.wgsl`), accumulated
-/// into `grad_accum`/`grad_count` `[N·K]` and `opacity_accum`/`anchor_count` `[N]`.
+/// into `grad_accum`/`grad_count` `[N·K]` and `opacity_accum`/`anchor_count` `[N]`; the
+/// gradient is read from record slot `slot` (0: ∂L/∂mean2d, 7: its per-pixel |·| sum).
 #[allow(clippy::too_many_arguments)]
 pub fn accumulate_stats(
     dims: &DecodeDims,
@@ -208,6 +209,7 @@ pub fn accumulate_stats(
     opacity: &[f32],
     record: &[f32],
     stride: usize,
+    slot: usize,
     grad_accum: &mut [f32],
     grad_count: &mut [f32],
     opacity_accum: &mut [f32],
@@ -232,8 +234,8 @@ pub fn accumulate_stats(
             let g = a * dims.k + k;
             osum += opacity[g].max(0.0);
             if opacity[g] > 0.0 && (radii[g][0] > 0 || radii[g][1] > 0) {
-                let gx = record[g * stride] * 0.5 * cam.width as f32;
-                let gy = record[g * stride + 1] * 0.5 * cam.height as f32;
+                let gx = record[g * stride + slot] * 0.5 * cam.width as f32;
+                let gy = record[g * stride + slot + 1] * 0.5 * cam.height as f32;
                 grad_accum[g] += (gx * gx + gy * gy).sqrt();
                 grad_count[g] += 1.0;
             }

@@ -678,7 +678,7 @@ impl Stage1Trainer {
         if stats {
             dec::record_stats(
                 &mut rec,
-                &p,
+                &p.with_stats_slot(self.cfg.densify.record_slot()),
                 &self.positions,
                 self.raster.radii()?,
                 sb.opacities,
