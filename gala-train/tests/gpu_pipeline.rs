@@ -3,7 +3,7 @@
 //! GALA_REQUIRE_VULKAN=1.
 
 use gala_train::gpu;
-use gala_train::raster::pipeline::GpuRasterizer;
+use gala_train::raster::pipeline::{GpuRasterizer, GpuScene};
 use gala_train::raster::reference;
 use gala_train::{Camera, Gaussians};
 
@@ -241,6 +241,78 @@ fn backward_chain(ctx: gpu::Context) {
             // ≤ 1e-5 on lavapipe); 1e-4 of the largest gradient is far below any wrong term.
             assert!(e <= 1e-4, "case {i} {name}: {e}");
         }
+    }
+    gpu::assert_clean(gr.ctx());
+}
+
+/// The forward outputs of a view must not depend on what was rendered before it with the
+/// same rasterizer (workspace buffers are reused across frames with headroom): A, then B
+/// (another pose, size and scene), then A again gives bit-identical images, for both
+/// binning variants and f32/f16 features.
+#[test]
+fn render_order_does_not_change_a_view() {
+    use gala_train::raster::depth_bin::BinVariant;
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let mut gr = GpuRasterizer::new(ctx);
+    let ga = scene(3000, 3, 16, 41);
+    let gb = scene(5000, 1, 16, 42);
+    let cam_a = camera(150, 110);
+    let mut cam_b = camera(200, 170);
+    cam_b.world_to_camera = glam::Mat4::from_rotation_y(-0.25)
+        * glam::Mat4::from_translation(glam::Vec3::new(-0.4, 0.2, 1.5));
+    let bg = [0.2, 0.5, 0.9];
+    for variant in [BinVariant::DepthFirst, BinVariant::RadixAll] {
+        for f16 in [false, true] {
+            gr.set_bin_variant(variant);
+            let sa = gr.upload_with(&ga, f16).unwrap();
+            let sb = gr.upload_with(&gb, f16).unwrap();
+            let first = gr.render(&sa, &cam_a, bg).unwrap();
+            gr.render(&sb, &cam_b, bg).unwrap();
+            let again = gr.render(&sa, &cam_a, bg).unwrap();
+            for (name, a, b) in [
+                ("color", &first.color, &again.color),
+                ("features", &first.features, &again.features),
+                ("depth", &first.depth, &again.depth),
+                ("alpha", &first.alpha, &again.alpha),
+                ("final T", &first.final_t, &again.final_t),
+            ] {
+                let diff = a
+                    .iter()
+                    .zip(b.iter())
+                    .filter(|(x, y)| x.to_bits() != y.to_bits())
+                    .count();
+                assert_eq!(diff, 0, "{variant:?} f16={f16} {name}: {diff} values differ");
+            }
+            assert_eq!(first.n_contrib, again.n_contrib, "{variant:?} f16={f16}");
+        }
+        // A decoded scene (linear scales and opacities, given colours; a quarter of the
+        // opacities masked to zero, as Scaffold-GS's decoders leave them) the same way.
+        let n = ga.len() as u32;
+        let da = GpuScene::decoded(gr.ctx(), n, 16).unwrap();
+        let bufs = da.buffers();
+        let lin = |v: &[[f32; 3]]| -> Vec<f32> { v.iter().flatten().map(|x| x.exp()).collect() };
+        let ctx = gr.ctx();
+        bufs.means.write(ctx, bytemuck::cast_slice(&ga.means)).unwrap();
+        bufs.quats.write(ctx, &ga.rotations).unwrap();
+        bufs.scales.write(ctx, &lin(&ga.log_scales)).unwrap();
+        let op: Vec<f32> = (0..ga.len())
+            .map(|i| if i % 4 == 0 { 0.0 } else { 1.0 / (1.0 + (-ga.opacity_logits[i]).exp()) })
+            .collect();
+        bufs.opacities.write(ctx, &op).unwrap();
+        let cols: Vec<f32> = (0..ga.len() * 3).map(|i| (i % 7) as f32 / 7.0).collect();
+        bufs.sh.write(ctx, &cols).unwrap();
+        da.write_features(ctx, &ga.features).unwrap();
+        let sb = gr.upload(&gb).unwrap();
+        let first = gr.render(&da, &cam_a, bg).unwrap();
+        gr.render(&sb, &cam_b, bg).unwrap();
+        let again = gr.render(&da, &cam_a, bg).unwrap();
+        let same = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+        assert!(same(&first.color, &again.color), "{variant:?} decoded colour");
+        assert!(same(&first.features, &again.features), "{variant:?} decoded features");
+        assert!(same(&first.depth, &again.depth), "{variant:?} decoded depth");
+        assert_eq!(first.n_contrib, again.n_contrib, "{variant:?} decoded");
     }
     gpu::assert_clean(gr.ctx());
 }

@@ -4,6 +4,7 @@
 use std::time::Instant;
 
 use super::depth_bin::BinVariant;
+use super::forward::{RasterVariant, STACKED_PIXELS};
 use super::pipeline::GpuRasterizer;
 use super::reference::{self, CameraModel, GaussianParams, OutputGrads};
 use crate::{Camera, Gaussians, Result};
@@ -71,6 +72,46 @@ pub struct BenchRow {
     /// Best forward + backward with the baseline binning ([`BinVariant::RadixAll`]) in
     /// the same run, ms.
     pub gpu_fwd_bwd_baseline_best_ms: f64,
+    /// Per compositing-kernel variant (the baseline [`RasterVariant::PerPixel`] first),
+    /// measured interleaved in the same run (empty unless the backward is measured).
+    pub raster_variants: Vec<VariantTiming>,
+}
+
+/// Medians of one compositing-kernel variant over interleaved forward + backward rounds.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct VariantTiming {
+    /// `pixel`, `px2`, `px4` (as `GALA_RASTER_VARIANT` names them).
+    pub variant: String,
+    /// Forward compositing kernel, ms (timestamps).
+    pub forward_ms: f64,
+    /// Backward compositing kernel, ms (timestamps).
+    pub backward_ms: f64,
+    /// Projection backward, ms (timestamps; the same kernel for every variant).
+    pub project_backward_ms: f64,
+    /// Forward + backward wall time (with uploads and readback), ms.
+    pub fwd_bwd_ms: f64,
+    /// Forward + backward process CPU time (all threads, lavapipe's included), ms: on a
+    /// CPU device the work itself, steadier than wall time when other jobs share the cores.
+    pub fwd_bwd_cpu_ms: f64,
+}
+
+/// CPU time of this process (all threads), ms.
+pub fn process_cpu_ms() -> f64 {
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: getrusage fills the struct it is given; RUSAGE_SELF counts every thread.
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) } != 0 {
+        return f64::NAN;
+    }
+    let tv = |t: libc::timeval| t.tv_sec as f64 * 1e3 + t.tv_usec as f64 * 1e-3;
+    tv(ru.ru_utime) + tv(ru.ru_stime)
+}
+
+/// The name `GALA_RASTER_VARIANT` gives `v`.
+pub fn variant_name(v: RasterVariant) -> String {
+    match v {
+        RasterVariant::PerPixel => "pixel".into(),
+        RasterVariant::Stacked(n) => format!("px{n}"),
+    }
 }
 
 /// A reproducible synthetic scene: `n` Gaussians in front of the camera, sizes shrinking
@@ -209,6 +250,7 @@ pub fn run_bench(gpu: Option<&mut GpuRasterizer>, cfg: &BenchConfig) -> Result<V
                 gpu_bin_sort_baseline_best_ms: f64::NAN,
                 gpu_fwd_bwd_best_ms: f64::NAN,
                 gpu_fwd_bwd_baseline_best_ms: f64::NAN,
+                raster_variants: vec![],
             };
             drop(fwd);
             if let Some(r) = gpu.as_deref_mut() {
@@ -256,6 +298,7 @@ pub fn run_bench(gpu: Option<&mut GpuRasterizer>, cfg: &BenchConfig) -> Result<V
                     }
                     row.gpu_fwd_bwd_baseline_best_ms = best;
                     r.set_bin_variant(BinVariant::for_device(r.ctx().info()));
+                    row.raster_variants = compare_raster_variants(r, &scene, &cam, &og, iters)?;
                 }
                 row.gpu_peak_bytes = r.ctx().memory_used().1;
                 let bin_sort = |st: &super::pipeline::FrameStats| {
@@ -305,6 +348,55 @@ pub fn run_bench(gpu: Option<&mut GpuRasterizer>, cfg: &BenchConfig) -> Result<V
     Ok(rows)
 }
 
+/// Forward + backward with every compositing-kernel variant, interleaved round by round
+/// (the machine is shared: each round sees the same load), after one warm-up each.
+fn compare_raster_variants(
+    r: &mut GpuRasterizer,
+    scene: &super::pipeline::GpuScene,
+    cam: &Camera,
+    og: &OutputGrads<'_, f32>,
+    iters: usize,
+) -> Result<Vec<VariantTiming>> {
+    let variants: Vec<RasterVariant> = std::iter::once(RasterVariant::PerPixel)
+        .chain(STACKED_PIXELS.map(RasterVariant::Stacked))
+        .collect();
+    let bg = [0.0f32; 3];
+    // Per variant: forward, backward, projection backward, wall samples.
+    let mut samples = vec![[vec![], vec![], vec![], vec![], vec![]]; variants.len()];
+    for round in 0..=iters {
+        for (v, out) in variants.iter().zip(samples.iter_mut()) {
+            r.set_raster_variant(*v);
+            let (t, cpu) = (Instant::now(), process_cpu_ms());
+            let st = r.forward(scene, cam, bg)?;
+            std::hint::black_box(r.backward(scene, og, false)?);
+            let wall = t.elapsed().as_secs_f64() * 1e3;
+            let cpu = process_cpu_ms() - cpu;
+            if round == 0 {
+                continue; // warm-up: pipelines
+            }
+            let bt = r.backward_timings();
+            out[0].push(st.timings.between("ranges", "rasterized").unwrap_or(f64::NAN));
+            out[1].push(bt.between("start", "composited").unwrap_or(f64::NAN));
+            out[2].push(bt.between("composited", "projected").unwrap_or(f64::NAN));
+            out[3].push(wall);
+            out[4].push(cpu);
+        }
+    }
+    r.set_raster_variant(RasterVariant::for_device(r.ctx().info()));
+    Ok(variants
+        .iter()
+        .zip(samples)
+        .map(|(v, [f, b, p, w, c])| VariantTiming {
+            variant: variant_name(*v),
+            forward_ms: median(f),
+            backward_ms: median(b),
+            project_backward_ms: median(p),
+            fwd_bwd_ms: median(w),
+            fwd_bwd_cpu_ms: median(c),
+        })
+        .collect())
+}
+
 fn print_row(r: &BenchRow) {
     let ratio = |g: f64, c: Option<f64>| c.map_or(String::from("-"), |c| format!("{:.2}", g / c));
     let opt = |v: Option<f64>| v.map_or(String::from("-"), |v| format!("{v:.1}"));
@@ -342,6 +434,25 @@ fn print_row(r: &BenchRow) {
         r.gpu_fwd_bwd_baseline_best_ms,
         r.gpu_fwd_bwd_baseline_best_ms / r.gpu_fwd_bwd_best_ms,
     );
+    let base = r.raster_variants.first();
+    for v in &r.raster_variants {
+        let b = base.unwrap_or(v);
+        println!(
+            "  compositing {:>5}: fwd {:>7.1} ms ({:.2}x) bwd {:>7.1} ms ({:.2}x) \
+             proj-bwd {:>5.1} ms | fwd+bwd wall {:>7.1} ms ({:.2}x) cpu {:>7.1} ms ({:.2}x) | \
+             medians, interleaved",
+            v.variant,
+            v.forward_ms,
+            b.forward_ms / v.forward_ms,
+            v.backward_ms,
+            b.backward_ms / v.backward_ms,
+            v.project_backward_ms,
+            v.fwd_bwd_ms,
+            b.fwd_bwd_ms / v.fwd_bwd_ms,
+            v.fwd_bwd_cpu_ms,
+            b.fwd_bwd_cpu_ms / v.fwd_bwd_cpu_ms,
+        );
+    }
 }
 
 /// One row of `gala-train bench sort`.

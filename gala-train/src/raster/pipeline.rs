@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use crate::gpu::{Buffer, Context, Timings};
 use crate::raster::backward::{self, ImageGradBuffers};
 use crate::raster::depth_bin::{self, BinVariant, DepthBinner};
-use crate::raster::forward::{self, ImageBuffers, RasterBuffers, RasterParams};
+use crate::raster::forward::{self, ImageBuffers, RasterBuffers, RasterParams, RasterVariant};
 use crate::raster::project::{
     self, GaussianBuffers, GaussianGradBuffers, ProjectParams, SplatBuffers,
 };
@@ -364,6 +364,8 @@ pub struct GpuRasterizer {
     ws: Workspace,
     last: Option<LastFrame>,
     bin_variant: BinVariant,
+    raster_variant: RasterVariant,
+    backward_timings: Timings,
 }
 
 impl GpuRasterizer {
@@ -403,6 +405,8 @@ impl GpuRasterizer {
             },
             last: None,
             bin_variant: BinVariant::for_device(ctx.info()),
+            raster_variant: RasterVariant::for_device(ctx.info()),
+            backward_timings: Timings::default(),
             ctx,
         }
     }
@@ -410,6 +414,18 @@ impl GpuRasterizer {
     /// How intersections are binned and sorted (chosen per device; benches compare both).
     pub fn set_bin_variant(&mut self, v: BinVariant) {
         self.bin_variant = v;
+    }
+
+    /// How the compositing kernels map pixels to lanes (chosen per device; benches
+    /// compare them).
+    pub fn set_raster_variant(&mut self, v: RasterVariant) {
+        self.raster_variant = v;
+    }
+
+    /// Timestamps of the last backward: `start`, `composited` (the compositing backward),
+    /// `projected` (the projection backward), ms.
+    pub fn backward_timings(&self) -> &Timings {
+        &self.backward_timings
     }
 
     /// The device context.
@@ -675,7 +691,7 @@ impl GpuRasterizer {
             final_t: ws.img_t.buf.as_ref().unwrap(),
             n_contrib: ws.img_n.buf.as_ref().unwrap(),
         };
-        forward::record_forward(&mut rec, &rp, &splats, &inp, &out)?;
+        forward::record_forward_variant(&mut rec, &rp, &splats, &inp, &out, self.raster_variant)?;
         rec.timestamp("rasterized");
         let timings = rec.submit_wait()?;
         self.last = Some(LastFrame {
@@ -933,9 +949,22 @@ impl GpuRasterizer {
         };
         let mut rec = ctx.record()?;
         rec.fill(rg, 0);
+        rec.timestamp("start");
         if last.intersections > 0 {
-            backward::record_backward(&mut rec, &rp, &splats, &inp, &fwd, &gin, rg)?;
+            let cas = !ctx.info().float_atomic_add;
+            backward::record_backward_variant(
+                &mut rec,
+                &rp,
+                &splats,
+                &inp,
+                &fwd,
+                &gin,
+                rg,
+                cas,
+                self.raster_variant,
+            )?;
         }
+        rec.timestamp("composited");
         if n > 0 {
             project::record_project_backward(
                 &mut rec,
@@ -946,7 +975,8 @@ impl GpuRasterizer {
                 &out,
             )?;
         }
-        rec.submit_wait()?;
+        rec.timestamp("projected");
+        self.backward_timings = rec.submit_wait()?;
         Ok(())
     }
 
