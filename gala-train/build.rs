@@ -13,7 +13,7 @@ const FIXED_FEATURE_DIMS: [u32; 2] = [0, 16];
 
 /// Pixels per lane of the stacked compositing kernels; keep in step with
 /// `raster::forward::STACKED_PIXELS`.
-const STACKED_PIXELS: [u32; 2] = [2, 4];
+const STACKED_PIXELS: [u32; 3] = [2, 4, 8];
 
 const NATIVE_DECL: &str =
     "@group(0) @binding(14) var<storage, read_write> grads: array<atomic<f32>>;";
@@ -76,6 +76,12 @@ fn variants() -> Vec<Variant> {
                 subs.push(("PIX_PER_LANE", format!("{pix}u")));
                 subs.push(("WG_SIZE", (256 / pix).to_string()));
                 subs.push(("FEAT_SLOTS", (32 * pix).to_string()));
+                // The batch's feature array as long as the feature loops (when D is fixed):
+                // NIR then unrolls those loops whatever their size (an array indexed by the
+                // induction variable, as long as the trip count, forces it), and the
+                // per-pixel arrays stay in registers; at 32 the PIX = 4 backward's loop was
+                // over NIR's unroll cost limit and ran 2x slower than PIX = 2.
+                subs.push(("FL_SLOTS", d.map_or(32, |d| d.max(1)).to_string()));
             }
             subs
         };

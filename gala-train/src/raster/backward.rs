@@ -7,9 +7,9 @@
 //! with atomics (zero it first): `mean2d.xy, conic abc, opacity, depth, |mean2d| abs-sum
 //! xy, colour[C], feature[D]`, the order of the twin's per-intersection slots.
 
-use super::forward::{ImageBuffers, RasterBuffers, RasterParams, RasterVariant, FIXED_FEATURE_DIMS};
+use super::forward::{ImageBuffers, RasterBuffers, RasterParams, RasterVariant};
 use super::project::SplatBuffers;
-use crate::gpu::{self, Buffer, Recorder};
+use crate::gpu::{Buffer, Recorder};
 use crate::Result;
 
 /// `flags` bit: a colour loss is present (`grads.color` is read).
@@ -69,7 +69,7 @@ pub fn record_backward<'a>(
     grads: &'a Buffer<f32>,
 ) -> Result<()> {
     let info = rec.ctx().info();
-    let (cas, v) = (!info.float_atomic_add, RasterVariant::for_device(info));
+    let (cas, v) = (!info.float_atomic_add, RasterVariant::for_device(info).1);
     record_backward_variant(rec, p, splats, inp, fwd, grads_in, grads, cas, v)
 }
 
@@ -89,7 +89,6 @@ pub fn record_backward_variant<'a>(
     variant: RasterVariant,
 ) -> Result<()> {
     p.validate()?;
-    variant.validate()?;
     super::forward::check_images(p, inp, fwd)?;
     let np = p.width as usize * p.height as usize;
     let need = |flag: u32, len: usize, per: usize| p.flags & flag == 0 || len >= np * per;
@@ -112,7 +111,7 @@ pub fn record_backward_variant<'a>(
             "float atomic add is not supported on this device".into(),
         ));
     }
-    let spirv = backward_spirv(variant, cas, p.feature_dim);
+    let spirv = backward_spirv(variant, cas, p.feature_dim)?;
     let k = ctx.kernel::<RasterParams>(spirv, "main", 15)?;
     let tiles_y = p.height.div_ceil(crate::raster::TILE_SIZE);
     rec.dispatch(
@@ -141,43 +140,6 @@ pub fn record_backward_variant<'a>(
 
 /// The backward kernel of `variant` for `feature_dim` features, with compare-and-swap
 /// atomics when `cas`.
-pub fn backward_spirv(variant: RasterVariant, cas: bool, feature_dim: u32) -> &'static [u32] {
-    use gpu::shaders as sh;
-    // [generic, D = 0, D = 16] per (variant, cas).
-    let set: [&'static [u32]; 3] = match (variant, cas) {
-        (RasterVariant::Stacked(2), false) => [
-            sh::RASTERIZE_BACKWARD_PX2,
-            sh::RASTERIZE_BACKWARD_PX2_D0,
-            sh::RASTERIZE_BACKWARD_PX2_D16,
-        ],
-        (RasterVariant::Stacked(2), true) => [
-            sh::RASTERIZE_BACKWARD_CAS_PX2,
-            sh::RASTERIZE_BACKWARD_CAS_PX2_D0,
-            sh::RASTERIZE_BACKWARD_CAS_PX2_D16,
-        ],
-        (RasterVariant::Stacked(4), false) => [
-            sh::RASTERIZE_BACKWARD_PX4,
-            sh::RASTERIZE_BACKWARD_PX4_D0,
-            sh::RASTERIZE_BACKWARD_PX4_D16,
-        ],
-        (RasterVariant::Stacked(4), true) => [
-            sh::RASTERIZE_BACKWARD_CAS_PX4,
-            sh::RASTERIZE_BACKWARD_CAS_PX4_D0,
-            sh::RASTERIZE_BACKWARD_CAS_PX4_D16,
-        ],
-        (_, false) => [
-            sh::RASTERIZE_BACKWARD,
-            sh::RASTERIZE_BACKWARD_D0,
-            sh::RASTERIZE_BACKWARD_D16,
-        ],
-        (_, true) => [
-            sh::RASTERIZE_BACKWARD_CAS,
-            sh::RASTERIZE_BACKWARD_CAS_D0,
-            sh::RASTERIZE_BACKWARD_CAS_D16,
-        ],
-    };
-    FIXED_FEATURE_DIMS
-        .iter()
-        .position(|&d| d == feature_dim)
-        .map_or(set[0], |i| set[i + 1])
+pub fn backward_spirv(variant: RasterVariant, cas: bool, feature_dim: u32) -> Result<&'static [u32]> {
+    variant.module("backward", if cas { "_cas" } else { "" }, feature_dim)
 }

@@ -72,15 +72,16 @@ pub struct BenchRow {
     /// Best forward + backward with the baseline binning ([`BinVariant::RadixAll`]) in
     /// the same run, ms.
     pub gpu_fwd_bwd_baseline_best_ms: f64,
-    /// Per compositing-kernel variant (the baseline [`RasterVariant::PerPixel`] first),
-    /// measured interleaved in the same run (empty unless the backward is measured).
+    /// Per pair of compositing-kernel variants (the baseline [`RasterVariant::PerPixel`]
+    /// first, the device's default last), measured interleaved in the same run (empty
+    /// unless the backward is measured).
     pub raster_variants: Vec<VariantTiming>,
 }
 
 /// Medians of one compositing-kernel variant over interleaved forward + backward rounds.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct VariantTiming {
-    /// `pixel`, `px2`, `px4` (as `GALA_RASTER_VARIANT` names them).
+    /// `forward/backward` kernel variants ([`RasterVariant::name`]).
     pub variant: String,
     /// Forward compositing kernel, ms (timestamps).
     pub forward_ms: f64,
@@ -106,13 +107,6 @@ pub fn process_cpu_ms() -> f64 {
     tv(ru.ru_utime) + tv(ru.ru_stime)
 }
 
-/// The name `GALA_RASTER_VARIANT` gives `v`.
-pub fn variant_name(v: RasterVariant) -> String {
-    match v {
-        RasterVariant::PerPixel => "pixel".into(),
-        RasterVariant::Stacked(n) => format!("px{n}"),
-    }
-}
 
 /// A reproducible synthetic scene: `n` Gaussians in front of the camera, sizes shrinking
 /// as `n^(-1/3)` so coverage stays like a trained scene's (tens to hundreds per tile),
@@ -357,15 +351,21 @@ fn compare_raster_variants(
     og: &OutputGrads<'_, f32>,
     iters: usize,
 ) -> Result<Vec<VariantTiming>> {
-    let variants: Vec<RasterVariant> = std::iter::once(RasterVariant::PerPixel)
-        .chain(STACKED_PIXELS.map(RasterVariant::Stacked))
-        .collect();
+    let mut variants: Vec<(RasterVariant, RasterVariant)> =
+        std::iter::once(RasterVariant::PerPixel)
+            .chain(STACKED_PIXELS.map(RasterVariant::Stacked))
+            .map(|v| (v, v))
+            .collect();
+    let default = RasterVariant::for_device(r.ctx().info());
+    if !variants.contains(&default) {
+        variants.push(default);
+    }
     let bg = [0.0f32; 3];
     // Per variant: forward, backward, projection backward, wall samples.
     let mut samples = vec![[vec![], vec![], vec![], vec![], vec![]]; variants.len()];
     for round in 0..=iters {
         for (v, out) in variants.iter().zip(samples.iter_mut()) {
-            r.set_raster_variant(*v);
+            r.set_raster_variants(v.0, v.1);
             let (t, cpu) = (Instant::now(), process_cpu_ms());
             let st = r.forward(scene, cam, bg)?;
             std::hint::black_box(r.backward(scene, og, false)?);
@@ -382,12 +382,12 @@ fn compare_raster_variants(
             out[4].push(cpu);
         }
     }
-    r.set_raster_variant(RasterVariant::for_device(r.ctx().info()));
+    r.set_raster_variants(default.0, default.1);
     Ok(variants
         .iter()
         .zip(samples)
         .map(|(v, [f, b, p, w, c])| VariantTiming {
-            variant: variant_name(*v),
+            variant: format!("{}/{}", v.0.name(), v.1.name()),
             forward_ms: median(f),
             backward_ms: median(b),
             project_backward_ms: median(p),
@@ -438,7 +438,7 @@ fn print_row(r: &BenchRow) {
     for v in &r.raster_variants {
         let b = base.unwrap_or(v);
         println!(
-            "  compositing {:>5}: fwd {:>7.1} ms ({:.2}x) bwd {:>7.1} ms ({:.2}x) \
+            "  compositing {:>11}: fwd {:>7.1} ms ({:.2}x) bwd {:>7.1} ms ({:.2}x) \
              proj-bwd {:>5.1} ms | fwd+bwd wall {:>7.1} ms ({:.2}x) cpu {:>7.1} ms ({:.2}x) | \
              medians, interleaved",
             v.variant,

@@ -364,7 +364,7 @@ pub struct GpuRasterizer {
     ws: Workspace,
     last: Option<LastFrame>,
     bin_variant: BinVariant,
-    raster_variant: RasterVariant,
+    raster_variants: (RasterVariant, RasterVariant),
     backward_timings: Timings,
 }
 
@@ -405,7 +405,7 @@ impl GpuRasterizer {
             },
             last: None,
             bin_variant: BinVariant::for_device(ctx.info()),
-            raster_variant: RasterVariant::for_device(ctx.info()),
+            raster_variants: RasterVariant::for_device(ctx.info()),
             backward_timings: Timings::default(),
             ctx,
         }
@@ -416,10 +416,10 @@ impl GpuRasterizer {
         self.bin_variant = v;
     }
 
-    /// How the compositing kernels map pixels to lanes (chosen per device; benches
-    /// compare them).
-    pub fn set_raster_variant(&mut self, v: RasterVariant) {
-        self.raster_variant = v;
+    /// How the compositing kernels, forward and backward, map pixels to lanes (chosen
+    /// per device; benches compare them).
+    pub fn set_raster_variants(&mut self, forward: RasterVariant, backward: RasterVariant) {
+        self.raster_variants = (forward, backward);
     }
 
     /// Timestamps of the last backward: `start`, `composited` (the compositing backward),
@@ -691,7 +691,7 @@ impl GpuRasterizer {
             final_t: ws.img_t.buf.as_ref().unwrap(),
             n_contrib: ws.img_n.buf.as_ref().unwrap(),
         };
-        forward::record_forward_variant(&mut rec, &rp, &splats, &inp, &out, self.raster_variant)?;
+        forward::record_forward_variant(&mut rec, &rp, &splats, &inp, &out, self.raster_variants.0)?;
         rec.timestamp("rasterized");
         let timings = rec.submit_wait()?;
         self.last = Some(LastFrame {
@@ -961,7 +961,7 @@ impl GpuRasterizer {
                 &gin,
                 rg,
                 cas,
-                self.raster_variant,
+                self.raster_variants.1,
             )?;
         }
         rec.timestamp("composited");
