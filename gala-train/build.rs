@@ -66,56 +66,67 @@ fn variants() -> Vec<Variant> {
         // Per pixel-per-lane count: 1 = the lane-per-pixel kernels (the baseline), else the
         // stacked ones (PIX pixels per lane; raster/forward.rs `RasterVariant`).
         for pix in [1u32].into_iter().chain(STACKED_PIXELS) {
-        let (fwd_t, bwd_t, ps) = if pix == 1 {
-            ("rasterize_forward.wgsl.in", "rasterize_backward.wgsl.in", String::new())
-        } else {
-            ("rasterize_forward_px.wgsl.in", "rasterize_backward_px.wgsl.in", format!("_px{pix}"))
-        };
-        let stacked = |mut subs: Vec<(&'static str, String)>| {
-            if pix > 1 {
-                subs.push(("PIX_PER_LANE", format!("{pix}u")));
-                subs.push(("WG_SIZE", (256 / pix).to_string()));
-                subs.push(("FEAT_SLOTS", (32 * pix).to_string()));
-                // The batch's feature array as long as the feature loops (when D is fixed):
-                // NIR then unrolls those loops whatever their size (an array indexed by the
-                // induction variable, as long as the trip count, forces it), and the
-                // per-pixel arrays stay in registers; at 32 the PIX = 4 backward's loop was
-                // over NIR's unroll cost limit and ran 2x slower than PIX = 2.
-                subs.push(("FL_SLOTS", d.map_or(32, |d| d.max(1)).to_string()));
-            }
-            subs
-        };
-        let t = fwd_t;
-        v.push(Variant {
-            stem: format!("rasterize_forward{ps}{suffix}"),
-            template: t,
-            subs: stacked(vec![("FEATURE_DIM", expr.clone()), ("VARIANT_NOTE", note(t))]),
-        });
-        for cas in [false, true] {
-            let t = bwd_t;
-            let kind = if cas {
-                "a compare-and-swap loop on u32 bits (devices without float atomics)"
+            let (fwd_t, bwd_t, ps) = if pix == 1 {
+                (
+                    "rasterize_forward.wgsl.in",
+                    "rasterize_backward.wgsl.in",
+                    String::new(),
+                )
             } else {
-                "atomicAdd on atomic<f32> (needs shaderBufferFloat32AtomicAdd)"
+                (
+                    "rasterize_forward_px.wgsl.in",
+                    "rasterize_backward_px.wgsl.in",
+                    format!("_px{pix}"),
+                )
             };
+            let stacked = |mut subs: Vec<(&'static str, String)>| {
+                if pix > 1 {
+                    subs.push(("PIX_PER_LANE", format!("{pix}u")));
+                    subs.push(("WG_SIZE", (256 / pix).to_string()));
+                    subs.push(("FEAT_SLOTS", (32 * pix).to_string()));
+                    // The batch's feature array as long as the feature loops (when D is fixed):
+                    // NIR then unrolls those loops whatever their size (an array indexed by the
+                    // induction variable, as long as the trip count, forces it), and the
+                    // per-pixel arrays stay in registers; at 32 the PIX = 4 backward's loop was
+                    // over NIR's unroll cost limit and ran 2x slower than PIX = 2.
+                    subs.push(("FL_SLOTS", d.map_or(32, |d| d.max(1)).to_string()));
+                }
+                subs
+            };
+            let t = fwd_t;
             v.push(Variant {
-                stem: format!(
-                    "rasterize_backward{}{ps}{suffix}",
-                    if cas { "_cas" } else { "" }
-                ),
+                stem: format!("rasterize_forward{ps}{suffix}"),
                 template: t,
                 subs: stacked(vec![
                     ("FEATURE_DIM", expr.clone()),
                     ("VARIANT_NOTE", note(t)),
-                    ("ATOMIC_KIND", kind.into()),
-                    (
-                        "ATOMIC_DECL",
-                        (if cas { CAS_DECL } else { NATIVE_DECL }).into(),
-                    ),
-                    ("ATOMIC_FN", (if cas { CAS_FN } else { NATIVE_FN }).into()),
                 ]),
             });
-        }
+            for cas in [false, true] {
+                let t = bwd_t;
+                let kind = if cas {
+                    "a compare-and-swap loop on u32 bits (devices without float atomics)"
+                } else {
+                    "atomicAdd on atomic<f32> (needs shaderBufferFloat32AtomicAdd)"
+                };
+                v.push(Variant {
+                    stem: format!(
+                        "rasterize_backward{}{ps}{suffix}",
+                        if cas { "_cas" } else { "" }
+                    ),
+                    template: t,
+                    subs: stacked(vec![
+                        ("FEATURE_DIM", expr.clone()),
+                        ("VARIANT_NOTE", note(t)),
+                        ("ATOMIC_KIND", kind.into()),
+                        (
+                            "ATOMIC_DECL",
+                            (if cas { CAS_DECL } else { NATIVE_DECL }).into(),
+                        ),
+                        ("ATOMIC_FN", (if cas { CAS_FN } else { NATIVE_FN }).into()),
+                    ]),
+                });
+            }
         }
     }
     // Radix sort passes with 4-bit digits (64 keys per run) and 8-bit digits (256 keys per
@@ -192,6 +203,7 @@ fn main() {
             assert!(src.contains(key), "{}: no {key} to substitute", v.template);
             src = src.replace(key, value);
         }
+        src = repeat_pixel_pairs(&src, &v.subs);
         let src = expand_includes(&src, &include_dir, &tpath);
         assert!(
             modules.iter().all(|m| m.0 != v.stem),
@@ -231,6 +243,28 @@ fn main() {
     all.push_str("];\n");
     out.push_str(&all);
     std::fs::write(out_dir.join("shaders.rs"), out).unwrap();
+}
+
+/// Writes the block between the lines `//# repeat per pixel pair` and `//# end repeat` once
+/// per pair of the variant's `PIX_PER_LANE` pixels, `PAIR_LO` = 0, 2, 4, …: loops NIR
+/// unrolls one pair at a time (WGSL has no compile-time loops).
+fn repeat_pixel_pairs(src: &str, subs: &[(&'static str, String)]) -> String {
+    let (begin, end) = ("//# repeat per pixel pair\n", "//# end repeat\n");
+    let (Some(a), Some(b)) = (src.find(begin), src.find(end)) else {
+        return src.to_string();
+    };
+    let pix: u32 = subs
+        .iter()
+        .find(|s| s.0 == "PIX_PER_LANE")
+        .map(|s| s.1.trim_end_matches('u').parse().unwrap())
+        .expect("a repeated block needs PIX_PER_LANE");
+    let block = &src[a + begin.len()..b];
+    let mut out = src[..a].to_string();
+    for lo in (0..pix).step_by(2) {
+        out.push_str(&block.replace("PAIR_LO", &lo.to_string()));
+    }
+    out.push_str(&src[b + end.len()..]);
+    out
 }
 
 /// Replaces each line `#include "NAME"` with the text of `shaders/include/NAME`: helpers

@@ -283,7 +283,10 @@ fn render_order_does_not_change_a_view() {
                     .zip(b.iter())
                     .filter(|(x, y)| x.to_bits() != y.to_bits())
                     .count();
-                assert_eq!(diff, 0, "{variant:?} f16={f16} {name}: {diff} values differ");
+                assert_eq!(
+                    diff, 0,
+                    "{variant:?} f16={f16} {name}: {diff} values differ"
+                );
             }
             assert_eq!(first.n_contrib, again.n_contrib, "{variant:?} f16={f16}");
         }
@@ -294,11 +297,19 @@ fn render_order_does_not_change_a_view() {
         let bufs = da.buffers();
         let lin = |v: &[[f32; 3]]| -> Vec<f32> { v.iter().flatten().map(|x| x.exp()).collect() };
         let ctx = gr.ctx();
-        bufs.means.write(ctx, bytemuck::cast_slice(&ga.means)).unwrap();
+        bufs.means
+            .write(ctx, bytemuck::cast_slice(&ga.means))
+            .unwrap();
         bufs.quats.write(ctx, &ga.rotations).unwrap();
         bufs.scales.write(ctx, &lin(&ga.log_scales)).unwrap();
         let op: Vec<f32> = (0..ga.len())
-            .map(|i| if i % 4 == 0 { 0.0 } else { 1.0 / (1.0 + (-ga.opacity_logits[i]).exp()) })
+            .map(|i| {
+                if i % 4 == 0 {
+                    0.0
+                } else {
+                    1.0 / (1.0 + (-ga.opacity_logits[i]).exp())
+                }
+            })
             .collect();
         bufs.opacities.write(ctx, &op).unwrap();
         let cols: Vec<f32> = (0..ga.len() * 3).map(|i| (i % 7) as f32 / 7.0).collect();
@@ -309,9 +320,18 @@ fn render_order_does_not_change_a_view() {
         gr.render(&sb, &cam_b, bg).unwrap();
         let again = gr.render(&da, &cam_a, bg).unwrap();
         let same = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
-        assert!(same(&first.color, &again.color), "{variant:?} decoded colour");
-        assert!(same(&first.features, &again.features), "{variant:?} decoded features");
-        assert!(same(&first.depth, &again.depth), "{variant:?} decoded depth");
+        assert!(
+            same(&first.color, &again.color),
+            "{variant:?} decoded colour"
+        );
+        assert!(
+            same(&first.features, &again.features),
+            "{variant:?} decoded features"
+        );
+        assert!(
+            same(&first.depth, &again.depth),
+            "{variant:?} decoded depth"
+        );
         assert_eq!(first.n_contrib, again.n_contrib, "{variant:?} decoded");
     }
     gpu::assert_clean(gr.ctx());

@@ -7,7 +7,10 @@
 //! agree except where a value sits within rounding of a threshold (counted, ≤ 0.1 %).
 
 use gala_train::gpu::{self, Buffer, Context};
-use gala_train::raster::forward::{record_forward, ImageBuffers, RasterBuffers, RasterParams};
+use gala_train::raster::forward::{
+    record_forward_variant, ImageBuffers, RasterBuffers, RasterParams, RasterVariant,
+    STACKED_PIXELS,
+};
 use gala_train::raster::project::{
     self, record_project, GaussianBuffers, ProjectParams, SplatBuffers,
 };
@@ -172,12 +175,25 @@ fn projection_matches_cpu_twin() {
     gpu::assert_clean(&ctx);
 }
 
-/// Runs the GPU compositor on the CPU's splats and bins.
+/// Every compositing-kernel variant, the per-pixel baseline first.
+fn variants() -> Vec<RasterVariant> {
+    std::iter::once(RasterVariant::PerPixel)
+        .chain(STACKED_PIXELS.map(RasterVariant::Stacked))
+        .collect()
+}
+
+/// Bitwise equality of two float slices (NaN-safe, ±0 distinguished).
+fn bits_equal(a: &[f32], b: &[f32]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
+/// Runs the GPU compositor (kernel `variant`) on the CPU's splats and bins.
 fn gpu_forward(
     ctx: &Context,
     inp: &RasterInputs<'_, f32>,
     bins: &r::TileBins,
     f16_features: bool,
+    variant: RasterVariant,
 ) -> r::RenderOutput<f32> {
     let (w, h) = (inp.width, inp.height);
     let np = (w * h) as usize;
@@ -236,7 +252,7 @@ fn gpu_forward(
         n_contrib: &o_n,
     };
     let mut rec = ctx.record().unwrap();
-    record_forward(&mut rec, &p, &sb, &rb, &ib).unwrap();
+    record_forward_variant(&mut rec, &p, &sb, &rb, &ib, variant).unwrap();
     rec.submit_wait().unwrap();
     let mut feat = o_f.read(ctx).unwrap();
     feat.truncate(np * d);
@@ -329,22 +345,47 @@ fn forward_matches_cpu_twin() {
             height: h,
         };
         let cpu = r::rasterize(&inp, &fwd.bins);
-        let gpu = gpu_forward(&ctx, &inp, &fwd.bins, false);
-        compare_images(&format!("{w}x{h} N={n} D={d} C={c}"), &gpu, &cpu);
-        if d > 0 {
-            // f16 storage: the twin composites the same features rounded to f16.
-            let rounded: Vec<f32> = p
-                .features
-                .iter()
-                .map(|&v| f16::from_f32(v).to_f32())
-                .collect();
-            let inp16 = RasterInputs {
-                features: &rounded,
-                ..inp
-            };
-            let cpu16 = r::rasterize(&inp16, &fwd.bins);
-            let gpu16 = gpu_forward(&ctx, &inp, &fwd.bins, true);
-            compare_images(&format!("{w}x{h} D={d} f16"), &gpu16, &cpu16);
+        // f16 storage: the twin composites the same features rounded to f16.
+        let rounded: Vec<f32> = p
+            .features
+            .iter()
+            .map(|&v| f16::from_f32(v).to_f32())
+            .collect();
+        let inp16 = RasterInputs {
+            features: &rounded,
+            ..inp
+        };
+        let cpu16 = r::rasterize(&inp16, &fwd.bins);
+        let mut baseline = vec![];
+        for v in variants() {
+            let gpu = gpu_forward(&ctx, &inp, &fwd.bins, false, v);
+            compare_images(&format!("{v:?} {w}x{h} N={n} D={d} C={c}"), &gpu, &cpu);
+            let gpu16 = (d > 0).then(|| gpu_forward(&ctx, &inp, &fwd.bins, true, v));
+            if let Some(g16) = &gpu16 {
+                compare_images(&format!("{v:?} {w}x{h} D={d} f16"), g16, &cpu16);
+            }
+            // The stacked kernels do each pixel's arithmetic in the baseline's order: the
+            // images are the baseline's bit for bit.
+            for (k, out) in std::iter::once(&gpu).chain(gpu16.iter()).enumerate() {
+                let Some(b) = baseline.get(k) else {
+                    baseline.push(out.clone());
+                    continue;
+                };
+                let b: &r::RenderOutput<f32> = b;
+                for (name, x, y) in [
+                    ("colour", &out.color, &b.color),
+                    ("features", &out.features, &b.features),
+                    ("depth", &out.depth, &b.depth),
+                    ("alpha", &out.alpha, &b.alpha),
+                    ("T", &out.final_t, &b.final_t),
+                ] {
+                    assert!(
+                        bits_equal(x, y),
+                        "{v:?} {w}x{h} D={d}: {name} differs from the baseline"
+                    );
+                }
+                assert_eq!(out.n_contrib, b.n_contrib, "{v:?} {w}x{h} D={d}");
+            }
         }
     }
     gpu::assert_clean(&ctx);

@@ -39,7 +39,7 @@ fn assert_grads_close(what: &str, gpu: &[f32], cpu: &[f32]) {
 #[test]
 fn backward_matches_cpu_twin() {
     use gala_train::raster::backward::{self as bw, record_backward_variant, ImageGradBuffers};
-    use gala_train::raster::forward::DETACH_FEATURE_GEOMETRY;
+    use gala_train::raster::forward::{RasterVariant, DETACH_FEATURE_GEOMETRY, STACKED_PIXELS};
     use gala_train::raster::project::{record_project_backward, GaussianGradBuffers};
     let Some(ctx) = gpu::test_context() else {
         return;
@@ -190,82 +190,90 @@ fn backward_matches_cpu_twin() {
         let pflags = if f16f { project::FEATURES_F16 } else { 0 };
         let mut pp = ProjectParams::new(&cam, n as u32, deg, pflags, d as u32);
         pp.grad_stride = stride;
-        let mut rec = ctx.record().unwrap();
-        record_backward_variant(&mut rec, &rp, &sb, &rb, &ib, &gb, &grads, cas).unwrap();
-        record_project_backward(&mut rec, &pp, &gbufs, &sp.radii, &grads, &outg).unwrap();
-        rec.submit_wait().unwrap();
-        let rec_g = grads.read(&ctx).unwrap();
-        let s = stride as usize;
-        let col = |slot: usize, len: usize| -> Vec<f32> {
-            (0..n)
-                .flat_map(|i| rec_g[i * s + slot..i * s + slot + len].to_vec())
-                .collect()
-        };
-        let cpu_m2: Vec<f32> = cpu_rg.splats.iter().flat_map(|x| x.mean2d).collect();
-        let cpu_con: Vec<f32> = cpu_rg.splats.iter().flat_map(|x| x.conic).collect();
-        let cpu_op: Vec<f32> = cpu_rg.splats.iter().map(|x| x.opacity).collect();
-        let cpu_z: Vec<f32> = cpu_rg.splats.iter().map(|x| x.depth).collect();
-        let cpu_abs: Vec<f32> = cpu_rg.mean2d_abs.iter().flatten().copied().collect();
-        assert_grads_close(
-            &format!("{what} mean2d"),
-            &col(bw::slot::MEAN2D, 2),
-            &cpu_m2,
-        );
-        assert_grads_close(&format!("{what} conic"), &col(bw::slot::CONIC, 3), &cpu_con);
-        assert_grads_close(
-            &format!("{what} opacity"),
-            &col(bw::slot::OPACITY, 1),
-            &cpu_op,
-        );
-        assert_grads_close(&format!("{what} depth"), &col(bw::slot::DEPTH, 1), &cpu_z);
-        assert_grads_close(
-            &format!("{what} |mean2d|"),
-            &col(bw::slot::MEAN2D_ABS, 2),
-            &cpu_abs,
-        );
-        assert_grads_close(
-            &format!("{what} colour"),
-            &col(bw::slot::COLOR, 3),
-            &cpu_rg.colors,
-        );
-        assert_grads_close(
-            &format!("{what} features"),
-            &col(bw::slot::COLOR + 3, d),
-            &cpu_rg.features,
-        );
-        let flat3 = |v: &[[f32; 3]]| v.iter().flatten().copied().collect::<Vec<f32>>();
-        assert_grads_close(
-            &format!("{what} means"),
-            &v_means.read(&ctx).unwrap(),
-            &flat3(&cpu_pg.means),
-        );
-        assert_grads_close(
-            &format!("{what} quats"),
-            &v_quats
-                .read(&ctx)
-                .unwrap()
-                .iter()
-                .flatten()
-                .copied()
-                .collect::<Vec<_>>(),
-            &cpu_pg
-                .rotations
-                .iter()
-                .flatten()
-                .copied()
-                .collect::<Vec<_>>(),
-        );
-        assert_grads_close(
-            &format!("{what} log scales"),
-            &v_scales.read(&ctx).unwrap(),
-            &flat3(&cpu_pg.log_scales),
-        );
-        assert_grads_close(
-            &format!("{what} logits"),
-            &v_op.read(&ctx).unwrap(),
-            &cpu_pg.opacity_logits,
-        );
-        assert_grads_close(&format!("{what} sh"), &v_sh.read(&ctx).unwrap(), &cpu_pg.sh);
+        // Every kernel variant, the per-pixel baseline first, on the same inputs.
+        let variants = std::iter::once(RasterVariant::PerPixel)
+            .chain(STACKED_PIXELS.map(RasterVariant::Stacked));
+        for variant in variants {
+            let what = format!("{what} {variant:?}");
+            let mut rec = ctx.record().unwrap();
+            rec.fill(&grads, 0);
+            record_backward_variant(&mut rec, &rp, &sb, &rb, &ib, &gb, &grads, cas, variant)
+                .unwrap();
+            record_project_backward(&mut rec, &pp, &gbufs, &sp.radii, &grads, &outg).unwrap();
+            rec.submit_wait().unwrap();
+            let rec_g = grads.read(&ctx).unwrap();
+            let s = stride as usize;
+            let col = |slot: usize, len: usize| -> Vec<f32> {
+                (0..n)
+                    .flat_map(|i| rec_g[i * s + slot..i * s + slot + len].to_vec())
+                    .collect()
+            };
+            let cpu_m2: Vec<f32> = cpu_rg.splats.iter().flat_map(|x| x.mean2d).collect();
+            let cpu_con: Vec<f32> = cpu_rg.splats.iter().flat_map(|x| x.conic).collect();
+            let cpu_op: Vec<f32> = cpu_rg.splats.iter().map(|x| x.opacity).collect();
+            let cpu_z: Vec<f32> = cpu_rg.splats.iter().map(|x| x.depth).collect();
+            let cpu_abs: Vec<f32> = cpu_rg.mean2d_abs.iter().flatten().copied().collect();
+            assert_grads_close(
+                &format!("{what} mean2d"),
+                &col(bw::slot::MEAN2D, 2),
+                &cpu_m2,
+            );
+            assert_grads_close(&format!("{what} conic"), &col(bw::slot::CONIC, 3), &cpu_con);
+            assert_grads_close(
+                &format!("{what} opacity"),
+                &col(bw::slot::OPACITY, 1),
+                &cpu_op,
+            );
+            assert_grads_close(&format!("{what} depth"), &col(bw::slot::DEPTH, 1), &cpu_z);
+            assert_grads_close(
+                &format!("{what} |mean2d|"),
+                &col(bw::slot::MEAN2D_ABS, 2),
+                &cpu_abs,
+            );
+            assert_grads_close(
+                &format!("{what} colour"),
+                &col(bw::slot::COLOR, 3),
+                &cpu_rg.colors,
+            );
+            assert_grads_close(
+                &format!("{what} features"),
+                &col(bw::slot::COLOR + 3, d),
+                &cpu_rg.features,
+            );
+            let flat3 = |v: &[[f32; 3]]| v.iter().flatten().copied().collect::<Vec<f32>>();
+            assert_grads_close(
+                &format!("{what} means"),
+                &v_means.read(&ctx).unwrap(),
+                &flat3(&cpu_pg.means),
+            );
+            assert_grads_close(
+                &format!("{what} quats"),
+                &v_quats
+                    .read(&ctx)
+                    .unwrap()
+                    .iter()
+                    .flatten()
+                    .copied()
+                    .collect::<Vec<_>>(),
+                &cpu_pg
+                    .rotations
+                    .iter()
+                    .flatten()
+                    .copied()
+                    .collect::<Vec<_>>(),
+            );
+            assert_grads_close(
+                &format!("{what} log scales"),
+                &v_scales.read(&ctx).unwrap(),
+                &flat3(&cpu_pg.log_scales),
+            );
+            assert_grads_close(
+                &format!("{what} logits"),
+                &v_op.read(&ctx).unwrap(),
+                &cpu_pg.opacity_logits,
+            );
+            assert_grads_close(&format!("{what} sh"), &v_sh.read(&ctx).unwrap(), &cpu_pg.sh);
+        }
     }
     gpu::assert_clean(&ctx);
 }

@@ -140,6 +140,10 @@ pub fn record_backward_variant<'a>(
 
 /// The backward kernel of `variant` for `feature_dim` features, with compare-and-swap
 /// atomics when `cas`.
-pub fn backward_spirv(variant: RasterVariant, cas: bool, feature_dim: u32) -> Result<&'static [u32]> {
+pub fn backward_spirv(
+    variant: RasterVariant,
+    cas: bool,
+    feature_dim: u32,
+) -> Result<&'static [u32]> {
     variant.module("backward", if cas { "_cas" } else { "" }, feature_dim)
 }

@@ -107,7 +107,6 @@ pub fn process_cpu_ms() -> f64 {
     tv(ru.ru_utime) + tv(ru.ru_stime)
 }
 
-
 /// A reproducible synthetic scene: `n` Gaussians in front of the camera, sizes shrinking
 /// as `n^(-1/3)` so coverage stays like a trained scene's (tens to hundreds per tile),
 /// SH degree 3, `feature_dim` features.
@@ -375,7 +374,11 @@ fn compare_raster_variants(
                 continue; // warm-up: pipelines
             }
             let bt = r.backward_timings();
-            out[0].push(st.timings.between("ranges", "rasterized").unwrap_or(f64::NAN));
+            out[0].push(
+                st.timings
+                    .between("ranges", "rasterized")
+                    .unwrap_or(f64::NAN),
+            );
             out[1].push(bt.between("start", "composited").unwrap_or(f64::NAN));
             out[2].push(bt.between("composited", "projected").unwrap_or(f64::NAN));
             out[3].push(wall);

@@ -36,7 +36,9 @@ impl RasterVariant {
             return Some(RasterVariant::PerPixel);
         }
         let n = s.strip_prefix("px")?.parse().ok()?;
-        STACKED_PIXELS.contains(&n).then_some(RasterVariant::Stacked(n))
+        STACKED_PIXELS
+            .contains(&n)
+            .then_some(RasterVariant::Stacked(n))
     }
 
     /// The name [`RasterVariant::parse`] reads.
@@ -48,7 +50,7 @@ impl RasterVariant {
     }
 
     /// The variant of each kernel for a device, `(forward, backward)`: lavapipe measured
-    /// fastest with 4 pixels per lane in the forward and 2 in the backward
+    /// fastest with 8 pixels per lane in the forward and 2 in the backward
     /// (docs/rasterizer.md), used everywhere until another device measures otherwise.
     /// `GALA_RASTER_VARIANT=pixel` selects the baseline for both, `GALA_RASTER_FWD` /
     /// `GALA_RASTER_BWD` = `pixel|px2|px4|px8` each one.
@@ -56,14 +58,23 @@ impl RasterVariant {
         let env = |k: &str| std::env::var(k).ok().and_then(|v| RasterVariant::parse(&v));
         let base = env("GALA_RASTER_VARIANT");
         (
-            env("GALA_RASTER_FWD").or(base).unwrap_or(RasterVariant::Stacked(4)),
-            env("GALA_RASTER_BWD").or(base).unwrap_or(RasterVariant::Stacked(2)),
+            env("GALA_RASTER_FWD")
+                .or(base)
+                .unwrap_or(RasterVariant::Stacked(8)),
+            env("GALA_RASTER_BWD")
+                .or(base)
+                .unwrap_or(RasterVariant::Stacked(2)),
         )
     }
 
     /// The embedded module `rasterize_{kind}{flavour}{_px n}{_d D}`, `flavour` `""` or
     /// `"_cas"` (the generic one when no kernel is specialised for `feature_dim`).
-    pub(crate) fn module(self, kind: &str, flavour: &str, feature_dim: u32) -> Result<&'static [u32]> {
+    pub(crate) fn module(
+        self,
+        kind: &str,
+        flavour: &str,
+        feature_dim: u32,
+    ) -> Result<&'static [u32]> {
         let px = match self {
             RasterVariant::PerPixel => String::new(),
             RasterVariant::Stacked(n) => format!("_px{n}"),

@@ -691,7 +691,14 @@ impl GpuRasterizer {
             final_t: ws.img_t.buf.as_ref().unwrap(),
             n_contrib: ws.img_n.buf.as_ref().unwrap(),
         };
-        forward::record_forward_variant(&mut rec, &rp, &splats, &inp, &out, self.raster_variants.0)?;
+        forward::record_forward_variant(
+            &mut rec,
+            &rp,
+            &splats,
+            &inp,
+            &out,
+            self.raster_variants.0,
+        )?;
         rec.timestamp("rasterized");
         let timings = rec.submit_wait()?;
         self.last = Some(LastFrame {
