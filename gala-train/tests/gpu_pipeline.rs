@@ -247,8 +247,8 @@ fn backward_chain(ctx: gpu::Context) {
 
 /// The forward outputs of a view must not depend on what was rendered before it with the
 /// same rasterizer (workspace buffers are reused across frames with headroom): A, then B
-/// (another pose, size and scene), then A again gives bit-identical images, for both
-/// binning variants and f32/f16 features.
+/// (another pose, size and scene), then a small view, then A again gives bit-identical
+/// images, for both binning variants, f32/f16 features and a decoded scene.
 #[test]
 fn render_order_does_not_change_a_view() {
     use gala_train::raster::depth_bin::BinVariant;
@@ -270,6 +270,8 @@ fn render_order_does_not_change_a_view() {
             let sb = gr.upload_with(&gb, f16).unwrap();
             let first = gr.render(&sa, &cam_a, bg).unwrap();
             gr.render(&sb, &cam_b, bg).unwrap();
+            // A smaller view too: A then reads workspace rows another view left behind.
+            gr.render(&sb, &camera(70, 40), bg).unwrap();
             let again = gr.render(&sa, &cam_a, bg).unwrap();
             for (name, a, b) in [
                 ("color", &first.color, &again.color),
