@@ -84,11 +84,10 @@ fn variants() -> Vec<Variant> {
                     subs.push(("PIX_PER_LANE", format!("{pix}u")));
                     subs.push(("WG_SIZE", (256 / pix).to_string()));
                     subs.push(("FEAT_SLOTS", (32 * pix).to_string()));
-                    // The batch's feature array as long as the feature loops (when D is fixed):
-                    // NIR then unrolls those loops whatever their size (an array indexed by the
-                    // induction variable, as long as the trip count, forces it), and the
-                    // per-pixel arrays stay in registers; at 32 the PIX = 4 backward's loop was
-                    // over NIR's unroll cost limit and ran 2x slower than PIX = 2.
+                    // The batch's feature array only as long as D when D is fixed (fewer live
+                    // values; NIR also force-unrolls a loop indexing an array as long as its trip
+                    // count). Alone it measured no change; what fixed the PIX >= 4 backward is
+                    // the per-pair feature pass (`repeat_pixel_pairs`).
                     subs.push(("FL_SLOTS", d.map_or(32, |d| d.max(1)).to_string()));
                 }
                 subs

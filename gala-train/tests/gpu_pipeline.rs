@@ -273,24 +273,7 @@ fn render_order_does_not_change_a_view() {
             // A smaller view too: A then reads workspace rows another view left behind.
             gr.render(&sb, &camera(70, 40), bg).unwrap();
             let again = gr.render(&sa, &cam_a, bg).unwrap();
-            for (name, a, b) in [
-                ("color", &first.color, &again.color),
-                ("features", &first.features, &again.features),
-                ("depth", &first.depth, &again.depth),
-                ("alpha", &first.alpha, &again.alpha),
-                ("final T", &first.final_t, &again.final_t),
-            ] {
-                let diff = a
-                    .iter()
-                    .zip(b.iter())
-                    .filter(|(x, y)| x.to_bits() != y.to_bits())
-                    .count();
-                assert_eq!(
-                    diff, 0,
-                    "{variant:?} f16={f16} {name}: {diff} values differ"
-                );
-            }
-            assert_eq!(first.n_contrib, again.n_contrib, "{variant:?} f16={f16}");
+            common::assert_same_images(&format!("{variant:?} f16={f16}"), &first, &again);
         }
         // A decoded scene (linear scales and opacities, given colours; a quarter of the
         // opacities masked to zero, as Scaffold-GS's decoders leave them) the same way.
@@ -321,20 +304,7 @@ fn render_order_does_not_change_a_view() {
         let first = gr.render(&da, &cam_a, bg).unwrap();
         gr.render(&sb, &cam_b, bg).unwrap();
         let again = gr.render(&da, &cam_a, bg).unwrap();
-        let same = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
-        assert!(
-            same(&first.color, &again.color),
-            "{variant:?} decoded colour"
-        );
-        assert!(
-            same(&first.features, &again.features),
-            "{variant:?} decoded features"
-        );
-        assert!(
-            same(&first.depth, &again.depth),
-            "{variant:?} decoded depth"
-        );
-        assert_eq!(first.n_contrib, again.n_contrib, "{variant:?} decoded");
+        common::assert_same_images(&format!("{variant:?} decoded"), &first, &again);
     }
     gpu::assert_clean(gr.ctx());
 }

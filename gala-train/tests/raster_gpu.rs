@@ -182,11 +182,6 @@ fn variants() -> Vec<RasterVariant> {
         .collect()
 }
 
-/// Bitwise equality of two float slices (NaN-safe, ±0 distinguished).
-fn bits_equal(a: &[f32], b: &[f32]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
-}
-
 /// Runs the GPU compositor (kernel `variant`) on the CPU's splats and bins.
 fn gpu_forward(
     ctx: &Context,
@@ -371,20 +366,7 @@ fn forward_matches_cpu_twin() {
                     baseline.push(out.clone());
                     continue;
                 };
-                let b: &r::RenderOutput<f32> = b;
-                for (name, x, y) in [
-                    ("colour", &out.color, &b.color),
-                    ("features", &out.features, &b.features),
-                    ("depth", &out.depth, &b.depth),
-                    ("alpha", &out.alpha, &b.alpha),
-                    ("T", &out.final_t, &b.final_t),
-                ] {
-                    assert!(
-                        bits_equal(x, y),
-                        "{v:?} {w}x{h} D={d}: {name} differs from the baseline"
-                    );
-                }
-                assert_eq!(out.n_contrib, b.n_contrib, "{v:?} {w}x{h} D={d}");
+                common::assert_same_images(&format!("{v:?} {w}x{h} D={d} vs baseline"), out, b);
             }
         }
     }

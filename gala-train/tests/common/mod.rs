@@ -165,3 +165,27 @@ pub fn upload_gaussians(ctx: &Context, g: &Gaussians) -> GaussianData {
         sh: ctx.upload(&g.sh).unwrap(),
     }
 }
+
+/// Panics unless `a` and `b` are the same images bit for bit (colour, features, depth,
+/// alpha, final T, per-pixel counts); `what` names the case.
+pub fn assert_same_images(
+    what: &str,
+    a: &gala_train::raster::reference::RenderOutput<f32>,
+    b: &gala_train::raster::reference::RenderOutput<f32>,
+) {
+    for (name, x, y) in [
+        ("colour", &a.color, &b.color),
+        ("features", &a.features, &b.features),
+        ("depth", &a.depth, &b.depth),
+        ("alpha", &a.alpha, &b.alpha),
+        ("final T", &a.final_t, &b.final_t),
+    ] {
+        let differ = x.len().abs_diff(y.len())
+            + x.iter()
+                .zip(y.iter())
+                .filter(|(p, q)| p.to_bits() != q.to_bits())
+                .count();
+        assert_eq!(differ, 0, "{what}: {differ} {name} values differ");
+    }
+    assert_eq!(a.n_contrib, b.n_contrib, "{what}: per-pixel counts differ");
+}
