@@ -7,9 +7,9 @@
 //! with atomics (zero it first): `mean2d.xy, conic abc, opacity, depth, |mean2d| abs-sum
 //! xy, colour[C], feature[D]`, the order of the twin's per-intersection slots.
 
-use super::forward::{ImageBuffers, RasterBuffers, RasterParams};
+use super::forward::{ImageBuffers, RasterBuffers, RasterParams, RasterVariant};
 use super::project::SplatBuffers;
-use crate::gpu::{self, Buffer, Recorder};
+use crate::gpu::{Buffer, Recorder};
 use crate::Result;
 
 /// `flags` bit: a colour loss is present (`grads.color` is read).
@@ -68,12 +68,14 @@ pub fn record_backward<'a>(
     grads_in: &ImageGradBuffers<'a>,
     grads: &'a Buffer<f32>,
 ) -> Result<()> {
-    let cas = !rec.ctx().info().float_atomic_add;
-    record_backward_variant(rec, p, splats, inp, fwd, grads_in, grads, cas)
+    let info = rec.ctx().info();
+    let (cas, v) = (!info.float_atomic_add, RasterVariant::for_device(info).1);
+    record_backward_variant(rec, p, splats, inp, fwd, grads_in, grads, cas, v)
 }
 
-/// [`record_backward`] with the atomic variant chosen by the caller: `cas = true` forces
-/// the compare-and-swap kernel (tests run it on devices that have float atomics too).
+/// [`record_backward`] with the atomic flavour and the kernel variant chosen by the
+/// caller: `cas = true` forces the compare-and-swap kernel (tests run it on devices that
+/// have float atomics too).
 #[allow(clippy::too_many_arguments)]
 pub fn record_backward_variant<'a>(
     rec: &mut Recorder<'a>,
@@ -84,6 +86,7 @@ pub fn record_backward_variant<'a>(
     grads_in: &ImageGradBuffers<'a>,
     grads: &'a Buffer<f32>,
     cas: bool,
+    variant: RasterVariant,
 ) -> Result<()> {
     p.validate()?;
     super::forward::check_images(p, inp, fwd)?;
@@ -108,15 +111,7 @@ pub fn record_backward_variant<'a>(
             "float atomic add is not supported on this device".into(),
         ));
     }
-    use gpu::shaders as sh;
-    let spirv = match (cas, p.feature_dim) {
-        (false, 0) => sh::RASTERIZE_BACKWARD_D0,
-        (false, 16) => sh::RASTERIZE_BACKWARD_D16,
-        (false, _) => sh::RASTERIZE_BACKWARD,
-        (true, 0) => sh::RASTERIZE_BACKWARD_CAS_D0,
-        (true, 16) => sh::RASTERIZE_BACKWARD_CAS_D16,
-        (true, _) => sh::RASTERIZE_BACKWARD_CAS,
-    };
+    let spirv = backward_spirv(variant, cas, p.feature_dim)?;
     let k = ctx.kernel::<RasterParams>(spirv, "main", 15)?;
     let tiles_y = p.height.div_ceil(crate::raster::TILE_SIZE);
     rec.dispatch(
@@ -141,4 +136,14 @@ pub fn record_backward_variant<'a>(
         p,
         [p.tiles_x, tiles_y, 1],
     )
+}
+
+/// The backward kernel of `variant` for `feature_dim` features, with compare-and-swap
+/// atomics when `cas`.
+pub fn backward_spirv(
+    variant: RasterVariant,
+    cas: bool,
+    feature_dim: u32,
+) -> Result<&'static [u32]> {
+    variant.module("backward", if cas { "_cas" } else { "" }, feature_dim)
 }
