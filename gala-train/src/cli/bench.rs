@@ -78,6 +78,10 @@ pub struct TrainArgs {
     /// Timed iterations (after 5 warm-up ones).
     #[arg(long, default_value_t = 30)]
     pub iters: u32,
+    /// Iterations of the CPU twin of the whole step, timed from the same starting state and
+    /// views as the GPU's first steps (median reported; 0 skips the twin).
+    #[arg(long, default_value_t = 3)]
+    pub twin_iters: u32,
 }
 
 /// Runs `bench train`: per-phase median milliseconds of a stage-1 step (no densification
@@ -86,6 +90,7 @@ fn bench_train(a: TrainArgs) -> Result<()> {
     use crate::data::dataset::{load_dataset, DatasetOptions};
     use crate::train::stage1::anchors::{init_anchors, median_nn_distance};
     use crate::train::stage1::config::Stage1Config;
+    use crate::train::stage1::step_reference::step_reference;
     use crate::train::stage1::trainer::Stage1Trainer;
     let data = load_dataset(
         &a.scene,
@@ -101,6 +106,7 @@ fn bench_train(a: TrainArgs) -> Result<()> {
     let ctx = crate::gpu::Context::new()?;
     let extent = crate::fit::camera_extent(&data);
     let mut t = Stage1Trainer::new(ctx, &cfg, anchors, &views, voxel, extent, 0)?;
+    let start = t.state()?;
     let mut rows: Vec<[f64; 8]> = Vec::new();
     for i in 0..a.iters + 5 {
         let r = t.train_step(&views, t.view_at(i), [0.0; 3])?;
@@ -111,6 +117,22 @@ fn bench_train(a: TrainArgs) -> Result<()> {
             rows.push(row);
         }
     }
+    // The twin from the state the GPU started at, on the views of its first steps.
+    let mut twin_rows: Vec<[f64; 8]> = Vec::new();
+    let mut state = start;
+    for i in 0..a.twin_iters {
+        let v = &views[t.view_at(i)];
+        let r = step_reference(&cfg, t.decoders(), &mut state, v, [0.0; 3])?;
+        let mut row = [0.0; 8];
+        row[..7].copy_from_slice(&r.phase_ms);
+        row[7] = r.phase_ms.iter().sum();
+        twin_rows.push(row);
+    }
+    let median = |rows: &[[f64; 8]], k: usize| {
+        let mut v: Vec<f64> = rows.iter().map(|r| r[k]).collect();
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied()
+    };
     let names = [
         "decode",
         "rasterize",
@@ -123,18 +145,25 @@ fn bench_train(a: TrainArgs) -> Result<()> {
     ];
     let (w, h) = (views[0].camera.width, views[0].camera.height);
     println!(
-        "stage-1 step on {} ({} views {w}x{h}, {} anchors, {} Gaussians), median of {} steps:",
+        "stage-1 step on {} ({} views {w}x{h}, {} anchors, {} Gaussians), median of {} steps; \
+         CPU twin (no instance loss, {} threads), median of {} steps:",
         t.ctx().info().name,
         views.len(),
         t.anchors(),
         t.anchors() * cfg.k,
-        rows.len()
+        rows.len(),
+        rayon::current_num_threads(),
+        twin_rows.len()
     );
+    println!("  {:<18} {:>9}    {:>9}    {:>9}", "phase", "GPU", "CPU twin", "twin/GPU");
     for (k, name) in names.iter().enumerate() {
-        let mut v: Vec<f64> = rows.iter().map(|r| r[k]).collect();
-        v.sort_by(f64::total_cmp);
-        let med = v.get(v.len() / 2).copied().unwrap_or(0.0);
-        println!("  {name:<18} {med:9.2} ms");
+        let g = median(&rows, k).unwrap_or(0.0);
+        match median(&twin_rows, k) {
+            Some(c) if k == 3 => println!("  {name:<18} {g:9.2} ms {c:9.2} ms    (not run)"),
+            Some(c) if g > 0.0 => println!("  {name:<18} {g:9.2} ms {c:9.2} ms {:9.2}x", c / g),
+            Some(c) => println!("  {name:<18} {g:9.2} ms {c:9.2} ms"),
+            None => println!("  {name:<18} {g:9.2} ms"),
+        }
     }
     let (live, peak) = t.ctx().memory_used();
     println!(

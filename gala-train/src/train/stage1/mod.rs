@@ -7,6 +7,7 @@
 //!
 //! * [`reference`]: CPU twin of the decoding glue kernels (generic over f32/f64).
 //! * [`decode`]: the GPU kernels' wrappers.
+//! * [`step_reference`]: CPU twin of a whole training step (no instance loss, no densification).
 
 pub mod anchors;
 pub mod bake;
@@ -15,4 +16,5 @@ pub mod config;
 pub mod decode;
 pub mod densify;
 pub mod reference;
+pub mod step_reference;
 pub mod trainer;

@@ -702,17 +702,9 @@ impl Stage1Trainer {
         let (pp, gr) = (&self.mlp_params, &self.mlp_grads);
         let mut rec = ctx.record()?;
         let t = self.step + 1;
-        let it = self.cfg.iterations as u64;
-        let lr = &self.cfg.lr;
-        let sched =
-            |a: f32, b: f32| expon_lr(self.step as u64, a as f64, b as f64, 1.0, 0, it) as f32;
+        let rates = group_rates(&self.cfg, self.step, self.extent);
         let cfg = self.adam;
-        for (m, rate) in [
-            (&d.opacity, sched(lr.mlp_opacity_init, lr.mlp_opacity_final)),
-            (&d.cov, lr.mlp_cov),
-            (&d.color, sched(lr.mlp_color_init, lr.mlp_color_final)),
-            (&d.ins, lr.mlp_ins),
-        ] {
+        for (m, &rate) in [&d.opacity, &d.cov, &d.color, &d.ins].into_iter().zip(&rates) {
             self.mlp_adam.record_step(
                 &mut rec,
                 pp,
@@ -724,13 +716,10 @@ impl Stage1Trainer {
                 &cfg,
             )?;
         }
-        let offset_lr = sched(lr.offset_init, lr.offset_final) * self.extent;
-        for (grp, rate) in [
-            (&self.offsets, offset_lr),
-            (&self.feats, lr.feature),
-            (&self.seg, lr.seg),
-            (&self.scaling, lr.scaling),
-        ] {
+        for (grp, &rate) in [&self.offsets, &self.feats, &self.seg, &self.scaling]
+            .into_iter()
+            .zip(&rates[4..])
+        {
             let len = (dims.n * grp.width) as u32;
             grp.adam
                 .record_step(&mut rec, &grp.value, &grp.grad, 0, len, rate, t, &cfg)?;
@@ -801,6 +790,25 @@ impl Stage1Trainer {
         self.work = work(ctx, &self.decoders, &dims)?;
         Ok(())
     }
+}
+
+/// Adam learning rates at `step` (0-based) on Scaffold-GS's schedules, per group: the
+/// opacity, covariance, colour and instance MLPs, then offsets (× `extent`), `f_g`, `f_s`,
+/// log-scaling. Shared with the CPU twin of the step (`step_reference`).
+pub fn group_rates(cfg: &Stage1Config, step: u32, extent: f32) -> [f32; 8] {
+    let it = cfg.iterations as u64;
+    let lr = &cfg.lr;
+    let sched = |a: f32, b: f32| expon_lr(step as u64, a as f64, b as f64, 1.0, 0, it) as f32;
+    [
+        sched(lr.mlp_opacity_init, lr.mlp_opacity_final),
+        lr.mlp_cov,
+        sched(lr.mlp_color_init, lr.mlp_color_final),
+        lr.mlp_ins,
+        sched(lr.offset_init, lr.offset_final) * extent,
+        lr.feature,
+        lr.seg,
+        lr.scaling,
+    ]
 }
 
 fn dims_of(cfg: &Stage1Config, a: &Anchors) -> DecodeDims {

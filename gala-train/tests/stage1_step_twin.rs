@@ -1,0 +1,186 @@
+//! The whole stage-1 step on the GPU against its CPU twin (`step_reference`), from the same
+//! trainer state, on a small synthetic scene (64×48, 8 views, a few hundred anchors).
+//! Skips without Vulkan unless GALA_REQUIRE_VULKAN=1. The instance loss is off (the twin has
+//! none) and the run is long enough that no densification happens in these steps.
+//!
+//! Tolerances (the rasterizer's backward sums per-Gaussian gradients with float atomics,
+//! so the GPU's order of summation differs from the twin's tile order):
+//! * loss terms (L1, SSIM, total): |gpu − cpu| ≤ 1e-5·(1 + |cpu|);
+//! * gradients, per group: max |gpu − cpu| ≤ GRAD_TOL · max |cpu| (measured spread on
+//!   lavapipe ≤ MEASURED_GRAD, bound ~10× above it);
+//! * updated parameters: Adam's first step moves every element by ≈ ±lr whatever the
+//!   gradient's size, so an element whose gradient is inside the atomics' noise may go
+//!   either way: elements with |g| > GRAD_TOL·max must agree to 1e-5·(1 + |p|), every
+//!   element to 2·lr of its group;
+//! * loss curve over 5 further steps: |gpu − cpu| ≤ CURVE_TOL · cpu.
+
+use gala_train::data::dataset::{load_dataset, DatasetOptions};
+use gala_train::fit::train_views;
+use gala_train::gpu;
+use gala_train::synth::{generate, SynthConfig};
+use gala_train::train::stage1::anchors::{init_anchors, median_nn_distance};
+use gala_train::train::stage1::config::Stage1Config;
+use gala_train::train::stage1::step_reference::{gradients_reference, step_reference};
+use gala_train::train::stage1::trainer::{Stage1Trainer, TrainView, TrainerState};
+
+/// Gradient agreement relative to the group's largest |gradient|.
+const GRAD_TOL: f32 = 1e-3;
+/// Relative agreement of the photometric loss over the 5-step curve.
+const CURVE_TOL: f64 = 1e-3;
+const GROUPS: [&str; 5] = ["decoders", "offsets", "f_g", "f_s", "log-scaling"];
+
+fn max_abs(v: &[f32]) -> f32 {
+    v.iter().fold(0f32, |m, x| m.max(x.abs()))
+}
+
+/// Largest |a − b| relative to max |b|.
+fn spread(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    let m = max_abs(b).max(f32::MIN_POSITIVE);
+    a.iter()
+        .zip(b)
+        .fold(0f32, |s, (x, y)| s.max((x - y).abs() / m))
+}
+
+fn values(s: &TrainerState) -> [&[f32]; 5] {
+    [
+        &s.decoders,
+        &s.anchors.offsets,
+        &s.anchors.feats,
+        &s.anchors.seg_feats,
+        &s.anchors.log_scaling,
+    ]
+}
+
+#[test]
+fn gpu_step_matches_cpu_twin() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let dir = std::env::temp_dir().join(format!("gala-steptwin-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let scene = dir.join("scene");
+    generate(
+        &SynthConfig {
+            width: 64,
+            height: 48,
+            views: 8,
+            points_per_view: 150,
+            dim: 16,
+            ..Default::default()
+        },
+        &scene,
+        false,
+    )
+    .unwrap();
+    let data = load_dataset(&scene, &DatasetOptions::default()).unwrap();
+    let views: Vec<TrainView<'_>> = train_views(&data)
+        .into_iter()
+        .map(|v| TrainView { sam: None, ..v })
+        .collect();
+    let cfg = Stage1Config {
+        lambda_ins: 0.0,
+        ..Default::default()
+    };
+    assert!(cfg.schedule().start_stat > 6, "no densification statistics");
+    let voxel = median_nn_distance(&data.points).unwrap();
+    let mut a = init_anchors(&data.points, voxel, cfg.k, cfg.feat_dim, cfg.seg_dim, 1).unwrap();
+    // Non-zero geometry features so every decoder weight has a gradient.
+    for (i, f) in a.feats.iter_mut().enumerate() {
+        *f = ((i * 7919 % 101) as f32 / 101.0 - 0.5) * 0.5;
+    }
+    let n = a.len();
+    assert!((100..2000).contains(&n), "{n} anchors");
+    let mut t = Stage1Trainer::new(ctx, &cfg, a, &views, voxel, 1.3, 5).unwrap();
+    let dec = t.decoders().clone();
+    let bg = [0.1, 0.2, 0.3];
+    let view = t.view_at(0);
+
+    // Gradients from the same state.
+    let s0 = t.state().unwrap();
+    let (gpu_total, gpu_grads) = t.gradients(&views, view, bg).unwrap();
+    let twin = gradients_reference(&cfg, &dec, &s0, &views[view], bg).unwrap();
+    assert!(twin.intersections > 1000, "{} intersections", twin.intersections);
+    let l = twin.terms.total;
+    assert!(
+        (gpu_total - l).abs() <= 1e-5 * (1.0 + l.abs()),
+        "loss gpu {gpu_total} cpu {l}"
+    );
+    for (k, name) in GROUPS.iter().enumerate() {
+        let (g, c) = (&gpu_grads[k], &twin.grads[k]);
+        let s = spread(g, c);
+        eprintln!(
+            "gradient {name}: max |cpu| {:.3e}, spread {s:.3e}",
+            max_abs(c)
+        );
+        if k != 3 {
+            assert!(max_abs(c) > 0.0, "{name}: no gradient");
+        }
+        assert!(s <= GRAD_TOL, "{name}: spread {s:e} > {GRAD_TOL:e}");
+    }
+
+    // One whole step each.
+    let rep = t.train_step(&views, view, bg).unwrap();
+    let s1 = t.state().unwrap();
+    let mut c1 = s0.clone();
+    let tw = step_reference(&cfg, &dec, &mut c1, &views[view], bg).unwrap();
+    for (what, g, c) in [
+        ("L1", rep.l1, tw.terms.l1),
+        ("SSIM", rep.ssim, tw.terms.ssim),
+        ("total", rep.photometric, tw.terms.total),
+    ] {
+        assert!(
+            (g - c).abs() <= 1e-5 * (1.0 + c.abs()),
+            "{what}: gpu {g} cpu {c}"
+        );
+    }
+    assert_eq!(s1.step, 1);
+    assert_eq!(c1.step, 1);
+    let lr = gala_train::train::stage1::trainer::group_rates(&cfg, 0, s0.extent);
+    for (k, name) in GROUPS.iter().enumerate() {
+        let (g, c, p0, grad) = (values(&s1)[k], values(&c1)[k], values(&s0)[k], &tw.grads[k]);
+        let bound = GRAD_TOL * max_abs(grad);
+        let (mut worst_sure, mut worst_any, mut moved) = (0f32, 0f32, 0usize);
+        for i in 0..c.len() {
+            let e = (g[i] - c[i]).abs();
+            worst_any = worst_any.max(e);
+            if grad[i].abs() > bound {
+                worst_sure = worst_sure.max(e / (1.0 + c[i].abs()));
+            }
+            moved += (c[i] != p0[i]) as usize;
+        }
+        // The decoders' group holds four rates; the largest bounds every element.
+        let rate = if k == 0 {
+            lr[..4].iter().fold(0f32, |m, &x| m.max(x))
+        } else {
+            lr[3 + k]
+        };
+        eprintln!(
+            "update {name}: {moved}/{} moved, sure elements {worst_sure:.3e}, any {worst_any:.3e} (lr {rate:e})",
+            c.len()
+        );
+        if k != 3 {
+            assert!(moved > 0, "{name}: nothing moved");
+        }
+        assert!(worst_sure <= 1e-5, "{name}: updated values differ by {worst_sure:e}");
+        assert!(worst_any <= 2.0 * rate, "{name}: an update differs by {worst_any:e}");
+    }
+    for (mg, mc) in s1.adam.iter().zip(&c1.adam) {
+        assert!(spread(&mg.0, &mc.0) <= GRAD_TOL, "Adam m differs");
+    }
+
+    // Five more steps of each: the loss curves agree.
+    let mut cpu = c1;
+    for i in 1..6 {
+        let v = t.view_at(i);
+        let g = t.train_step(&views, v, bg).unwrap().photometric as f64;
+        let c = step_reference(&cfg, &dec, &mut cpu, &views[v], bg)
+            .unwrap()
+            .terms
+            .total as f64;
+        eprintln!("step {i}: gpu {g:.7} cpu {c:.7} ({:.2e})", (g - c).abs() / c);
+        assert!((g - c).abs() <= CURVE_TOL * c, "step {i}: gpu {g} cpu {c}");
+    }
+    gpu::assert_clean(t.ctx());
+    let _ = std::fs::remove_dir_all(&dir);
+}
