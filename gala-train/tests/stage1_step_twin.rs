@@ -1,18 +1,20 @@
 //! The whole stage-1 step on the GPU against its CPU twin (`step_reference`), from the same
-//! trainer state, on a small synthetic scene (64×48, 8 views, a few hundred anchors).
+//! trainer state, on a small synthetic scene (64×48, 8 views, ≈900 anchors).
 //! Skips without Vulkan unless GALA_REQUIRE_VULKAN=1. The instance loss is off (the twin has
 //! none) and the run is long enough that no densification happens in these steps.
 //!
 //! Tolerances (the rasterizer's backward sums per-Gaussian gradients with float atomics,
 //! so the GPU's order of summation differs from the twin's tile order):
 //! * loss terms (L1, SSIM, total): |gpu − cpu| ≤ 1e-5·(1 + |cpu|);
-//! * gradients, per group: max |gpu − cpu| ≤ GRAD_TOL · max |cpu| (measured spread on
-//!   lavapipe ≤ MEASURED_GRAD, bound ~10× above it);
+//! * gradients, per group: max |gpu − cpu| ≤ GRAD_TOL · max |cpu| = 3e-5 (measured on
+//!   lavapipe: decoders 4.4e-7, offsets 2.1e-6, f_g 2.3e-6, log-scaling 7.6e-7; f_s has
+//!   no gradient without the instance loss and must be exactly zero on both sides);
 //! * updated parameters: Adam's first step moves every element by ≈ ±lr whatever the
 //!   gradient's size, so an element whose gradient is inside the atomics' noise may go
-//!   either way: elements with |g| > GRAD_TOL·max must agree to 1e-5·(1 + |p|), every
-//!   element to 2·lr of its group;
-//! * loss curve over 5 further steps: |gpu − cpu| ≤ CURVE_TOL · cpu.
+//!   either way: elements with |g| > GRAD_TOL·max agree to PARAM_TOL·(1 + |p|) = 3e-7
+//!   (measured 1.3e-8), every element to 2·lr of its group (measured 7e-4·lr);
+//! * loss curve over 5 further steps: |gpu − cpu| ≤ CURVE_TOL · cpu = 1e-6 (measured
+//!   ≤ 9.2e-8).
 
 use gala_train::data::dataset::{load_dataset, DatasetOptions};
 use gala_train::fit::train_views;
@@ -24,9 +26,11 @@ use gala_train::train::stage1::step_reference::{gradients_reference, step_refere
 use gala_train::train::stage1::trainer::{Stage1Trainer, TrainView, TrainerState};
 
 /// Gradient agreement relative to the group's largest |gradient|.
-const GRAD_TOL: f32 = 1e-3;
+const GRAD_TOL: f32 = 3e-5;
+/// Updated parameters whose gradient is above the noise, relative to 1 + |p|.
+const PARAM_TOL: f32 = 3e-7;
 /// Relative agreement of the photometric loss over the 5-step curve.
-const CURVE_TOL: f64 = 1e-3;
+const CURVE_TOL: f64 = 1e-6;
 const GROUPS: [&str; 5] = ["decoders", "offsets", "f_g", "f_s", "log-scaling"];
 
 fn max_abs(v: &[f32]) -> f32 {
@@ -113,7 +117,9 @@ fn gpu_step_matches_cpu_twin() {
             "gradient {name}: max |cpu| {:.3e}, spread {s:.3e}",
             max_abs(c)
         );
-        if k != 3 {
+        if k == 3 {
+            assert!(max_abs(g) == 0.0, "{name}: a gradient without the instance loss");
+        } else {
             assert!(max_abs(c) > 0.0, "{name}: no gradient");
         }
         assert!(s <= GRAD_TOL, "{name}: spread {s:e} > {GRAD_TOL:e}");
@@ -162,7 +168,7 @@ fn gpu_step_matches_cpu_twin() {
         if k != 3 {
             assert!(moved > 0, "{name}: nothing moved");
         }
-        assert!(worst_sure <= 1e-5, "{name}: updated values differ by {worst_sure:e}");
+        assert!(worst_sure <= PARAM_TOL, "{name}: updated values differ by {worst_sure:e}");
         assert!(worst_any <= 2.0 * rate, "{name}: an update differs by {worst_any:e}");
     }
     for (mg, mc) in s1.adam.iter().zip(&c1.adam) {
