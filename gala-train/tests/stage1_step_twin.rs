@@ -104,7 +104,11 @@ fn gpu_step_matches_cpu_twin() {
     let s0 = t.state().unwrap();
     let (gpu_total, gpu_grads) = t.gradients(&views, view, bg).unwrap();
     let twin = gradients_reference(&cfg, &dec, &s0, &views[view], bg).unwrap();
-    assert!(twin.intersections > 1000, "{} intersections", twin.intersections);
+    assert!(
+        twin.intersections > 1000,
+        "{} intersections",
+        twin.intersections
+    );
     let l = twin.terms.total;
     assert!(
         (gpu_total - l).abs() <= 1e-5 * (1.0 + l.abs()),
@@ -118,7 +122,10 @@ fn gpu_step_matches_cpu_twin() {
             max_abs(c)
         );
         if k == 3 {
-            assert!(max_abs(g) == 0.0, "{name}: a gradient without the instance loss");
+            assert!(
+                max_abs(g) == 0.0,
+                "{name}: a gradient without the instance loss"
+            );
         } else {
             assert!(max_abs(c) > 0.0, "{name}: no gradient");
         }
@@ -168,8 +175,14 @@ fn gpu_step_matches_cpu_twin() {
         if k != 3 {
             assert!(moved > 0, "{name}: nothing moved");
         }
-        assert!(worst_sure <= PARAM_TOL, "{name}: updated values differ by {worst_sure:e}");
-        assert!(worst_any <= 2.0 * rate, "{name}: an update differs by {worst_any:e}");
+        assert!(
+            worst_sure <= PARAM_TOL,
+            "{name}: updated values differ by {worst_sure:e}"
+        );
+        assert!(
+            worst_any <= 2.0 * rate,
+            "{name}: an update differs by {worst_any:e}"
+        );
     }
     for (mg, mc) in s1.adam.iter().zip(&c1.adam) {
         assert!(spread(&mg.0, &mc.0) <= GRAD_TOL, "Adam m differs");
@@ -184,7 +197,10 @@ fn gpu_step_matches_cpu_twin() {
             .unwrap()
             .terms
             .total as f64;
-        eprintln!("step {i}: gpu {g:.7} cpu {c:.7} ({:.2e})", (g - c).abs() / c);
+        eprintln!(
+            "step {i}: gpu {g:.7} cpu {c:.7} ({:.2e})",
+            (g - c).abs() / c
+        );
         assert!((g - c).abs() <= CURVE_TOL * c, "step {i}: gpu {g} cpu {c}");
     }
     gpu::assert_clean(t.ctx());

@@ -155,7 +155,10 @@ fn bench_train(a: TrainArgs) -> Result<()> {
         rayon::current_num_threads(),
         twin_rows.len()
     );
-    println!("  {:<18} {:>9}    {:>9}    {:>9}", "phase", "GPU", "CPU twin", "twin/GPU");
+    println!(
+        "  {:<18} {:>9}    {:>9}    {:>9}",
+        "phase", "GPU", "CPU twin", "twin/GPU"
+    );
     for (k, name) in names.iter().enumerate() {
         let g = median(&rows, k).unwrap_or(0.0);
         match median(&twin_rows, k) {

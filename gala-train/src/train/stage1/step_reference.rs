@@ -93,14 +93,10 @@ pub fn gradients_reference(
     lap(0);
 
     // Rasterize with colours, linear opacities and linear scales given.
-    let means: Vec<[f32; 3]> = g.means.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
-    let scales: Vec<[f32; 3]> = g.scales.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
-    let quats: Vec<[f32; 4]> = g
-        .quats
-        .chunks_exact(4)
-        .map(|c| [c[0], c[1], c[2], c[3]])
-        .collect();
-    let splats = project(&model, &means, &quats, &scales, &opacity[..m]);
+    let means: &[[f32; 3]] = bytemuck::cast_slice(&g.means);
+    let scales: &[[f32; 3]] = bytemuck::cast_slice(&g.scales);
+    let quats: &[[f32; 4]] = bytemuck::cast_slice(&g.quats);
+    let splats = project(&model, means, quats, scales, &opacity[..m]);
     let bins = bin(&splats, cam.width, cam.height);
     let inp = RasterInputs {
         splats: &splats,
@@ -187,7 +183,9 @@ pub fn gradients_reference(
     let mut d_inputs: Vec<Vec<f32>> = Vec::with_capacity(4);
     for i in 0..4 {
         let x = if i == 3 { &a.seg_feats } else { &inputs };
-        d_inputs.push(mlp_backward(dec[i], params, x, &acts[i], dy[i], n, &mut d_mlp));
+        d_inputs.push(mlp_backward(
+            dec[i], params, x, &acts[i], dy[i], n, &mut d_mlp,
+        ));
     }
     let d_seg = d_inputs.pop().unwrap_or_default();
     let geo: Vec<&[f32]> = d_inputs.iter().map(|v| v.as_slice()).collect();

@@ -704,7 +704,10 @@ impl Stage1Trainer {
         let t = self.step + 1;
         let rates = group_rates(&self.cfg, self.step, self.extent);
         let cfg = self.adam;
-        for (m, &rate) in [&d.opacity, &d.cov, &d.color, &d.ins].into_iter().zip(&rates) {
+        for (m, &rate) in [&d.opacity, &d.cov, &d.color, &d.ins]
+            .into_iter()
+            .zip(&rates)
+        {
             self.mlp_adam.record_step(
                 &mut rec,
                 pp,
