@@ -14,7 +14,9 @@
 //!   either way: elements with |g| > GRAD_TOL·max agree to PARAM_TOL·(1 + |p|) = 3e-7
 //!   (measured 1.3e-8), every element to 2·lr of its group (measured 7e-4·lr);
 //! * loss curve over 5 further steps: |gpu − cpu| ≤ CURVE_TOL · cpu = 1e-6 (measured
-//!   ≤ 9.2e-8).
+//!   ≤ 1.9e-7);
+//! * negative control: a twin without the volume regulariser is 4.5e-2 (> 10·GRAD_TOL)
+//!   away in the log-scaling gradient.
 
 use gala_train::data::dataset::{load_dataset, DatasetOptions};
 use gala_train::fit::train_views;
@@ -82,8 +84,12 @@ fn gpu_step_matches_cpu_twin() {
         .into_iter()
         .map(|v| TrainView { sam: None, ..v })
         .collect();
+    // λ_scale 100× the default so the volume regulariser's share of the log-scaling
+    // gradient (measured 4.5e-2 of its max; ≈ 4.5e-4 at the default 0.01) is far above
+    // GRAD_TOL: the negative control below fails a twin without it.
     let cfg = Stage1Config {
         lambda_ins: 0.0,
+        lambda_scale: 1.0,
         ..Default::default()
     };
     assert!(cfg.schedule().start_stat > 6, "no densification statistics");
@@ -131,6 +137,16 @@ fn gpu_step_matches_cpu_twin() {
         }
         assert!(s <= GRAD_TOL, "{name}: spread {s:e} > {GRAD_TOL:e}");
     }
+
+    // Negative control: the same comparison tells a twin without the regulariser apart.
+    let no_reg = Stage1Config {
+        lambda_scale: 0.0,
+        ..cfg.clone()
+    };
+    let off = gradients_reference(&no_reg, &dec, &s0, &views[view], bg).unwrap();
+    let s = spread(&gpu_grads[4], &off.grads[4]);
+    eprintln!("gradient log-scaling against a twin without the regulariser: spread {s:.3e}");
+    assert!(s > 10.0 * GRAD_TOL, "the regulariser is invisible: {s:e}");
 
     // One whole step each.
     let rep = t.train_step(&views, view, bg).unwrap();
