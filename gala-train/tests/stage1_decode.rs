@@ -179,8 +179,8 @@ fn decode_kernels_match_twin() {
             (vec![0.0; m], vec![0.0; m], vec![0.0; n], vec![0.0; n]);
         for slot in [0, dec::ABSGRAD_SLOT as usize] {
             r::accumulate_stats(
-                &dims, &cam, &anchors, &radii, &opacity, &record, stride, slot, &mut ga,
-                &mut gc, &mut oa, &mut ac,
+                &dims, &cam, &anchors, &radii, &opacity, &record, stride, slot, &mut ga, &mut gc,
+                &mut oa, &mut ac,
             );
         }
         assert!(ac.iter().any(|&c| c > 0.0), "some anchors in view");

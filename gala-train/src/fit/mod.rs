@@ -454,8 +454,7 @@ fn stage1_scaffold(
         }
         let behind = (cfg.stage1.background_anchors as f64 * data.points.len() as f64) as usize;
         if behind > 0 {
-            let train_cams: Vec<crate::Camera> =
-                views.iter().map(|v| v.camera.clone()).collect();
+            let train_cams: Vec<crate::Camera> = views.iter().map(|v| v.camera.clone()).collect();
             let bg = background_points(&train_cams, &data.points, behind, cfg.seed ^ 0xbac6);
             obs.note(&format!(
                 "{} background points behind the SfM content, on rays through image regions without points",

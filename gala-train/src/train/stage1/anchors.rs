@@ -296,11 +296,20 @@ mod tests {
     /// depth in [d₉₀, 4·d₉₀] of the points that camera sees; the draw is seeded.
     #[test]
     fn background_points_lie_behind_the_content_in_view() {
-        let cams = [camera("a", Vec3::ZERO), camera("b", Vec3::new(0.5, 0.0, 0.0))];
+        let cams = [
+            camera("a", Vec3::ZERO),
+            camera("b", Vec3::new(0.5, 0.0, 0.0)),
+        ];
         // Content: a slab at depth 2..3 in front of both cameras.
         let mut rng = Rng::new(3);
         let points: Vec<[f32; 3]> = (0..500)
-            .map(|_| [rng.range(-0.5, 1.0), rng.range(-0.5, 0.5), rng.range(2.0, 3.0)])
+            .map(|_| {
+                [
+                    rng.range(-0.5, 1.0),
+                    rng.range(-0.5, 0.5),
+                    rng.range(2.0, 3.0),
+                ]
+            })
             .collect();
         let bg = background_points(&cams, &points, 600, 7);
         assert!(bg.len() > 150 && bg.len() < 600, "{} points", bg.len());
@@ -324,8 +333,7 @@ mod tests {
             let ok = cams.iter().zip([da, db]).any(|(c, d)| {
                 let q = c.world_to_camera.transform_point3(Vec3::from(*p));
                 let (u, v) = (c.fx * q.x / q.z + c.cx, c.fy * q.y / q.z + c.cy);
-                q.z >= d * 0.999
-                    && q.z <= 4.0 * d * 1.001
+                (d * 0.999..=4.0 * d * 1.001).contains(&q.z)
                     && (0.0..64.0).contains(&u)
                     && (0.0..48.0).contains(&v)
             });

@@ -13,7 +13,9 @@ use crate::rng::Rng;
 use std::collections::{HashMap, HashSet};
 
 /// The per-Gaussian screen-space statistic that decides growing.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum GrowStat {
     /// ‖Σ_pixels ∂L/∂mean2d‖ (Scaffold-GS, 3DGS).
