@@ -88,7 +88,6 @@ pub struct TrainArgs {
 /// happens within the bench: it sits at the start of a 30k-step schedule).
 fn bench_train(a: TrainArgs) -> Result<()> {
     use crate::data::dataset::{load_dataset, DatasetOptions};
-    use crate::train::stage1::anchors::{init_anchors, median_nn_distance};
     use crate::train::stage1::config::Stage1Config;
     use crate::train::stage1::step_reference::step_reference;
     use crate::train::stage1::trainer::Stage1Trainer;
@@ -101,8 +100,8 @@ fn bench_train(a: TrainArgs) -> Result<()> {
     )?;
     let views = crate::fit::train_views(&data);
     let cfg = Stage1Config::default();
-    let voxel = median_nn_distance(&data.points)?;
-    let anchors = init_anchors(&data.points, voxel, cfg.k, cfg.feat_dim, cfg.seg_dim, 0)?;
+    // The anchors `fit` starts from (background anchors included).
+    let (anchors, voxel) = crate::fit::initial_anchors(&cfg, &data, 0, &mut crate::fit::Quiet)?;
     let ctx = crate::gpu::Context::new()?;
     let extent = crate::fit::camera_extent(&data);
     let mut t = Stage1Trainer::new(ctx, &cfg, anchors, &views, voxel, extent, 0)?;

@@ -17,7 +17,7 @@ use crate::gpu::Context;
 use crate::query::renderer::RunRenderer;
 use crate::raster::pipeline::GpuRasterizer;
 use crate::train::ply_features::{PlyFeatureConfig, PlyFeatureTrainer};
-use crate::train::stage1::anchors::{background_points, init_anchors, median_nn_distance};
+use crate::train::stage1::anchors::{background_points, init_anchors, median_nn_distance, Anchors};
 use crate::train::stage1::checkpoint;
 use crate::train::stage1::config::Stage1Config;
 use crate::train::stage1::trainer::{Stage1Trainer, StepReport, TrainView};
@@ -402,6 +402,59 @@ pub fn fit_run(
     Ok((metrics, model))
 }
 
+/// Stage 1's initial anchors and voxel size for `data`: the SfM points (random points in
+/// the cameras' bounds for a scene without any), plus `--random-anchors` and
+/// `--background-anchors` extras, voxelised (`--voxel` or the points' median 1-NN distance).
+pub fn initial_anchors(
+    s: &Stage1Config,
+    data: &Dataset,
+    seed: u64,
+    obs: &mut dyn Observer,
+) -> Result<(Anchors, f32)> {
+    let cams: Vec<crate::Camera> = data.cameras().cloned().collect();
+    let mut points = if data.points.is_empty() {
+        obs.note(
+            "the scene has no points: anchors start from random points in the cameras' bounds",
+        );
+        dataset::random_points_in_camera_bounds(&cams, 100_000, seed)
+    } else {
+        data.points.clone()
+    };
+    let voxel = match s.voxel {
+        Some(v) => v,
+        None => median_nn_distance(&points)?,
+    };
+    let extra = (s.random_anchors as f64 * data.points.len() as f64) as usize;
+    if extra > 0 {
+        points.extend(dataset::random_points_in_camera_bounds(
+            &cams,
+            extra,
+            seed ^ 0x5eed,
+        ));
+    }
+    // SfM leaves textureless or distant surfaces without points, and Scaffold-GS only grows
+    // anchors near existing ones: seed anchors behind the content where views are empty.
+    let behind = (s.background_anchors as f64 * data.points.len() as f64) as usize;
+    if behind > 0 {
+        let train_cams: Vec<crate::Camera> = data.train.iter().map(|v| v.camera.clone()).collect();
+        let bg = background_points(&train_cams, &data.points, behind, seed ^ 0xbac6);
+        obs.note(&format!(
+            "{} background points behind the SfM content, on rays through image regions without points",
+            bg.len()
+        ));
+        points.extend(bg);
+    }
+    let anchors = init_anchors(&points, voxel, s.k, s.feat_dim, s.seg_dim, seed)?;
+    obs.note(&format!(
+        "{} training / {} held-out views, {} points → {} anchors (voxel {voxel:.4})",
+        data.train.len(),
+        data.test.len(),
+        points.len(),
+        anchors.len()
+    ));
+    Ok((anchors, voxel))
+}
+
 /// Stage 1 with Scaffold-GS: trains (or resumes, or with `--stage2-only` loads) the model,
 /// writes the checkpoint, metrics, renders and the baked PLY.
 fn stage1_scaffold(
@@ -428,49 +481,8 @@ fn stage1_scaffold(
         }
         (t, s)
     } else {
-        let cams: Vec<crate::Camera> = data.cameras().cloned().collect();
-        let mut points = if data.points.is_empty() {
-            obs.note(
-                "the scene has no points: anchors start from random points in the cameras' bounds",
-            );
-            dataset::random_points_in_camera_bounds(&cams, 100_000, cfg.seed)
-        } else {
-            data.points.clone()
-        };
-        let voxel = match cfg.stage1.voxel {
-            Some(v) => v,
-            None => median_nn_distance(&points)?,
-        };
-        // SfM leaves textureless or rarely seen surfaces without points, and Scaffold-GS
-        // only grows anchors near existing ones: seed extra random anchors in the cameras'
-        // bounds (pruning removes those that never matter).
-        let extra = (cfg.stage1.random_anchors as f64 * data.points.len() as f64) as usize;
-        if extra > 0 {
-            points.extend(dataset::random_points_in_camera_bounds(
-                &cams,
-                extra,
-                cfg.seed ^ 0x5eed,
-            ));
-        }
-        let behind = (cfg.stage1.background_anchors as f64 * data.points.len() as f64) as usize;
-        if behind > 0 {
-            let train_cams: Vec<crate::Camera> = views.iter().map(|v| v.camera.clone()).collect();
-            let bg = background_points(&train_cams, &data.points, behind, cfg.seed ^ 0xbac6);
-            obs.note(&format!(
-                "{} background points behind the SfM content, on rays through image regions without points",
-                bg.len()
-            ));
-            points.extend(bg);
-        }
+        let (anchors, voxel) = initial_anchors(&cfg.stage1, data, cfg.seed, obs)?;
         let s = &cfg.stage1;
-        let anchors = init_anchors(&points, voxel, s.k, s.feat_dim, s.seg_dim, cfg.seed)?;
-        obs.note(&format!(
-            "{} training / {} held-out views, {} points → {} anchors (voxel {voxel:.4}), extent {extent:.3}",
-            data.train.len(),
-            data.test.len(),
-            points.len(),
-            anchors.len()
-        ));
         let t = Stage1Trainer::new(ctx, s, anchors, &views, voxel, extent, cfg.seed)?;
         (t, 0)
     };
