@@ -19,6 +19,9 @@ pub struct Args {
     /// Replace the stored query vocabulary (and negatives) with this embeddings table.
     #[arg(long)]
     pub embeddings: Option<PathBuf>,
+    /// Print the "wrote …" line even when stderr is not a terminal.
+    #[arg(long, short)]
+    pub verbose: bool,
 }
 
 /// Runs `gala-train export`.
@@ -26,11 +29,13 @@ pub fn run(a: Args) -> Result<()> {
     let precision = crate::model::parse_precision(&a.precision)?;
     let bytes = crate::query::run::export_model(&a.run, precision, a.embeddings.as_deref())?;
     crate::error::write_atomic(&a.out, &bytes)?;
-    println!(
-        "wrote {} ({} bytes, {})",
-        a.out.display(),
-        bytes.len(),
-        a.precision
-    );
+    if crate::cli::status_wanted(a.verbose) {
+        eprintln!(
+            "wrote {} ({} bytes, {})",
+            a.out.display(),
+            bytes.len(),
+            a.precision
+        );
+    }
     Ok(())
 }

@@ -40,8 +40,7 @@ pub enum Command {
     /// Ask a trained run about phrases: per-view relevancy maps and heatmaps, 3D selections.
     Query(query::Args),
     /// Model files: info, import, quantize, eval, export-weights, bench.
-    #[command(subcommand)]
-    Model(model::Command),
+    Model(model::Args),
     /// Score results with a published protocol.
     #[command(subcommand)]
     Eval(eval::Command),
@@ -86,10 +85,12 @@ pub fn positive_f32(s: &str) -> std::result::Result<f32, String> {
 }
 
 /// Whether status lines (device, counts, progress) go to stderr: on a terminal, or when
-/// `--verbose` asked for them. Errors are printed regardless, as the only line on failure.
+/// `--verbose` (or `GALA_VERBOSE=1`, as for the device line) asked for them. Errors are printed regardless, as the only line on failure.
 pub fn status_wanted(verbose: bool) -> bool {
     use std::io::IsTerminal;
-    verbose || std::io::stderr().is_terminal()
+    verbose
+        || std::env::var("GALA_VERBOSE").is_ok_and(|v| v == "1")
+        || std::io::stderr().is_terminal()
 }
 
 /// Parses `R,G,B` (three finite numbers), for `--background`.

@@ -9,6 +9,17 @@ use clap::{Args as ClapArgs, Subcommand, ValueEnum};
 use gala_infer::{Mode, Simd};
 use std::path::PathBuf;
 
+/// `gala-train model …`: a subcommand and the status-line switch shared by all of them.
+#[derive(ClapArgs, Debug)]
+pub struct Args {
+    /// What to do with model files.
+    #[command(subcommand)]
+    pub command: Command,
+    /// Print status lines ("wrote …", progress) on stderr even when it is not a terminal.
+    #[arg(long, short, global = true)]
+    pub verbose: bool,
+}
+
 /// Subcommands of `gala-train model`.
 #[derive(Subcommand, Debug)]
 pub enum Command {
@@ -131,9 +142,17 @@ fn load_spec(path: &std::path::Path) -> Result<ModelSpec> {
     Ok(ModelSpec::from_model(&m))
 }
 
-/// Runs `gala-train model ...`.
-pub fn run(cmd: Command) -> Result<()> {
-    match cmd {
+/// Runs `gala-train model ...`. Results (`info`, the `bench` table) go to stdout; status
+/// lines go to stderr only on a terminal or with `--verbose` (issue 11's rule), so a
+/// failure's error is its only line.
+pub fn run(args: Args) -> Result<()> {
+    let status = super::status_wanted(args.verbose);
+    let say = |line: String| {
+        if status {
+            eprintln!("{line}");
+        }
+    };
+    match args.command {
         Command::Info { model: path } => {
             let bytes = model::read_model_bytes(&path)?;
             let m = model::decode(&bytes, &path)?;
@@ -169,12 +188,12 @@ pub fn run(cmd: Command) -> Result<()> {
             };
             let out = spec.encode(precision)?;
             write_atomic(&a.out, &out)?;
-            println!(
+            say(format!(
                 "wrote {} ({} bytes, {})",
                 a.out.display(),
                 out.len(),
                 precision
-            );
+            ));
             Ok(())
         }
         Command::Quantize {
@@ -187,23 +206,23 @@ pub fn run(cmd: Command) -> Result<()> {
             let bytes = spec.encode(precision)?;
             write_atomic(&out, &bytes)?;
             let before = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
-            println!(
+            say(format!(
                 "wrote {} ({} bytes, {:.3}x of {} bytes, {})",
                 out.display(),
                 bytes.len(),
                 bytes.len() as f64 / before.max(1) as f64,
                 before,
                 precision
-            );
+            ));
             Ok(())
         }
         Command::ExportWeights { model: path, out } => {
             let spec = load_spec(&path)?;
             write_atomic(&out, &safetensors_io::export(&spec.head)?)?;
-            println!("wrote {}", out.display());
+            say(format!("wrote {}", out.display()));
             Ok(())
         }
-        Command::Eval(a) => run_eval(a),
+        Command::Eval(a) => run_eval(a, status),
         Command::Bench(a) => {
             let spec = match &a.model {
                 Some(p) => load_spec(p)?,
@@ -226,7 +245,7 @@ pub fn run(cmd: Command) -> Result<()> {
                 repeats: a.repeats,
                 ..Default::default()
             };
-            let report = bench::run(&spec, &opts, |s| eprintln!("bench: {s}"))?;
+            let report = bench::run(&spec, &opts, |s| say(format!("bench: {s}")))?;
             print!("{}", bench::format(&report));
             if let Some(p) = &a.json {
                 let json = serde_json::to_vec_pretty(&report)
@@ -238,7 +257,7 @@ pub fn run(cmd: Command) -> Result<()> {
     }
 }
 
-fn run_eval(a: EvalArgs) -> Result<()> {
+fn run_eval(a: EvalArgs, status: bool) -> Result<()> {
     let bytes = model::read_model_bytes(&a.model)?;
     let m = model::decode(&bytes, &a.model)?;
     let feats = crate::data::npy::read_npy(&a.features)?;
@@ -304,11 +323,13 @@ fn run_eval(a: EvalArgs) -> Result<()> {
             "warning: {invalid} items have non-finite features: code -1 and NaN rows for them"
         );
     }
-    println!(
-        "evaluated {} items ({:?}) → {}",
-        r.codes.len(),
-        r.lead,
-        a.out.display()
-    );
+    if status {
+        eprintln!(
+            "evaluated {} items ({:?}) → {}",
+            r.codes.len(),
+            r.lead,
+            a.out.display()
+        );
+    }
     Ok(())
 }

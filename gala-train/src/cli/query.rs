@@ -97,7 +97,8 @@ pub fn run(a: Args) -> Result<()> {
     let ctx = crate::gpu::Context::new()?;
     let device = ctx.info().name.clone();
     let rep = run_query(&req, ctx)?;
-    if crate::cli::status_wanted(a.verbose) {
+    let status = crate::cli::status_wanted(a.verbose);
+    if status {
         eprintln!("device {device}; renderer: {}", rep.renderer);
         for v in &rep.views {
             eprintln!(
@@ -115,6 +116,8 @@ pub fn run(a: Args) -> Result<()> {
             eprintln!("3d {t:?}: {n} Gaussians selected");
         }
     }
-    println!("wrote {} files to {}", rep.files.len(), req.out.display());
+    if status {
+        eprintln!("wrote {} files to {}", rep.files.len(), req.out.display());
+    }
     Ok(())
 }

@@ -64,27 +64,82 @@ fn cpu_bytes_per_pixel(feature_dim: u32) -> u64 {
     (3 + feature_dim as u64 + 2) * 4 * 3
 }
 
-/// Available memory from /proc/meminfo (`MemAvailable`), bytes; `None` when unknown.
-fn available_memory() -> Option<u64> {
-    let t = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let line = t.lines().find(|l| l.starts_with("MemAvailable:"))?;
-    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    kb.checked_mul(1024)
+/// Lowers the memory the `--cpu` check allows, MiB (tests force a small one).
+const CPU_BUDGET_ENV: &str = "GALA_CPU_BUDGET_MIB";
+
+/// Memory the CPU twin may use, bytes: `MemAvailable` from /proc/meminfo, lowered by
+/// `GALA_CPU_BUDGET_MIB`; `None` when neither is known.
+fn available_memory() -> Result<Option<u64>> {
+    let avail = std::fs::read_to_string("/proc/meminfo").ok().and_then(|t| {
+        let line = t.lines().find(|l| l.starts_with("MemAvailable:"))?;
+        let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+        kb.checked_mul(1024)
+    });
+    let forced = match std::env::var(CPU_BUDGET_ENV) {
+        Ok(v) => Some(
+            v.trim()
+                .parse::<u64>()
+                .ok()
+                .filter(|&m| m > 0)
+                .ok_or_else(|| {
+                    Error::invalid(format!(
+                        "{CPU_BUDGET_ENV}={v:?} is not a positive whole number of MiB"
+                    ))
+                })?
+                .saturating_mul(1 << 20),
+        ),
+        Err(_) => None,
+    };
+    Ok(match (avail, forced) {
+        (Some(a), Some(f)) => Some(a.min(f)),
+        (a, f) => a.or(f),
+    })
+}
+
+/// Every camera renderable, and no two writing the same file (`a/x.png` and `b/x.png`
+/// both become `x.png`): both refused before anything is written.
+fn check_cameras(cams: &[crate::Camera], format: ImageFormat) -> Result<()> {
+    if cams.is_empty() {
+        return Err(Error::invalid("no cameras to render"));
+    }
+    let mut stems = std::collections::HashSet::new();
+    for c in cams {
+        pipeline::check_camera(c)?;
+        let stem = std::path::Path::new(&c.name)
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| c.name.clone());
+        crate::data::names::path_inside(std::path::Path::new("/"), &stem, "")?;
+        if !stems.insert(stem.clone()) {
+            return Err(Error::invalid(format!(
+                "two cameras would both write {stem}.{}: rename the images",
+                format.extension()
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// Runs `gala-train render`.
 pub fn run(args: Args) -> Result<()> {
+    let status = crate::cli::status_wanted(args.verbose);
     if let Some(run) = &args.run {
         let cams = run_cameras(&args)?;
-        let files = crate::fit::render_run(
+        check_cameras(&cams, args.format)?;
+        // The images are a set here too: a failure leaves an earlier --out untouched.
+        let set = crate::output_set::OutputSet::begin(&args.out)?;
+        crate::fit::render_run(
             run,
             &cams,
-            &args.out,
+            set.dir(),
             args.format,
             args.background,
             crate::gpu::Context::new()?,
         )?;
-        eprintln!("wrote {} images to {}", files.len(), args.out.display());
+        let files = set.commit()?;
+        if status {
+            eprintln!("wrote {} images to {}", files.len(), args.out.display());
+        }
         return Ok(());
     }
     let (g, stored_cams) = match (&args.ply, &args.points) {
@@ -121,28 +176,13 @@ pub fn run(args: Args) -> Result<()> {
     if args.downscale > 1 {
         cams = cams.iter().map(|c| c.downscaled(args.downscale)).collect();
     }
-    // Every camera must be renderable, and no two may write the same file (`a/x.png` and
-    // `b/x.png` both become `x.png`): both are refused before anything is written.
-    let mut stems = std::collections::HashSet::new();
-    for c in &cams {
-        pipeline::check_camera(c)?;
-        let stem = std::path::Path::new(&c.name)
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_else(|| c.name.clone());
-        if !stems.insert(stem.clone()) {
-            return Err(Error::invalid(format!(
-                "two cameras would both write {stem}.{}: rename the images",
-                args.format.extension()
-            )));
-        }
-    }
+    check_cameras(&cams, args.format)?;
     if args.cpu {
         // The CPU twin holds whole-image buffers: refuse up front what cannot fit.
         let per_px = cpu_bytes_per_pixel(g.feature_dim);
         if let (Some(c), Some(avail)) = (
             cams.iter().max_by_key(|c| c.width as u64 * c.height as u64),
-            available_memory(),
+            available_memory()?,
         ) {
             let need = c.width as u64 * c.height as u64 * per_px;
             if need > avail {
@@ -162,7 +202,10 @@ pub fn run(args: Args) -> Result<()> {
     } else {
         Renderer::gpu()?
     };
-    let status = crate::cli::status_wanted(args.verbose);
+    if let Renderer::Gpu(r) = &renderer {
+        let sh = (g.sh_coeffs() * 3) as u64;
+        crate::gpu::budget::check_render(r.ctx(), g.len() as u64, sh, g.feature_dim as u64, &cams)?;
+    }
     if status {
         eprintln!(
             "rendering {} Gaussians for {} cameras on {}",

@@ -368,6 +368,7 @@ pub fn fit_run(
         ));
         stages = Stages::Stage1Only;
     }
+    crate::gpu::budget::check_fit(&ctx, &data, &cfg.stage1)?;
     std::fs::create_dir_all(&run.root).map_err(|e| Error::io(&run.root, e))?;
     let (mut model, mut metrics) = match &cfg.ply {
         None => stage1_scaffold(cfg, resume, stages, &data, &run, ctx, obs)?,
@@ -777,6 +778,7 @@ pub fn render_run(
     read_run_config(run)?;
     // Live decoders from the checkpoint, or the Gaussians of a `--ply` run.
     let mut t = RunRenderer::open(run, ctx)?;
+    t.check_budget(cams)?;
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     let mut written = Vec::new();
     for cam in cams {

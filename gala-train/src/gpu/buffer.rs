@@ -80,6 +80,11 @@ impl<T: Pod> Buffer<T> {
                  ({limit} bytes); use fewer Gaussians or a smaller image"
             )));
         }
+        if loc == Location::Device {
+            // Every device allocation stays inside the budget, checked before it is made
+            // (the backstop behind the commands' up-front estimates).
+            super::budget::check(ctx, bytes, "this buffer")?;
+        }
         let sh = &ctx.shared;
         let usage = vk::BufferUsageFlags::STORAGE_BUFFER
             | vk::BufferUsageFlags::TRANSFER_SRC

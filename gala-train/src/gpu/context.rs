@@ -26,6 +26,9 @@ pub struct ContextOptions {
     pub quiet: bool,
     /// Pretend the device lacks float atomics (tests of the compare-and-swap kernels).
     pub no_float_atomics: bool,
+    /// Device-memory budget in MiB (at most the device-local heap); `None` reads
+    /// `GALA_GPU_BUDGET_MIB` (see [`super::budget`]), else the whole heap.
+    pub memory_budget_mib: Option<u64>,
 }
 
 /// Kind of physical device, in order of preference.
@@ -79,6 +82,9 @@ pub struct DeviceInfo {
     /// True when device-local memory is also host-visible (lavapipe, integrated, ReBAR
     /// used on purpose): buffers are then mapped directly, no staging copies.
     pub unified_memory: bool,
+    /// Bytes of device memory this process may hold at once ([`super::budget`]): the
+    /// device-local heap, or less when `GALA_GPU_BUDGET_MIB` / the options ask for less.
+    pub memory_budget: u64,
 }
 
 impl DeviceInfo {
@@ -342,6 +348,7 @@ impl Context {
         if opts.no_float_atomics {
             info.float_atomic_add = false;
         }
+        info.memory_budget = super::budget::resolve(opts.memory_budget_mib, info.device_local_bytes)?;
 
         // Device extensions and features.
         // SAFETY: plain query.
@@ -721,6 +728,7 @@ fn check_device(
             max_shared_memory: props.limits.max_compute_shared_memory_size,
             device_local_bytes,
             unified_memory,
+            memory_budget: device_local_bytes,
         };
         let optional = Optional {
             subgroup_size_control: f13.subgroup_size_control != 0,

@@ -56,6 +56,7 @@
 //! `n`. Every dispatch is ordered after the previous command by a full barrier.
 //! Tests: use [`test_context`] and finish with [`assert_clean`].
 
+pub mod budget;
 mod buffer;
 mod context;
 mod kernel;

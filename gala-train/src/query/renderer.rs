@@ -71,6 +71,24 @@ impl RunRenderer {
         }
     }
 
+    /// Errors (one line) when rendering the largest of `cams` would pass the device-memory
+    /// budget ([`crate::gpu::budget`]): checked before the first view is drawn.
+    pub fn check_budget(&self, cams: &[Camera]) -> Result<()> {
+        let (n, sh, d) = match self {
+            RunRenderer::Live(t) => {
+                let c = t.config();
+                // Every anchor decodes k Gaussians, with colours given (3 floats).
+                ((t.anchors() * c.k) as u64, 3, c.ins_dim as u64)
+            }
+            RunRenderer::Baked(b) => {
+                let s = &b.scene;
+                let coeffs = ((s.sh_degree + 1) * (s.sh_degree + 1)) as u64;
+                (s.n as u64, 3 * coeffs, s.feature_dim as u64)
+            }
+        };
+        crate::gpu::budget::check_render(self.ctx(), n, sh, d, cams)
+    }
+
     /// The Vulkan context it renders on.
     pub fn ctx(&self) -> &Context {
         match self {

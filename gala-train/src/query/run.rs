@@ -299,6 +299,7 @@ pub fn run_query(req: &QueryRequest, ctx: Context) -> Result<QueryReport> {
 
     let set = crate::output_set::OutputSet::begin(&req.out)?;
     let mut renderer = RunRenderer::open(&req.run, ctx)?;
+    renderer.check_budget(&cams)?;
     let kind = renderer.kind();
     let mut timings = Vec::new();
     for cam in &cams {
@@ -461,6 +462,7 @@ pub fn eval_lerf_ovs(
     let (qm, table, negatives) = query_setup(&ev.run, &ev.text_source, &cats, ev.precision)?;
     let m = qm.model()?;
     let mut renderer = RunRenderer::open(&ev.run, ctx)?;
+    renderer.check_budget(&cams)?;
     let mut render = |c: &Camera| renderer.render(c, cfg.background);
     let maps = label_relevancy(&mut render, &m, &table, &negatives, &cams, &labels, ev.mode)?;
     score_maps(&labels, &maps, thresh, rule)
@@ -480,6 +482,8 @@ pub fn eval_lerf_ovs_3d(ev: &RunEval, ctx: Context) -> Result<lerf_ovs_3d::Metri
         }
         .ply(),
     )?;
+    let coeffs = g.sh_coeffs() as u64 * 3;
+    crate::gpu::budget::check_render(&ctx, g.len() as u64, coeffs, g.feature_dim as u64, &cams)?;
     let mut gpu = GpuRasterizer::new(ctx);
     // Label stems name the cameras; scene cameras may be named with extensions.
     let cams: Vec<Camera> = labels
