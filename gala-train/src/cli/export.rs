@@ -27,6 +27,9 @@ pub struct Args {
 /// Runs `gala-train export`.
 pub fn run(a: Args) -> Result<()> {
     let precision = crate::model::parse_precision(&a.precision)?;
+    // A RUN must be a run (its config.json readable), as for query and eval --run, even
+    // though only model.gala is exported.
+    crate::fit::read_run_config(&a.run)?;
     let bytes = crate::query::run::export_model(&a.run, precision, a.embeddings.as_deref())?;
     crate::error::write_atomic(&a.out, &bytes)?;
     if crate::cli::status_wanted(a.verbose) {

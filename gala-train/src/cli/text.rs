@@ -55,7 +55,7 @@ pub fn run(cmd: Command) -> Result<()> {
         Command::Embed(a) => {
             let mut phrases: Vec<String> = a.text.clone();
             if let Some(p) = &a.vocab {
-                let s = std::fs::read_to_string(p).map_err(|e| crate::Error::io(p, e))?;
+                let s = crate::data::safe_io::read_text_capped(p, crate::data::safe_io::Cap::Json)?;
                 phrases.extend(
                     s.lines()
                         .map(str::trim)

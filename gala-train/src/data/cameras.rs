@@ -28,6 +28,8 @@ pub fn locate(path: impl AsRef<Path>) -> Result<CameraSource> {
         )));
     }
     if !p.is_dir() {
+        // Something that is neither (a FIFO, a device) is named as such.
+        super::safe_io::check_regular(p)?;
         return Err(Error::invalid(format!(
             "{}: no such file or directory",
             p.display()

@@ -726,7 +726,8 @@ pub fn image_stem(name: &str) -> String {
 fn read_part(dir: &Path, stem: &str) -> Result<Option<(PathBuf, Vec<u8>, bool)>> {
     for (ext, text) in [("bin", false), ("txt", true)] {
         let p = dir.join(format!("{stem}.{ext}"));
-        if p.is_file() {
+        // A FIFO or device here is an error, not "absent" (points3D may be absent).
+        if crate::data::safe_io::present(&p)? {
             let b = crate::data::safe_io::read_capped(&p, crate::data::safe_io::Cap::Bulk)?;
             return Ok(Some((p, b, text)));
         }

@@ -258,23 +258,25 @@ pub fn load_dataset(path: &Path, opts: &DatasetOptions) -> Result<Dataset> {
             let mut read = |f: &Path, test: bool| -> Result<Vec<Frame>> {
                 let (fr, skipped) = super::transforms::read_transforms_with_distortion(f)?;
                 missing += skipped;
-                Ok(fr
-                    .into_iter()
-                    .map(|fr| Frame {
-                        full: fr.image_path.is_file().then(|| fr.image_path.clone()),
+                fr.into_iter()
+                    .map(|fr| -> Result<Frame> {
+                        Ok(Frame {
+                        full: super::safe_io::present(&fr.image_path)?
+                            .then(|| fr.image_path.clone()),
                         scaled: (s > 1)
                             .then(|| transforms_image(&root, &fr.image_path, s))
                             .flatten(),
                         camera: fr.camera,
                         distortion: fr.distortion,
                         test,
+                        })
                     })
-                    .collect())
+                    .collect()
             };
             if blender {
                 let mut frames = read(f, false)?;
                 let tf = f.with_file_name("transforms_test.json");
-                if tf.is_file() {
+                if super::safe_io::present(&tf)? {
                     frames.extend(read(&tf, true)?);
                 } else {
                     warnings.push(format!("{}: absent, no test views", tf.display()));
@@ -504,7 +506,7 @@ fn load_view(f: &Frame, opts: &DatasetOptions, features_dir: &Path) -> Result<Vi
         }
     };
     let name = camera.name.clone();
-    let sam = if opts.load_sam && feature_paths(features_dir, &name).0.is_file() {
+    let sam = if opts.load_sam && super::safe_io::present(&feature_paths(features_dir, &name).0)? {
         let lf = read_features(features_dir, &name)?;
         Some(resize_nearest(
             lf.level(GALA_LEVEL),

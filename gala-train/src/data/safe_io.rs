@@ -68,6 +68,17 @@ pub fn check_regular(path: &Path) -> Result<u64> {
     Ok(meta.len())
 }
 
+/// Whether an optional input is there: `false` when nothing is at `path`, `true` for a
+/// regular file, and an error for anything else (a FIFO, a device, a directory, a
+/// dangling link) — so such a thing is never mistaken for "absent" and silently skipped.
+pub fn present(path: &Path) -> Result<bool> {
+    match std::fs::symlink_metadata(path) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(false),
+        Err(e) => Err(Error::io(path, e)),
+        Ok(_) => check_regular(path).map(|_| true),
+    }
+}
+
 /// Opens a regular file for reading (see [`check_regular`]); the open never blocks on a
 /// FIFO because a FIFO is refused before `open`, and the opened handle is checked again.
 pub fn open_regular(path: &Path) -> Result<(std::fs::File, u64)> {

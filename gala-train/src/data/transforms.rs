@@ -98,7 +98,7 @@ fn parse(text: &str, path: &Path, lenient: bool) -> Result<(Vec<TransformsFrame>
         }
         let (w, h) = match (val("w"), val("h")) {
             (Some(w), Some(h)) => (w, h),
-            _ if lenient && !image_path.is_file() => {
+            _ if lenient && !super::safe_io::present(&image_path)? => {
                 skipped += 1;
                 continue;
             }

@@ -323,7 +323,7 @@ pub fn fit_run(
             run.root.display()
         )));
     }
-    let have_run = run.config().is_file();
+    let have_run = crate::data::safe_io::present(&run.config())?;
     let stage1_state = if cfg.ply.is_some() {
         run.ply()
     } else {
@@ -414,10 +414,10 @@ fn stage1_scaffold(
     ctx: Context,
     obs: &mut dyn Observer,
 ) -> Result<(RunRenderer, FitMetrics)> {
-    let have_run = run.config().is_file();
+    let have_run = crate::data::safe_io::present(&run.config())?;
     let views = train_views(data);
     let extent = camera_extent(data);
-    let (mut trainer, start) = if resume && run.checkpoint().is_file() {
+    let (mut trainer, start) = if resume && crate::data::safe_io::present(&run.checkpoint())? {
         let ck = checkpoint::read(&run.checkpoint())?;
         let t = checkpoint::restore(ctx, &cfg.stage1, ck, &views, cfg.seed)?;
         let s = t.step();
@@ -729,8 +729,16 @@ fn evaluate_views(
 /// Reads a configuration file (a `RUN/config.json` or `fit --config FILE`).
 pub fn read_config(path: &Path) -> Result<FitConfig> {
     let text = crate::data::safe_io::read_text_capped(path, crate::data::safe_io::Cap::Json)?;
-    serde_json::from_str(&text)
-        .map_err(|e| Error::format(path, format!("not a fit configuration: {e}")))
+    let cfg: FitConfig = serde_json::from_str(&text)
+        .map_err(|e| Error::format(path, format!("not a fit configuration: {e}")))?;
+    // The file bypasses `--background`'s parser: the same rule here (issue 11).
+    if !cfg.background.iter().all(|c| (0.0..=1.0).contains(c)) {
+        return Err(Error::format(
+            path,
+            format!("background {:?} is outside [0, 1]", cfg.background),
+        ));
+    }
+    Ok(cfg)
 }
 
 /// The configuration of the run in `run` (one clear error when it is not a run).
@@ -753,7 +761,7 @@ pub fn load_run(run: &Path, ctx: Context) -> Result<(FitConfig, Stage1Trainer)> 
         root: run.to_path_buf(),
     };
     let cfg = read_run_config(run)?;
-    if !dir.checkpoint().is_file() {
+    if !crate::data::safe_io::present(&dir.checkpoint())? {
         return Err(Error::invalid(format!(
             "{} has no checkpoint yet ({})",
             run.display(),

@@ -43,13 +43,14 @@ pub fn check(ctx: &Context, need: u64, what: &str) -> Result<()> {
     let budget = ctx.info().memory_budget;
     let (now, _) = ctx.memory_used();
     if now.saturating_add(need) > budget {
+        let mib = |b: u64| b as f64 / (1u64 << 20) as f64;
         return Err(Error::invalid(format!(
-            "{what} needs {} MiB of device memory, {} MiB are free of the budget of {} MiB \
-             ({} MiB in use; the budget is the device heap or {BUDGET_ENV})",
-            need.div_ceil(1 << 20),
-            budget.saturating_sub(now) >> 20,
-            budget >> 20,
-            now.div_ceil(1 << 20)
+            "{what} needs {:.1} MiB of device memory, {:.1} MiB are free of the budget of \
+             {:.1} MiB ({:.1} MiB in use; the budget is the device heap or {BUDGET_ENV})",
+            mib(need),
+            mib(budget.saturating_sub(now)),
+            mib(budget),
+            mib(now)
         )));
     }
     Ok(())

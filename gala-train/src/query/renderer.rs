@@ -33,11 +33,12 @@ impl RunRenderer {
         let dir = RunDir {
             root: run.to_path_buf(),
         };
-        if dir.checkpoint().is_file() {
+        // A FIFO or device where the checkpoint belongs is an error, never "no checkpoint".
+        if crate::data::safe_io::present(&dir.checkpoint())? {
             let (_, t) = crate::fit::load_run(run, ctx)?;
             return Ok(RunRenderer::Live(Box::new(t)));
         }
-        if !dir.ply().is_file() {
+        if !crate::data::safe_io::present(&dir.ply())? {
             return Err(Error::invalid(format!(
                 "{} has neither a checkpoint nor point_cloud.ply to render",
                 run.display()

@@ -152,7 +152,7 @@ pub fn query_setup(
         root: run.to_path_buf(),
     }
     .model();
-    if !model_path.is_file() {
+    if !crate::data::safe_io::present(&model_path)? {
         return Err(Error::invalid(format!(
             "{} has no model.gala yet (stage 2 writes it)",
             run.display()
@@ -511,7 +511,7 @@ pub fn export_model(
         root: run.to_path_buf(),
     }
     .model();
-    if !path.is_file() {
+    if !crate::data::safe_io::present(&path)? {
         crate::fit::read_run_config(run)?;
         return Err(Error::invalid(format!(
             "{} has no model.gala yet (stage 2 writes it)",

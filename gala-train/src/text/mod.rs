@@ -50,7 +50,7 @@ impl TextEncoder {
         let (weights, cfg) = resolve(path.as_ref());
         let config = match &cfg {
             Some(p) => {
-                let b = std::fs::read(p).map_err(|e| Error::io(p, e))?;
+                let b = crate::data::safe_io::read_capped(p, crate::data::safe_io::Cap::Json)?;
                 Some(
                     serde_json::from_slice::<serde_json::Value>(&b)
                         .map_err(|e| Error::format(p, format!("config JSON: {e}")))?,
@@ -58,7 +58,8 @@ impl TextEncoder {
             }
             None => None,
         };
-        let bytes = std::fs::read(&weights).map_err(|e| Error::io(&weights, e))?;
+        // Regular files only, capped (issue 11): `/dev/zero` or a FIFO is refused at once.
+        let bytes = crate::data::safe_io::read_capped(&weights, crate::data::safe_io::Cap::Bulk)?;
         let raw = RawWeights::from_safetensors(&bytes, &weights, config.as_ref())?;
         Self::from_raw(&raw)
     }

@@ -55,6 +55,7 @@ pub fn write(path: &Path, t: &mut Stage1Trainer) -> Result<()> {
         views.push((n.clone(), tv));
     }
     let meta: HashMap<String, String> = [
+        ("crc32", tensors_crc(bytes.iter().map(|(n, b, _)| (n.as_str(), &b[..]))).to_string()),
         ("step", s.step.to_string()),
         ("voxel", s.voxel.to_string()),
         ("extent", s.extent.to_string()),
@@ -70,7 +71,23 @@ pub fn write(path: &Path, t: &mut Stage1Trainer) -> Result<()> {
     crate::error::write_atomic(path, &out)
 }
 
-/// Reads a checkpoint written by [`write`].
+/// CRC-32 of the tensors (name and bytes) in name order, stored as metadata `crc32`:
+/// safetensors has no checksum, and a flipped bit in a checkpoint would otherwise train
+/// or render on silently (issue 11).
+fn tensors_crc<'a>(tensors: impl Iterator<Item = (&'a str, &'a [u8])>) -> u32 {
+    let mut t: Vec<(&str, &[u8])> = tensors.collect();
+    t.sort_unstable_by_key(|(n, _)| *n);
+    let mut h = crc32fast::Hasher::new();
+    for (n, b) in t {
+        h.update(n.as_bytes());
+        h.update(&(b.len() as u64).to_le_bytes());
+        h.update(b);
+    }
+    h.finalize()
+}
+
+/// Reads a checkpoint written by [`write`]; its `crc32` must match when present
+/// (checkpoints written before it was added have none).
 pub fn read(path: &Path) -> Result<TrainerState> {
     let bytes = crate::data::safe_io::read_capped(path, crate::data::safe_io::Cap::Bulk)?;
     let corrupt = |m: String| Error::format(path, format!("not a stage-1 checkpoint: {m}"));
@@ -81,6 +98,20 @@ pub fn read(path: &Path) -> Result<TrainerState> {
         .metadata()
         .clone()
         .ok_or_else(|| corrupt("no metadata".into()))?;
+    if let Some(want) = md.get("crc32") {
+        let names = st.names();
+        let views: Vec<(&str, TensorView<'_>)> = names
+            .iter()
+            .map(|n| st.tensor(n).map(|t| (&**n, t)))
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|e| corrupt(e.to_string()))?;
+        let got = tensors_crc(views.iter().map(|(n, t)| (*n, t.data())));
+        if want.parse::<u32>().ok() != Some(got) {
+            return Err(corrupt(format!(
+                "CRC mismatch (metadata says {want}, tensors give {got}): the file is corrupt"
+            )));
+        }
+    }
     let num = |k: &str| -> Result<f64> {
         md.get(k)
             .and_then(|v| v.parse::<f64>().ok())

@@ -181,8 +181,10 @@ impl Stage2Config {
         if self.n_codes == 0 || self.n_codes > 4096 {
             return bad(format!("--codes {} must be in 1..=4096", self.n_codes));
         }
-        if self.hidden.contains(&0) || self.hidden.iter().any(|&w| w > 8192) {
-            return bad(format!("--head-widths {:?}: 1..=8192 each", self.hidden));
+        // The model file's bound (checked here, before training, not when writing it).
+        let max = gala_formats::MAX_WIDTH;
+        if self.hidden.contains(&0) || self.hidden.iter().any(|&w| w > max) {
+            return bad(format!("--head-widths {:?}: 1..={max} each", self.hidden));
         }
         if !(self.balance.is_finite() && self.balance >= 0.0) {
             return bad(format!("--codebook-balance {} must be ≥ 0", self.balance));
