@@ -70,6 +70,18 @@ pub fn write_atomic(path: impl AsRef<Path>, bytes: &[u8]) -> Result<()> {
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
+    // Only a regular file (or a link, which the rename replaces) is ever replaced: a
+    // device, FIFO, socket or folder at `path` is refused, so `--out /dev/full` is an
+    // error rather than the device node swapped for a file (issue 11's campaign).
+    if let Ok(meta) = std::fs::symlink_metadata(path) {
+        let t = meta.file_type();
+        if !(t.is_file() || t.is_symlink()) {
+            return Err(Error::invalid(format!(
+                "{}: exists and is not a regular file; not replaced",
+                path.display()
+            )));
+        }
+    }
     let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
     let result = (|| {
         let mut f = std::fs::File::create(&tmp)?;

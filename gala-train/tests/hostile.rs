@@ -651,3 +651,439 @@ fn camera_values_that_overflow_f32_are_refused() {
         {"file_path": "a.png", "transform_matrix": [[1,0,0,1e300],[0,1,0,0],[0,0,1,3],[0,0,0,1]]}]}"#;
     assert!(transforms::parse_transforms(j, Path::new("/x/transforms.json")).is_err());
 }
+
+/// `run` with extra environment variables.
+fn run_env(args: &[&str], env: &[(&str, &str)]) -> (i32, String, String) {
+    let o = Command::new(env!("CARGO_BIN_EXE_gala-train"))
+        .args(args)
+        .env_remove("GALA_VERBOSE")
+        .envs(env.iter().copied())
+        .output()
+        .unwrap();
+    (
+        o.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+/// Like [`assert_one_line_error`], with extra environment variables.
+fn assert_one_line_error_env(args: &[&str], env: &[(&str, &str)]) -> String {
+    let (code, _, err) = run_env(args, env);
+    assert_eq!(code, 2, "{args:?}: exit {code}, stderr {err:?}");
+    let lines: Vec<&str> = err.lines().collect();
+    assert_eq!(lines.len(), 1, "{args:?}: {err:?}");
+    assert!(lines[0].starts_with("error: "), "{args:?}: {err:?}");
+    lines[0].to_string()
+}
+
+/// `model *` status lines ("wrote …", "evaluated …", bench progress) appear only with
+/// `--verbose` (stderr is a pipe here); results (`info`) stay on stdout; a failure's error
+/// is its only line.
+#[test]
+fn model_commands_print_status_lines_only_when_asked() {
+    use gala_train::model::{synthetic, ModelSpec};
+    let d = tmp("modelstatus");
+    let spec = ModelSpec {
+        head: synthetic::random_head(5, 8, 16, &[16, 32]),
+        negatives: None,
+        vocab: None,
+        scene: "t".into(),
+        source: "test".into(),
+    };
+    let mp = d.join("m.gala");
+    std::fs::write(&mp, spec.encode(gala_formats::Precision::F32).unwrap()).unwrap();
+    let fp = d.join("f.npy");
+    npy::write_npy(&fp, &[4, 8], &[0.5f32; 32]).unwrap();
+    let (m, f) = (mp.to_str().unwrap(), fp.to_str().unwrap());
+    let q = d.join("q.gala");
+    let st = d.join("w.safetensors");
+    let ev = d.join("ev");
+    let cases: [Vec<&str>; 3] = [
+        vec!["model", "quantize", "--model", m, "--precision", "f16", "--out", q.to_str().unwrap()],
+        vec!["model", "export-weights", "--model", m, "--out", st.to_str().unwrap()],
+        vec!["model", "eval", "--model", m, "--features", f, "--out", ev.to_str().unwrap()],
+    ];
+    for args in &cases {
+        let (code, out, err) = run_env(args, &[]);
+        assert_eq!(code, 0, "{args:?}: {err}");
+        assert_eq!((out.as_str(), err.as_str()), ("", ""), "{args:?}");
+        let mut verbose = args.clone();
+        verbose.push("--verbose");
+        let (code, out, err) = run_env(&verbose, &[]);
+        assert_eq!(code, 0, "{verbose:?}: {err}");
+        assert_eq!(out, "", "{verbose:?}: status lines never go to stdout");
+        assert_eq!(err.lines().count(), 1, "{verbose:?}: {err:?}");
+        assert!(err.starts_with("wrote ") || err.starts_with("evaluated "), "{err:?}");
+        // GALA_VERBOSE=1 asks for them too (as it does for the device line).
+        let (_, _, err) = run_env(args, &[("GALA_VERBOSE", "1")]);
+        assert_eq!(err.lines().count(), 1, "{args:?}: {err:?}");
+    }
+    assert!(q.is_file() && st.is_file() && ev.join("codes.npy").is_file());
+    // `model info` is a result: stdout, with or without a terminal.
+    let (code, out, err) = run_env(&["model", "info", m], &[]);
+    assert_eq!((code, err.as_str()), (0, ""));
+    assert!(!out.is_empty());
+    // A failing `model quantize --verbose`: the error is the only line.
+    let q2 = d.join("q2.gala");
+    let e = assert_one_line_error_env(
+        &["model", "quantize", "--model", f, "--precision", "f16", "--out", q2.to_str().unwrap(), "--verbose"],
+        &[],
+    );
+    assert!(e.contains("f.npy"), "{e}");
+}
+
+/// `render --cpu` refuses up front a camera whose whole-image buffers would not fit in
+/// the memory it may use (`GALA_CPU_BUDGET_MIB` lowers `MemAvailable`), and writes nothing;
+/// a camera that fits renders under the same budget.
+#[test]
+fn cpu_render_memory_is_checked_up_front() {
+    let d = tmp("cpumem");
+    let plyp = d.join("g.ply");
+    ply::write_ply(&plyp, &small_gaussians(3)).unwrap();
+    // 1024² pixels × (3 colour + 2) floats × 3 × 4 bytes = 60 MiB > 1 MiB.
+    let big = d.join("big");
+    std::fs::create_dir_all(&big).unwrap();
+    let big_cams = transforms(&big, 1024, 1024, &["a"]);
+    let small = d.join("small");
+    std::fs::create_dir_all(&small).unwrap();
+    let small_cams = transforms(&small, 16, 12, &["a"]);
+    let out = d.join("out");
+    let (s, o) = (plyp.to_str().unwrap(), out.to_str().unwrap());
+    let budget = [("GALA_CPU_BUDGET_MIB", "1")];
+    let args = |c: &Path| -> Vec<String> {
+        ["render", "--ply", s, "--cameras", c.to_str().unwrap(), "--out", o, "--cpu"]
+            .map(String::from)
+            .to_vec()
+    };
+    let big_args = args(&big_cams);
+    let big_args: Vec<&str> = big_args.iter().map(String::as_str).collect();
+    let e = assert_one_line_error_env(&big_args, &budget);
+    assert!(e.contains("--cpu") && e.contains("1024×1024") && e.contains("MiB"), "{e}");
+    assert!(!out.exists(), "nothing written");
+    let small_args = args(&small_cams);
+    let small_args: Vec<&str> = small_args.iter().map(String::as_str).collect();
+    let (code, _, err) = run_env(&small_args, &budget);
+    assert_eq!(code, 0, "{err}");
+    assert!(out.join("a.png").is_file());
+    // A budget that is not a number is an error, not ignored.
+    let e = assert_one_line_error_env(&big_args, &[("GALA_CPU_BUDGET_MIB", "lots")]);
+    assert!(e.contains("GALA_CPU_BUDGET_MIB"), "{e}");
+}
+
+/// The device-memory budget: every device allocation is checked against it before it is
+/// made (the library's backstop), and `render` compares its up-front estimate with it
+/// before uploading anything (`GALA_GPU_BUDGET_MIB` forces a small one). Skips without
+/// a Vulkan device.
+#[test]
+fn gpu_memory_budget_is_checked_before_allocating() {
+    use gala_train::gpu;
+    let Some(probe) = gpu::test_context() else {
+        return;
+    };
+    drop(probe);
+    let Some(ctx) = gpu::test_context_with(gpu::ContextOptions {
+        memory_budget_mib: Some(2),
+        ..Default::default()
+    }) else {
+        return;
+    };
+    assert_eq!(ctx.info().memory_budget, 2 << 20);
+    let small = ctx.buffer::<f32>(1024).unwrap();
+    let e = ctx.buffer::<f32>(1 << 20).err().expect("4 MiB > a 2 MiB budget");
+    assert!(e.to_string().contains("device memory"), "{e}");
+    assert_eq!(ctx.memory_used().0, small.device_bytes(), "nothing allocated");
+    drop(small);
+    gpu::assert_clean(&ctx);
+    drop(ctx);
+
+    let d = tmp("gpumem");
+    let plyp = d.join("g.ply");
+    ply::write_ply(&plyp, &small_gaussians(3)).unwrap();
+    // 2048² pixels × 7 floats × 4 bytes ≈ 112 MiB > 8 MiB.
+    let cams = transforms(&d, 2048, 2048, &["a"]);
+    let out = d.join("out");
+    let args = [
+        "render",
+        "--ply",
+        plyp.to_str().unwrap(),
+        "--cameras",
+        cams.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let e = assert_one_line_error_env(&args, &[("GALA_GPU_BUDGET_MIB", "8")]);
+    assert!(
+        e.contains("device memory") && e.contains("2048×2048") && e.contains("GALA_GPU_BUDGET_MIB"),
+        "{e}"
+    );
+    assert!(!out.exists(), "nothing written");
+    let e = assert_one_line_error_env(&args, &[("GALA_GPU_BUDGET_MIB", "-3")]);
+    assert!(e.contains("GALA_GPU_BUDGET_MIB"), "{e}");
+    // The same render within the default budget succeeds.
+    let small = d.join("small");
+    std::fs::create_dir_all(&small).unwrap();
+    let cams = transforms(&small, 32, 24, &["a"]);
+    let mut ok = args;
+    let c = cams.to_str().unwrap().to_string();
+    ok[4] = &c;
+    let (code, _, err) = run_env(&ok, &[("GALA_GPU_BUDGET_MIB", "8")]);
+    assert_eq!(code, 0, "{err}");
+    assert!(out.join("a.png").is_file());
+}
+
+/// A small synthetic COLMAP scene (made here, cached per test process).
+fn synth_scene(name: &str) -> PathBuf {
+    let d = tmp(name).join("scene");
+    let cfg = gala_train::synth::SynthConfig {
+        width: 32,
+        height: 24,
+        views: 3,
+        points_per_view: 30,
+        dim: 16,
+        ..Default::default()
+    };
+    gala_train::synth::generate(&cfg, &d, false).unwrap();
+    d
+}
+
+/// A directory that passes for a run: `config.json` (defaults, `scene`), plus what the
+/// caller adds.
+fn fake_run(dir: &Path, scene: &Path) -> PathBuf {
+    let run = dir.join("run");
+    std::fs::create_dir_all(run.join("checkpoints")).unwrap();
+    let cfg = serde_json::json!({"scene": scene, "out": run});
+    std::fs::write(run.join("config.json"), cfg.to_string()).unwrap();
+    run
+}
+
+/// Campaign finding: a FIFO or device where a run's optional file belongs was taken for
+/// "absent" — `render --run` silently drew the baked PLY instead of the checkpoint, and
+/// `fit --resume` silently restarted from step 0 over the run; a device as `points3D.bin`
+/// became "no SfM points". Now each is a one-line error naming what it is.
+#[test]
+fn a_fifo_or_device_is_never_taken_for_an_absent_file() {
+    let scene = synth_scene("absent");
+    let d = scene.parent().unwrap().to_path_buf();
+    let run = fake_run(&d, &scene);
+    ply::write_ply(run.join("point_cloud.ply"), &small_gaussians(3)).unwrap();
+    let ck = run.join("checkpoints/stage1.safetensors");
+    mkfifo(&ck);
+    let out = d.join("out");
+    let (r, s, o) = (run.to_str().unwrap(), scene.to_str().unwrap(), out.to_str().unwrap());
+    // These two open the Vulkan device before they look at the run.
+    if gala_train::gpu::test_context().is_some() {
+        let e = assert_one_line_error(&["render", "--run", r, "--out", o]);
+        assert!(e.contains("FIFO") && e.contains("stage1.safetensors"), "{e}");
+        assert!(!out.exists());
+        let e = assert_one_line_error(&["fit", "--scene", s, "--out", r, "--resume"]);
+        assert!(e.contains("FIFO") && e.contains("stage1.safetensors"), "{e}");
+        assert!(ck.exists() && !ck.is_file(), "the FIFO was not replaced");
+    }
+    // model.gala as a device: not "has no model.gala yet".
+    std::os::unix::fs::symlink("/dev/zero", run.join("model.gala")).unwrap();
+    let e = assert_one_line_error(&["export", "--run", r, "--out", d.join("m.gala").to_str().unwrap()]);
+    assert!(e.contains("a device"), "{e}");
+    // points3D.bin → /dev/zero: a device, not "no points".
+    let pts = scene.join("sparse/0/points3D.bin");
+    std::fs::remove_file(&pts).unwrap();
+    std::os::unix::fs::symlink("/dev/zero", &pts).unwrap();
+    let e = assert_one_line_error(&["scene", "info", "--scene", s]);
+    assert!(e.contains("a device") && e.contains("points3D"), "{e}");
+    // A scene path that is a FIFO is named as one.
+    let f = d.join("fifo");
+    mkfifo(&f);
+    let e = assert_one_line_error(&["fit", "--scene", f.to_str().unwrap(), "--out", o]);
+    assert!(e.contains("FIFO"), "{e}");
+}
+
+/// Campaign finding: `--out` naming a device or FIFO made the atomic write rename a file
+/// over it (as root, `export --out /dev/full` replaced the device node). Outputs replace
+/// only regular files (a FIFO made here stands in for the device).
+#[test]
+fn outputs_never_replace_a_device_or_fifo() {
+    use gala_train::model::{synthetic, ModelSpec};
+    let d = tmp("outfifo");
+    let spec = ModelSpec {
+        head: synthetic::random_head(5, 8, 16, &[16, 32]),
+        negatives: None,
+        vocab: None,
+        scene: "t".into(),
+        source: "test".into(),
+    };
+    let mp = d.join("m.gala");
+    std::fs::write(&mp, spec.encode(gala_formats::Precision::F32).unwrap()).unwrap();
+    let f = d.join("fifo");
+    mkfifo(&f);
+    let e = assert_one_line_error(&[
+        "model",
+        "quantize",
+        "--model",
+        mp.to_str().unwrap(),
+        "--precision",
+        "int8",
+        "--out",
+        f.to_str().unwrap(),
+    ]);
+    assert!(e.contains("not a regular file"), "{e}");
+    use std::os::unix::fs::FileTypeExt;
+    assert!(std::fs::symlink_metadata(&f).unwrap().file_type().is_fifo());
+    // A regular file is still replaced atomically.
+    let q = d.join("q.gala");
+    std::fs::write(&q, b"old").unwrap();
+    let (code, _, err) = run(&[
+        "model",
+        "quantize",
+        "--model",
+        mp.to_str().unwrap(),
+        "--precision",
+        "int8",
+        "--out",
+        q.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert_ne!(std::fs::read(&q).unwrap(), b"old");
+}
+
+/// Campaign findings on flags and files: `--background` outside [0, 1] (and the same in a
+/// `--config` file) was accepted; `--head-widths 8192` passed the check and would have
+/// failed only when `model.gala` was written after training (the file's bound is 4096);
+/// `export` of a folder that is not a run exported its model.gala anyway.
+#[test]
+fn fit_and_export_flags_are_checked_before_any_work() {
+    let d = tmp("fitflags");
+    let scene = d.join("scene");
+    std::fs::create_dir_all(&scene).unwrap();
+    let (s, out) = (scene.to_str().unwrap(), d.join("run"));
+    let o = out.to_str().unwrap();
+    for bg in ["-5,0,0", "0,0,1.5", "NaN,0,0"] {
+        let flag = format!("--background={bg}");
+        let e = assert_one_line_error(&["fit", "--scene", s, "--out", o, &flag]);
+        assert!(e.contains("[0, 1]"), "{e}");
+        let plyp = d.join("g.ply");
+        assert_one_line_error(&["render", "--ply", plyp.to_str().unwrap(), "--out", o, &flag]);
+    }
+    let cfg = d.join("c.json");
+    std::fs::write(&cfg, serde_json::json!({"scene": s, "out": o, "background": [2.0, 0, 0]}).to_string())
+        .unwrap();
+    let e = assert_one_line_error(&["fit", "--scene", s, "--out", o, "--config", cfg.to_str().unwrap()]);
+    assert!(e.contains("background") && e.contains("c.json"), "{e}");
+    let e = assert_one_line_error(&["fit", "--scene", s, "--out", o, "--head-widths", "8192"]);
+    assert!(e.contains("4096"), "{e}");
+    assert!(!out.exists(), "nothing written");
+    // export: a folder with a model.gala but no config.json is not a run.
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::write(out.join("model.gala"), b"GALA").unwrap();
+    let e = assert_one_line_error(&["export", "--run", o, "--out", d.join("m.gala").to_str().unwrap()]);
+    assert!(e.contains("not a run"), "{e}");
+    assert!(!d.join("m.gala").exists());
+}
+
+/// Campaign finding: `text embed`/`query --clip` read a `/dev/zero` weights path until
+/// killed; a FIFO blocked. Both are one-line errors now, before any read.
+#[test]
+fn clip_weights_from_devices_are_refused() {
+    let d = tmp("clipdev");
+    let f = d.join("fifo");
+    mkfifo(&f);
+    let o = d.join("e.json");
+    for w in [Path::new("/dev/zero"), f.as_path()] {
+        let e = assert_one_line_error(&[
+            "text",
+            "embed",
+            "--clip",
+            w.to_str().unwrap(),
+            "--text",
+            "mug",
+            "--out",
+            o.to_str().unwrap(),
+        ]);
+        assert!(e.contains("not a regular file"), "{e}");
+    }
+    let e = assert_one_line_error(&[
+        "text", "embed", "--clip", "/nonexistent", "--vocab", "/dev/zero", "--out", o.to_str().unwrap(),
+    ]);
+    assert!(e.contains("not a regular file"), "{e}");
+}
+
+/// Campaign findings that need a trained stage 1 (a few steps on the GPU): a bit flipped
+/// in a checkpoint's tensors was rendered and resumed from without a word (safetensors has
+/// no checksum; the checkpoint now carries a CRC-32 of its tensors); `render --run` wrote
+/// straight into `--out`, so a failure left some images new and some old. Skips without
+/// a Vulkan device.
+#[test]
+fn run_checkpoints_are_checked_and_run_renders_are_a_set() {
+    use gala_train::fit::{fit, FitConfig, Quiet, Stages};
+    let Some(ctx) = gala_train::gpu::test_context() else {
+        return;
+    };
+    let scene = synth_scene("ckpt");
+    let d = scene.parent().unwrap().to_path_buf();
+    let run = d.join("run");
+    let fc = FitConfig {
+        scene: scene.clone(),
+        out: run.clone(),
+        holdout_every: None,
+        holdout: None,
+        images_scale: 1,
+        background: [0.0; 3],
+        seed: 1,
+        ply: None,
+        stage1: gala_train::train::stage1::config::Stage1Config {
+            iterations: 3,
+            eval_every: 3,
+            checkpoint_every: 0,
+            ..Default::default()
+        },
+        stage2: Default::default(),
+    };
+    fit(&fc, false, Stages::Stage1Only, ctx, &mut Quiet).unwrap();
+    let ck = run.join("checkpoints/stage1.safetensors");
+    let good = std::fs::read(&ck).unwrap();
+    gala_train::train::stage1::checkpoint::read(&ck).unwrap();
+    // A rendered set, then a failing second render into the same folder.
+    let out = d.join("out");
+    let (r, o) = (run.to_str().unwrap(), out.to_str().unwrap());
+    let (code, _, err) = run_env(&["render", "--run", r, "--out", o], &[]);
+    assert_eq!(code, 0, "{err}");
+    let before: Vec<(PathBuf, Vec<u8>)> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| {
+            let p = e.unwrap().path();
+            let b = std::fs::read(&p).unwrap();
+            (p, b)
+        })
+        .collect();
+    assert_eq!(before.len(), 3, "{before:?}");
+    // One flipped bit in the last tensor byte.
+    let mut bad = good.clone();
+    let last = bad.len() - 1;
+    bad[last] ^= 0x01;
+    std::fs::write(&ck, &bad).unwrap();
+    let e = assert_one_line_error(&["render", "--run", r, "--out", o, "--format", "png"]);
+    assert!(e.contains("CRC") && e.contains("stage1.safetensors"), "{e}");
+    let e = assert_one_line_error(&["fit", "--scene", scene.to_str().unwrap(), "--out", r, "--resume"]);
+    assert!(e.contains("CRC"), "{e}");
+    assert_eq!(std::fs::read(&ck).unwrap(), bad, "the run was not restarted over");
+    // Two cameras that would write the same file: refused before rendering (render --run
+    // did not check, and the second image silently replaced the first).
+    std::fs::write(&ck, &good).unwrap();
+    let j = serde_json::json!({"fl_x": 32.0, "fl_y": 32.0, "cx": 16.0, "cy": 12.0, "w": 32, "h": 24,
+        "frames": [
+        {"file_path": "a/x.png", "transform_matrix": [[1,0,0,0],[0,1,0,0],[0,0,1,3],[0,0,0,1]]},
+        {"file_path": "b/x.png", "transform_matrix": [[1,0,0,0],[0,1,0,0],[0,0,1,4],[0,0,0,1]]}]});
+    let cams = d.join("cams.json");
+    std::fs::write(&cams, j.to_string()).unwrap();
+    let e = assert_one_line_error(&["render", "--run", r, "--cameras", cams.to_str().unwrap(), "--out", o]);
+    assert!(e.contains("x.png"), "{e}");
+    for (p, b) in &before {
+        assert_eq!(&std::fs::read(p).unwrap(), b, "{} changed", p.display());
+    }
+    let left: Vec<_> = std::fs::read_dir(&d)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name())
+        .filter(|n| n.to_string_lossy().contains("partial"))
+        .collect();
+    assert!(left.is_empty(), "staging left behind: {left:?}");
+}
