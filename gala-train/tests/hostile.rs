@@ -700,9 +700,34 @@ fn model_commands_print_status_lines_only_when_asked() {
     let st = d.join("w.safetensors");
     let ev = d.join("ev");
     let cases: [Vec<&str>; 3] = [
-        vec!["model", "quantize", "--model", m, "--precision", "f16", "--out", q.to_str().unwrap()],
-        vec!["model", "export-weights", "--model", m, "--out", st.to_str().unwrap()],
-        vec!["model", "eval", "--model", m, "--features", f, "--out", ev.to_str().unwrap()],
+        vec![
+            "model",
+            "quantize",
+            "--model",
+            m,
+            "--precision",
+            "f16",
+            "--out",
+            q.to_str().unwrap(),
+        ],
+        vec![
+            "model",
+            "export-weights",
+            "--model",
+            m,
+            "--out",
+            st.to_str().unwrap(),
+        ],
+        vec![
+            "model",
+            "eval",
+            "--model",
+            m,
+            "--features",
+            f,
+            "--out",
+            ev.to_str().unwrap(),
+        ],
     ];
     for args in &cases {
         let (code, out, err) = run_env(args, &[]);
@@ -714,7 +739,10 @@ fn model_commands_print_status_lines_only_when_asked() {
         assert_eq!(code, 0, "{verbose:?}: {err}");
         assert_eq!(out, "", "{verbose:?}: status lines never go to stdout");
         assert_eq!(err.lines().count(), 1, "{verbose:?}: {err:?}");
-        assert!(err.starts_with("wrote ") || err.starts_with("evaluated "), "{err:?}");
+        assert!(
+            err.starts_with("wrote ") || err.starts_with("evaluated "),
+            "{err:?}"
+        );
         // GALA_VERBOSE=1 asks for them too (as it does for the device line).
         let (_, _, err) = run_env(args, &[("GALA_VERBOSE", "1")]);
         assert_eq!(err.lines().count(), 1, "{args:?}: {err:?}");
@@ -727,7 +755,17 @@ fn model_commands_print_status_lines_only_when_asked() {
     // A failing `model quantize --verbose`: the error is the only line.
     let q2 = d.join("q2.gala");
     let e = assert_one_line_error_env(
-        &["model", "quantize", "--model", f, "--precision", "f16", "--out", q2.to_str().unwrap(), "--verbose"],
+        &[
+            "model",
+            "quantize",
+            "--model",
+            f,
+            "--precision",
+            "f16",
+            "--out",
+            q2.to_str().unwrap(),
+            "--verbose",
+        ],
         &[],
     );
     assert!(e.contains("f.npy"), "{e}");
@@ -752,14 +790,26 @@ fn cpu_render_memory_is_checked_up_front() {
     let (s, o) = (plyp.to_str().unwrap(), out.to_str().unwrap());
     let budget = [("GALA_CPU_BUDGET_MIB", "1")];
     let args = |c: &Path| -> Vec<String> {
-        ["render", "--ply", s, "--cameras", c.to_str().unwrap(), "--out", o, "--cpu"]
-            .map(String::from)
-            .to_vec()
+        [
+            "render",
+            "--ply",
+            s,
+            "--cameras",
+            c.to_str().unwrap(),
+            "--out",
+            o,
+            "--cpu",
+        ]
+        .map(String::from)
+        .to_vec()
     };
     let big_args = args(&big_cams);
     let big_args: Vec<&str> = big_args.iter().map(String::as_str).collect();
     let e = assert_one_line_error_env(&big_args, &budget);
-    assert!(e.contains("--cpu") && e.contains("1024×1024") && e.contains("MiB"), "{e}");
+    assert!(
+        e.contains("--cpu") && e.contains("1024×1024") && e.contains("MiB"),
+        "{e}"
+    );
     assert!(!out.exists(), "nothing written");
     let small_args = args(&small_cams);
     let small_args: Vec<&str> = small_args.iter().map(String::as_str).collect();
@@ -790,9 +840,16 @@ fn gpu_memory_budget_is_checked_before_allocating() {
     };
     assert_eq!(ctx.info().memory_budget, 2 << 20);
     let small = ctx.buffer::<f32>(1024).unwrap();
-    let e = ctx.buffer::<f32>(1 << 20).err().expect("4 MiB > a 2 MiB budget");
+    let e = ctx
+        .buffer::<f32>(1 << 20)
+        .err()
+        .expect("4 MiB > a 2 MiB budget");
     assert!(e.to_string().contains("device memory"), "{e}");
-    assert_eq!(ctx.memory_used().0, small.device_bytes(), "nothing allocated");
+    assert_eq!(
+        ctx.memory_used().0,
+        small.device_bytes(),
+        "nothing allocated"
+    );
     drop(small);
     gpu::assert_clean(&ctx);
     drop(ctx);
@@ -870,19 +927,35 @@ fn a_fifo_or_device_is_never_taken_for_an_absent_file() {
     let ck = run.join("checkpoints/stage1.safetensors");
     mkfifo(&ck);
     let out = d.join("out");
-    let (r, s, o) = (run.to_str().unwrap(), scene.to_str().unwrap(), out.to_str().unwrap());
+    let (r, s, o) = (
+        run.to_str().unwrap(),
+        scene.to_str().unwrap(),
+        out.to_str().unwrap(),
+    );
     // These two open the Vulkan device before they look at the run.
     if gala_train::gpu::test_context().is_some() {
         let e = assert_one_line_error(&["render", "--run", r, "--out", o]);
-        assert!(e.contains("FIFO") && e.contains("stage1.safetensors"), "{e}");
+        assert!(
+            e.contains("FIFO") && e.contains("stage1.safetensors"),
+            "{e}"
+        );
         assert!(!out.exists());
         let e = assert_one_line_error(&["fit", "--scene", s, "--out", r, "--resume"]);
-        assert!(e.contains("FIFO") && e.contains("stage1.safetensors"), "{e}");
+        assert!(
+            e.contains("FIFO") && e.contains("stage1.safetensors"),
+            "{e}"
+        );
         assert!(ck.exists() && !ck.is_file(), "the FIFO was not replaced");
     }
     // model.gala as a device: not "has no model.gala yet".
     std::os::unix::fs::symlink("/dev/zero", run.join("model.gala")).unwrap();
-    let e = assert_one_line_error(&["export", "--run", r, "--out", d.join("m.gala").to_str().unwrap()]);
+    let e = assert_one_line_error(&[
+        "export",
+        "--run",
+        r,
+        "--out",
+        d.join("m.gala").to_str().unwrap(),
+    ]);
     assert!(e.contains("a device"), "{e}");
     // points3D.bin → /dev/zero: a device, not "no points".
     let pts = scene.join("sparse/0/points3D.bin");
@@ -964,9 +1037,20 @@ fn fit_and_export_flags_are_checked_before_any_work() {
         assert_one_line_error(&["render", "--ply", plyp.to_str().unwrap(), "--out", o, &flag]);
     }
     let cfg = d.join("c.json");
-    std::fs::write(&cfg, serde_json::json!({"scene": s, "out": o, "background": [2.0, 0, 0]}).to_string())
-        .unwrap();
-    let e = assert_one_line_error(&["fit", "--scene", s, "--out", o, "--config", cfg.to_str().unwrap()]);
+    std::fs::write(
+        &cfg,
+        serde_json::json!({"scene": s, "out": o, "background": [2.0, 0, 0]}).to_string(),
+    )
+    .unwrap();
+    let e = assert_one_line_error(&[
+        "fit",
+        "--scene",
+        s,
+        "--out",
+        o,
+        "--config",
+        cfg.to_str().unwrap(),
+    ]);
     assert!(e.contains("background") && e.contains("c.json"), "{e}");
     let e = assert_one_line_error(&["fit", "--scene", s, "--out", o, "--head-widths", "8192"]);
     assert!(e.contains("4096"), "{e}");
@@ -974,7 +1058,13 @@ fn fit_and_export_flags_are_checked_before_any_work() {
     // export: a folder with a model.gala but no config.json is not a run.
     std::fs::create_dir_all(&out).unwrap();
     std::fs::write(out.join("model.gala"), b"GALA").unwrap();
-    let e = assert_one_line_error(&["export", "--run", o, "--out", d.join("m.gala").to_str().unwrap()]);
+    let e = assert_one_line_error(&[
+        "export",
+        "--run",
+        o,
+        "--out",
+        d.join("m.gala").to_str().unwrap(),
+    ]);
     assert!(e.contains("not a run"), "{e}");
     assert!(!d.join("m.gala").exists());
 }
@@ -1001,7 +1091,14 @@ fn clip_weights_from_devices_are_refused() {
         assert!(e.contains("not a regular file"), "{e}");
     }
     let e = assert_one_line_error(&[
-        "text", "embed", "--clip", "/nonexistent", "--vocab", "/dev/zero", "--out", o.to_str().unwrap(),
+        "text",
+        "embed",
+        "--clip",
+        "/nonexistent",
+        "--vocab",
+        "/dev/zero",
+        "--out",
+        o.to_str().unwrap(),
     ]);
     assert!(e.contains("not a regular file"), "{e}");
 }
@@ -1062,9 +1159,20 @@ fn run_checkpoints_are_checked_and_run_renders_are_a_set() {
     std::fs::write(&ck, &bad).unwrap();
     let e = assert_one_line_error(&["render", "--run", r, "--out", o, "--format", "png"]);
     assert!(e.contains("CRC") && e.contains("stage1.safetensors"), "{e}");
-    let e = assert_one_line_error(&["fit", "--scene", scene.to_str().unwrap(), "--out", r, "--resume"]);
+    let e = assert_one_line_error(&[
+        "fit",
+        "--scene",
+        scene.to_str().unwrap(),
+        "--out",
+        r,
+        "--resume",
+    ]);
     assert!(e.contains("CRC"), "{e}");
-    assert_eq!(std::fs::read(&ck).unwrap(), bad, "the run was not restarted over");
+    assert_eq!(
+        std::fs::read(&ck).unwrap(),
+        bad,
+        "the run was not restarted over"
+    );
     // Two cameras that would write the same file: refused before rendering (render --run
     // did not check, and the second image silently replaced the first).
     std::fs::write(&ck, &good).unwrap();
@@ -1074,7 +1182,15 @@ fn run_checkpoints_are_checked_and_run_renders_are_a_set() {
         {"file_path": "b/x.png", "transform_matrix": [[1,0,0,0],[0,1,0,0],[0,0,1,4],[0,0,0,1]]}]});
     let cams = d.join("cams.json");
     std::fs::write(&cams, j.to_string()).unwrap();
-    let e = assert_one_line_error(&["render", "--run", r, "--cameras", cams.to_str().unwrap(), "--out", o]);
+    let e = assert_one_line_error(&[
+        "render",
+        "--run",
+        r,
+        "--cameras",
+        cams.to_str().unwrap(),
+        "--out",
+        o,
+    ]);
     assert!(e.contains("x.png"), "{e}");
     for (p, b) in &before {
         assert_eq!(&std::fs::read(p).unwrap(), b, "{} changed", p.display());

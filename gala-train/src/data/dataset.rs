@@ -261,14 +261,14 @@ pub fn load_dataset(path: &Path, opts: &DatasetOptions) -> Result<Dataset> {
                 fr.into_iter()
                     .map(|fr| -> Result<Frame> {
                         Ok(Frame {
-                        full: super::safe_io::present(&fr.image_path)?
-                            .then(|| fr.image_path.clone()),
-                        scaled: (s > 1)
-                            .then(|| transforms_image(&root, &fr.image_path, s))
-                            .flatten(),
-                        camera: fr.camera,
-                        distortion: fr.distortion,
-                        test,
+                            full: super::safe_io::present(&fr.image_path)?
+                                .then(|| fr.image_path.clone()),
+                            scaled: (s > 1)
+                                .then(|| transforms_image(&root, &fr.image_path, s))
+                                .flatten(),
+                            camera: fr.camera,
+                            distortion: fr.distortion,
+                            test,
                         })
                     })
                     .collect()

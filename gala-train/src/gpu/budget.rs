@@ -15,23 +15,20 @@ pub const BUDGET_ENV: &str = "GALA_GPU_BUDGET_MIB";
 
 /// The budget in bytes: `mib` (or [`BUDGET_ENV`]) capped by the device-local heap.
 pub(crate) fn resolve(mib: Option<u64>, heap: u64) -> Result<u64> {
-    let mib = match mib {
-        Some(m) => Some(m),
-        None => match std::env::var(BUDGET_ENV) {
-            Ok(v) => Some(
-                v.trim()
-                    .parse::<u64>()
-                    .ok()
-                    .filter(|&m| m > 0)
-                    .ok_or_else(|| {
+    let mib =
+        match mib {
+            Some(m) => Some(m),
+            None => match std::env::var(BUDGET_ENV) {
+                Ok(v) => Some(v.trim().parse::<u64>().ok().filter(|&m| m > 0).ok_or_else(
+                    || {
                         Error::invalid(format!(
                             "{BUDGET_ENV}={v:?} is not a positive whole number of MiB"
                         ))
-                    })?,
-            ),
-            Err(_) => None,
-        },
-    };
+                    },
+                )?),
+                Err(_) => None,
+            },
+        };
     // A heap of 0 (a driver that reports none) leaves only the explicit budget.
     let heap = if heap == 0 { u64::MAX } else { heap };
     Ok(mib.map_or(heap, |m| m.saturating_mul(1 << 20).min(heap)))
@@ -87,7 +84,10 @@ pub fn check_render(
     check(
         ctx,
         need,
-        &format!("rendering {n} Gaussians at {}×{} ({:?})", c.width, c.height, c.name),
+        &format!(
+            "rendering {n} Gaussians at {}×{} ({:?})",
+            c.width, c.height, c.name
+        ),
     )
 }
 

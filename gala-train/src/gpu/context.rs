@@ -348,7 +348,8 @@ impl Context {
         if opts.no_float_atomics {
             info.float_atomic_add = false;
         }
-        info.memory_budget = super::budget::resolve(opts.memory_budget_mib, info.device_local_bytes)?;
+        info.memory_budget =
+            super::budget::resolve(opts.memory_budget_mib, info.device_local_bytes)?;
 
         // Device extensions and features.
         // SAFETY: plain query.

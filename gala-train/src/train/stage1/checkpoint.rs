@@ -55,7 +55,10 @@ pub fn write(path: &Path, t: &mut Stage1Trainer) -> Result<()> {
         views.push((n.clone(), tv));
     }
     let meta: HashMap<String, String> = [
-        ("crc32", tensors_crc(bytes.iter().map(|(n, b, _)| (n.as_str(), &b[..]))).to_string()),
+        (
+            "crc32",
+            tensors_crc(bytes.iter().map(|(n, b, _)| (n.as_str(), &b[..]))).to_string(),
+        ),
         ("step", s.step.to_string()),
         ("voxel", s.voxel.to_string()),
         ("extent", s.extent.to_string()),
