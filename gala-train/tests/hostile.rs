@@ -1203,3 +1203,46 @@ fn run_checkpoints_are_checked_and_run_renders_are_a_set() {
         .collect();
     assert!(left.is_empty(), "staging left behind: {left:?}");
 }
+
+/// Campaign finding: a run whose `point_cloud.ply` holds a NaN position was queried in 3D
+/// and scored by `eval lerf-ovs-3d --run` without a word (the kd-tree took the NaN point).
+/// A run's own bake never writes one, so the file is refused as corrupt.
+#[test]
+fn a_run_ply_with_non_finite_gaussians_is_refused() {
+    let d = tmp("runply");
+    let run = fake_run(&d, &d.join("scene"));
+    let mut g = small_gaussians(4);
+    g.means[2][1] = f32::NAN;
+    ply::write_ply(run.join("point_cloud.ply"), &g).unwrap();
+    let e = gala_train::query::renderer::read_run_ply(&run)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("1 Gaussians") && e.contains("non-finite"), "{e}");
+    ply::write_ply(run.join("point_cloud.ply"), &small_gaussians(4)).unwrap();
+    assert_eq!(
+        gala_train::query::renderer::read_run_ply(&run)
+            .unwrap()
+            .len(),
+        4
+    );
+    if gala_train::gpu::test_context().is_none() {
+        return;
+    }
+    ply::write_ply(run.join("point_cloud.ply"), &g).unwrap();
+    let cams = transforms(&d, 16, 12, &["a"]);
+    let out = d.join("out");
+    let e = assert_one_line_error(&[
+        "render",
+        "--run",
+        run.to_str().unwrap(),
+        "--cameras",
+        cams.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        e.contains("non-finite") && e.contains("point_cloud.ply"),
+        "{e}"
+    );
+    assert!(!out.exists());
+}

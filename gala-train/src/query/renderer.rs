@@ -27,6 +27,25 @@ pub struct BakedScene {
     pub scene: GpuScene,
 }
 
+/// `RUN/point_cloud.ply`, refused when any Gaussian is non-finite or degenerate: a run's
+/// own bake never writes one, so such a file is corrupt (issue 11: never scored or drawn
+/// silently).
+pub fn read_run_ply(run: &Path) -> Result<Gaussians> {
+    let path = RunDir {
+        root: run.to_path_buf(),
+    }
+    .ply();
+    let g = crate::data::ply::read_ply(&path)?;
+    let bad = g.count_invalid();
+    if bad > 0 {
+        return Err(Error::format(
+            &path,
+            format!("{bad} Gaussians carry non-finite or degenerate values (the file is corrupt)"),
+        ));
+    }
+    Ok(g)
+}
+
 impl RunRenderer {
     /// The run's live decoders when it has a checkpoint, else its baked PLY.
     pub fn open(run: &Path, ctx: Context) -> Result<Self> {
@@ -44,7 +63,7 @@ impl RunRenderer {
                 run.display()
             )));
         }
-        let g = crate::data::ply::read_ply(dir.ply())?;
+        let g = read_run_ply(run)?;
         Self::baked(GpuRasterizer::new(ctx), &g)
     }
 

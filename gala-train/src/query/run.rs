@@ -278,12 +278,7 @@ pub fn run_query(req: &QueryRequest, ctx: Context) -> Result<QueryReport> {
         .map(|t| table.require(t))
         .collect::<Result<_>>()?;
     let gaussians = if req.three_d {
-        let g = crate::data::ply::read_ply(
-            RunDir {
-                root: req.run.clone(),
-            }
-            .ply(),
-        )?;
+        let g = super::renderer::read_run_ply(&req.run)?;
         if g.feature_dim != m.d_ins {
             return Err(Error::invalid(format!(
                 "{}: the Gaussians carry {} instance features, the model's d_ins is {}",
@@ -476,12 +471,7 @@ pub fn eval_lerf_ovs_3d(ev: &RunEval, ctx: Context) -> Result<lerf_ovs_3d::Metri
     } = run_labels(ev)?;
     let (qm, table, negatives) = query_setup(&ev.run, &ev.text_source, &cats, ev.precision)?;
     let m = qm.model()?;
-    let g = crate::data::ply::read_ply(
-        RunDir {
-            root: ev.run.clone(),
-        }
-        .ply(),
-    )?;
+    let g = super::renderer::read_run_ply(&ev.run)?;
     let coeffs = g.sh_coeffs() as u64 * 3;
     crate::gpu::budget::check_render(&ctx, g.len() as u64, coeffs, g.feature_dim as u64, &cams)?;
     let mut gpu = GpuRasterizer::new(ctx);
