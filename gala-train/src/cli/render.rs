@@ -75,21 +75,7 @@ fn available_memory() -> Result<Option<u64>> {
         let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
         kb.checked_mul(1024)
     });
-    let forced = match std::env::var(CPU_BUDGET_ENV) {
-        Ok(v) => Some(
-            v.trim()
-                .parse::<u64>()
-                .ok()
-                .filter(|&m| m > 0)
-                .ok_or_else(|| {
-                    Error::invalid(format!(
-                        "{CPU_BUDGET_ENV}={v:?} is not a positive whole number of MiB"
-                    ))
-                })?
-                .saturating_mul(1 << 20),
-        ),
-        Err(_) => None,
-    };
+    let forced = crate::gpu::budget::env_mib(CPU_BUDGET_ENV)?;
     Ok(match (avail, forced) {
         (Some(a), Some(f)) => Some(a.min(f)),
         (a, f) => a.or(f),

@@ -13,25 +13,30 @@ use crate::{Error, Result};
 /// The environment variable that lowers the budget, in MiB.
 pub const BUDGET_ENV: &str = "GALA_GPU_BUDGET_MIB";
 
+/// A memory limit from the environment variable `name`, in bytes: `None` when unset, an
+/// error when it is not a positive whole number of MiB (never silently ignored).
+pub fn env_mib(name: &str) -> Result<Option<u64>> {
+    let Ok(v) = std::env::var(name) else {
+        return Ok(None);
+    };
+    let mib = v.trim().parse::<u64>().ok().filter(|&m| m > 0);
+    let mib = mib.ok_or_else(|| {
+        Error::invalid(format!(
+            "{name}={v:?} is not a positive whole number of MiB"
+        ))
+    })?;
+    Ok(Some(mib.saturating_mul(1 << 20)))
+}
+
 /// The budget in bytes: `mib` (or [`BUDGET_ENV`]) capped by the device-local heap.
 pub(crate) fn resolve(mib: Option<u64>, heap: u64) -> Result<u64> {
-    let mib =
-        match mib {
-            Some(m) => Some(m),
-            None => match std::env::var(BUDGET_ENV) {
-                Ok(v) => Some(v.trim().parse::<u64>().ok().filter(|&m| m > 0).ok_or_else(
-                    || {
-                        Error::invalid(format!(
-                            "{BUDGET_ENV}={v:?} is not a positive whole number of MiB"
-                        ))
-                    },
-                )?),
-                Err(_) => None,
-            },
-        };
+    let bytes = match mib {
+        Some(m) => Some(m.saturating_mul(1 << 20)),
+        None => env_mib(BUDGET_ENV)?,
+    };
     // A heap of 0 (a driver that reports none) leaves only the explicit budget.
     let heap = if heap == 0 { u64::MAX } else { heap };
-    Ok(mib.map_or(heap, |m| m.saturating_mul(1 << 20).min(heap)))
+    Ok(bytes.map_or(heap, |b| b.min(heap)))
 }
 
 /// Errors when `need` more bytes would pass the budget, given what is held now; `what`
