@@ -19,18 +19,26 @@ pub struct Args {
     /// Replace the stored query vocabulary (and negatives) with this embeddings table.
     #[arg(long)]
     pub embeddings: Option<PathBuf>,
+    /// Print the "wrote …" line even when stderr is not a terminal.
+    #[arg(long, short)]
+    pub verbose: bool,
 }
 
 /// Runs `gala-train export`.
 pub fn run(a: Args) -> Result<()> {
     let precision = crate::model::parse_precision(&a.precision)?;
+    // A RUN must be a run (its config.json readable), as for query and eval --run, even
+    // though only model.gala is exported.
+    crate::fit::read_run_config(&a.run)?;
     let bytes = crate::query::run::export_model(&a.run, precision, a.embeddings.as_deref())?;
     crate::error::write_atomic(&a.out, &bytes)?;
-    println!(
-        "wrote {} ({} bytes, {})",
-        a.out.display(),
-        bytes.len(),
-        a.precision
-    );
+    if crate::cli::status_wanted(a.verbose) {
+        eprintln!(
+            "wrote {} ({} bytes, {})",
+            a.out.display(),
+            bytes.len(),
+            a.precision
+        );
+    }
     Ok(())
 }

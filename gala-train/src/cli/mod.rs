@@ -40,8 +40,7 @@ pub enum Command {
     /// Ask a trained run about phrases: per-view relevancy maps and heatmaps, 3D selections.
     Query(query::Args),
     /// Model files: info, import, quantize, eval, export-weights, bench.
-    #[command(subcommand)]
-    Model(model::Command),
+    Model(model::Args),
     /// Score results with a published protocol.
     #[command(subcommand)]
     Eval(eval::Command),
@@ -86,21 +85,23 @@ pub fn positive_f32(s: &str) -> std::result::Result<f32, String> {
 }
 
 /// Whether status lines (device, counts, progress) go to stderr: on a terminal, or when
-/// `--verbose` asked for them. Errors are printed regardless, as the only line on failure.
+/// `--verbose` (or `GALA_VERBOSE=1`, as for the device line) asked for them. Errors are printed regardless, as the only line on failure.
 pub fn status_wanted(verbose: bool) -> bool {
     use std::io::IsTerminal;
-    verbose || std::io::stderr().is_terminal()
+    verbose
+        || std::env::var("GALA_VERBOSE").is_ok_and(|v| v == "1")
+        || std::io::stderr().is_terminal()
 }
 
-/// Parses `R,G,B` (three finite numbers), for `--background`.
+/// Parses `R,G,B` (three numbers in [0, 1], linear colour), for `--background`.
 pub fn parse_rgb(s: &str) -> std::result::Result<[f32; 3], String> {
     let v: Vec<f32> = s
         .split(',')
         .map(|x| x.trim().parse::<f32>().map_err(|e| format!("{x:?}: {e}")))
         .collect::<std::result::Result<_, _>>()?;
     match v[..] {
-        [r, g, b] if v.iter().all(|x| x.is_finite()) => Ok([r, g, b]),
-        _ => Err("expected three finite numbers R,G,B".into()),
+        [r, g, b] if v.iter().all(|x| (0.0..=1.0).contains(x)) => Ok([r, g, b]),
+        _ => Err("expected three numbers R,G,B in [0, 1]".into()),
     }
 }
 

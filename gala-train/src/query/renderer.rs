@@ -27,23 +27,43 @@ pub struct BakedScene {
     pub scene: GpuScene,
 }
 
+/// `RUN/point_cloud.ply`, refused when any Gaussian is non-finite or degenerate: a run's
+/// own bake never writes one, so such a file is corrupt (issue 11: never scored or drawn
+/// silently).
+pub fn read_run_ply(run: &Path) -> Result<Gaussians> {
+    let path = RunDir {
+        root: run.to_path_buf(),
+    }
+    .ply();
+    let g = crate::data::ply::read_ply(&path)?;
+    let bad = g.count_invalid();
+    if bad > 0 {
+        return Err(Error::format(
+            &path,
+            format!("{bad} Gaussians carry non-finite or degenerate values (the file is corrupt)"),
+        ));
+    }
+    Ok(g)
+}
+
 impl RunRenderer {
     /// The run's live decoders when it has a checkpoint, else its baked PLY.
     pub fn open(run: &Path, ctx: Context) -> Result<Self> {
         let dir = RunDir {
             root: run.to_path_buf(),
         };
-        if dir.checkpoint().is_file() {
+        // A FIFO or device where the checkpoint belongs is an error, never "no checkpoint".
+        if crate::data::safe_io::present(&dir.checkpoint())? {
             let (_, t) = crate::fit::load_run(run, ctx)?;
             return Ok(RunRenderer::Live(Box::new(t)));
         }
-        if !dir.ply().is_file() {
+        if !crate::data::safe_io::present(&dir.ply())? {
             return Err(Error::invalid(format!(
                 "{} has neither a checkpoint nor point_cloud.ply to render",
                 run.display()
             )));
         }
-        let g = crate::data::ply::read_ply(dir.ply())?;
+        let g = read_run_ply(run)?;
         Self::baked(GpuRasterizer::new(ctx), &g)
     }
 
@@ -69,6 +89,24 @@ impl RunRenderer {
             RunRenderer::Live(t) => t.render(cam, background),
             RunRenderer::Baked(b) => b.gpu.render(&b.scene, cam, background),
         }
+    }
+
+    /// Errors (one line) when rendering the largest of `cams` would pass the device-memory
+    /// budget ([`crate::gpu::budget`]): checked before the first view is drawn.
+    pub fn check_budget(&self, cams: &[Camera]) -> Result<()> {
+        let (n, sh, d) = match self {
+            RunRenderer::Live(t) => {
+                let c = t.config();
+                // Every anchor decodes k Gaussians, with colours given (3 floats).
+                ((t.anchors() * c.k) as u64, 3, c.ins_dim as u64)
+            }
+            RunRenderer::Baked(b) => {
+                let s = &b.scene;
+                let coeffs = ((s.sh_degree + 1) * (s.sh_degree + 1)) as u64;
+                (s.n as u64, 3 * coeffs, s.feature_dim as u64)
+            }
+        };
+        crate::gpu::budget::check_render(self.ctx(), n, sh, d, cams)
     }
 
     /// The Vulkan context it renders on.

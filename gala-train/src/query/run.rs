@@ -152,7 +152,7 @@ pub fn query_setup(
         root: run.to_path_buf(),
     }
     .model();
-    if !model_path.is_file() {
+    if !crate::data::safe_io::present(&model_path)? {
         return Err(Error::invalid(format!(
             "{} has no model.gala yet (stage 2 writes it)",
             run.display()
@@ -278,12 +278,7 @@ pub fn run_query(req: &QueryRequest, ctx: Context) -> Result<QueryReport> {
         .map(|t| table.require(t))
         .collect::<Result<_>>()?;
     let gaussians = if req.three_d {
-        let g = crate::data::ply::read_ply(
-            RunDir {
-                root: req.run.clone(),
-            }
-            .ply(),
-        )?;
+        let g = super::renderer::read_run_ply(&req.run)?;
         if g.feature_dim != m.d_ins {
             return Err(Error::invalid(format!(
                 "{}: the Gaussians carry {} instance features, the model's d_ins is {}",
@@ -299,6 +294,7 @@ pub fn run_query(req: &QueryRequest, ctx: Context) -> Result<QueryReport> {
 
     let set = crate::output_set::OutputSet::begin(&req.out)?;
     let mut renderer = RunRenderer::open(&req.run, ctx)?;
+    renderer.check_budget(&cams)?;
     let kind = renderer.kind();
     let mut timings = Vec::new();
     for cam in &cams {
@@ -461,6 +457,7 @@ pub fn eval_lerf_ovs(
     let (qm, table, negatives) = query_setup(&ev.run, &ev.text_source, &cats, ev.precision)?;
     let m = qm.model()?;
     let mut renderer = RunRenderer::open(&ev.run, ctx)?;
+    renderer.check_budget(&cams)?;
     let mut render = |c: &Camera| renderer.render(c, cfg.background);
     let maps = label_relevancy(&mut render, &m, &table, &negatives, &cams, &labels, ev.mode)?;
     score_maps(&labels, &maps, thresh, rule)
@@ -474,12 +471,9 @@ pub fn eval_lerf_ovs_3d(ev: &RunEval, ctx: Context) -> Result<lerf_ovs_3d::Metri
     } = run_labels(ev)?;
     let (qm, table, negatives) = query_setup(&ev.run, &ev.text_source, &cats, ev.precision)?;
     let m = qm.model()?;
-    let g = crate::data::ply::read_ply(
-        RunDir {
-            root: ev.run.clone(),
-        }
-        .ply(),
-    )?;
+    let g = super::renderer::read_run_ply(&ev.run)?;
+    let coeffs = g.sh_coeffs() as u64 * 3;
+    crate::gpu::budget::check_render(&ctx, g.len() as u64, coeffs, g.feature_dim as u64, &cams)?;
     let mut gpu = GpuRasterizer::new(ctx);
     // Label stems name the cameras; scene cameras may be named with extensions.
     let cams: Vec<Camera> = labels
@@ -507,7 +501,7 @@ pub fn export_model(
         root: run.to_path_buf(),
     }
     .model();
-    if !path.is_file() {
+    if !crate::data::safe_io::present(&path)? {
         crate::fit::read_run_config(run)?;
         return Err(Error::invalid(format!(
             "{} has no model.gala yet (stage 2 writes it)",
