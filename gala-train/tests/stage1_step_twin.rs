@@ -219,6 +219,30 @@ fn gpu_step_matches_cpu_twin() {
         );
         assert!((g - c).abs() <= CURVE_TOL * c, "step {i}: gpu {g} cpu {c}");
     }
+
+    // Blend weights (what the PLY bake keeps Gaussians by): Σ over Gaussians of Σ_p α·T
+    // is Σ_p of the rendered alpha (compositing's partition of each pixel's coverage).
+    let cam = views[view].camera;
+    let w = t.blend_weights(cam).unwrap();
+    let alpha: f64 = t
+        .render(cam, [0.0; 3])
+        .unwrap()
+        .alpha
+        .iter()
+        .map(|&a| a as f64)
+        .sum();
+    let total: f64 = w.iter().map(|&x| x as f64).sum();
+    eprintln!("blend weights Σ {total:.4}, rendered alpha Σ {alpha:.4}");
+    assert!(alpha > 100.0, "the view is covered ({alpha})");
+    assert!(
+        (total - alpha).abs() <= 1e-4 * alpha,
+        "Σw {total} vs Σα {alpha}"
+    );
+    assert!(w.iter().all(|&x| x >= -1e-6), "weights are non-negative");
+    assert!(
+        w.iter().any(|&x| x == 0.0),
+        "culled Gaussians weigh nothing"
+    );
     gpu::assert_clean(t.ctx());
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -25,10 +25,13 @@ pub fn bake(t: &mut Stage1Trainer, views: &[TrainView<'_>]) -> Result<Gaussians>
     let mut atc: Vec<[f64; 12]> = Vec::new();
     let mut means = Vec::new();
     let mut feats = Vec::new();
+    let mut shown: Vec<f32> = Vec::new();
     for (vi, v) in views.iter().enumerate() {
+        let w = t.blend_weights(v.camera)?;
         let (mu, sc, q, op, col, f) = t.decoded(v.camera)?;
         let m = op.len();
         if vi == 0 {
+            shown = vec![0.0; m];
             sum_op = vec![0.0; m];
             sum_sc = vec![0.0; m * 3];
             sum_q = vec![0.0; m * 4];
@@ -40,6 +43,7 @@ pub fn bake(t: &mut Stage1Trainer, views: &[TrainView<'_>]) -> Result<Gaussians>
         }
         let c = v.camera.center();
         for g in 0..m {
+            shown[g] = shown[g].max(w[g]);
             sum_op[g] += op[g].max(0.0) as f64;
             for j in 0..3 {
                 sum_sc[g * 3 + j] += sc[g * 3 + j] as f64;
@@ -88,7 +92,7 @@ pub fn bake(t: &mut Stage1Trainer, views: &[TrainView<'_>]) -> Result<Gaussians>
     };
     for g in 0..sum_op.len() {
         let o = sum_op[g] / nv;
-        if o < 1.0 / 255.0 {
+        if o < 1.0 / 255.0 || shown[g] < 1.0 / 255.0 {
             continue;
         }
         out.means

@@ -43,6 +43,9 @@ pub struct DecodeParams {
 /// Record slot of the per-pixel absolute mean2d gradient sum (raster::backward's layout).
 pub const ABSGRAD_SLOT: u32 = 7;
 
+/// Record slot of ∂L/∂colour (raster::backward's layout; `COLOR_SLOT` of the shaders).
+pub const COLOR_SLOT: usize = 9;
+
 impl DecodeParams {
     /// Parameters for `dims` seen from `cam`.
     pub fn new(dims: &DecodeDims, cam: &Camera, grad_stride: u32, reg_scale: f32) -> Self {

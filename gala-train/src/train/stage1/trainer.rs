@@ -968,4 +968,33 @@ impl Stage1Trainer {
             feats,
         ))
     }
+
+    /// Per neural Gaussian `[N·K]`: its blend weight `α·T` summed over the pixels of `cam`
+    /// (how much of the image it makes; 0 when culled, transparent or hidden behind opaque
+    /// content). The colour backward of a unit ∂L/∂red: the compositor's colour slot then
+    /// holds exactly Σ_p w(p).
+    pub fn blend_weights(&mut self, cam: &Camera) -> Result<Vec<f32>> {
+        self.decode(cam)?;
+        self.raster.forward(&self.work.scene, cam, [0.0; 3])?;
+        let px = cam.width as usize * cam.height as usize;
+        let red: Vec<f32> = (0..px * 3)
+            .map(|i| if i % 3 == 0 { 1.0 } else { 0.0 })
+            .collect();
+        let og = OutputGrads {
+            color: &red,
+            features: &[],
+            depth: &[],
+            alpha: &[],
+        };
+        self.raster
+            .backward_with(&self.work.scene, &og, true, false)?;
+        let m = self.dims().gaussians();
+        let stride = grad_stride(3, self.cfg.ins_dim as u32) as usize;
+        let (record, _) = self
+            .raster
+            .device_grads()
+            .ok_or_else(|| Error::invalid("no gradients after backward"))?;
+        let rec = record.read_range(self.raster.ctx(), 0, m * stride)?;
+        Ok((0..m).map(|g| rec[g * stride + dec::COLOR_SLOT]).collect())
+    }
 }
