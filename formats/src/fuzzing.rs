@@ -76,6 +76,7 @@ struct Built {
     neg: Option<(Vec<u8>, OwnedTensor)>,
     voc: Option<(Vec<u8>, OwnedTensor)>,
     scene: std::string::String,
+    no_residual: bool,
 }
 
 fn build(c: &mut Choices<'_>) -> Built {
@@ -115,6 +116,8 @@ fn build(c: &mut Choices<'_>) -> Built {
         )
     });
     let scene = c.names(1).remove(0);
+    // Drawn last, so the inputs of the 1.0 corpus still build the same models.
+    let no_residual = c.byte() & 1 == 1;
     Built {
         d,
         n,
@@ -128,6 +131,7 @@ fn build(c: &mut Choices<'_>) -> Built {
         neg,
         voc,
         scene,
+        no_residual,
     }
 }
 
@@ -166,6 +170,7 @@ impl Built {
                 scene: &self.scene,
                 source: "fuzz",
             },
+            no_residual: self.no_residual,
         }
     }
     fn linears(&self) -> Vec<Linear<'_>> {

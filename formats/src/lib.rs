@@ -17,6 +17,7 @@
 //! 12..16 u32 CRC-32 (IEEE, zlib's crc32) of the payload
 //! 16..   postcard payload, exactly `payload length` bytes, nothing after it
 //! ```
+//! A 1.1 payload is the 1.0 fields followed by `residual: bool` (postcard).
 #![no_std]
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
@@ -42,8 +43,9 @@ pub use tensor::{f16_bits_to_f32, Bytes, Precision, Tensor};
 pub const MAGIC: [u8; 4] = *b"GALA";
 /// Length of the fixed header in bytes.
 pub const HEADER_LEN: usize = 16;
-/// The format version this crate writes and the newest it reads.
-pub const VERSION: Version = Version { major: 1, minor: 0 };
+/// The newest format version this crate reads and writes (1.1 adds
+/// [`Model::no_residual`]; the writer uses 1.0 when a model does not need it).
+pub const VERSION: Version = Version { major: 1, minor: 1 };
 
 /// Largest accepted payload (1 GiB): far above any head within the caps below, small enough
 /// that a corrupt length can never make a reader wait for or map gigabytes.

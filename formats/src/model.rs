@@ -258,6 +258,18 @@ pub struct Model<'a> {
     /// Provenance.
     #[serde(borrow)]
     pub meta: Meta<'a>,
+    /// Format 1.1: the head feeds `a = P·V` to the MLP instead of `P·V + q` (the paper's
+    /// "attention without residual" ablation, Table 5). Not part of the 1.0 payload: it
+    /// is the 1.1 tail after `meta`, written only when set (see [`Model::encode`]).
+    #[serde(skip)]
+    pub no_residual: bool,
+}
+
+/// The fields a 1.1 payload appends after the 1.0 ones.
+#[derive(Serialize, Deserialize)]
+struct Tail11 {
+    /// `a = P·V + q` (true) or `a = P·V` (false).
+    residual: bool,
 }
 
 fn dim(what: &'static str, value: u32, max: u32) -> Result<(), FormatError> {
@@ -286,14 +298,25 @@ impl<'a> Model<'a> {
     /// Decodes and validates a complete model file (header + payload). Never panics,
     /// never allocates; the result borrows `bytes`.
     pub fn decode(bytes: &'a [u8]) -> Result<Model<'a>, FormatError> {
-        let (_header, payload) = split_file(bytes)?;
-        Self::decode_payload(payload)
+        let (header, payload) = split_file(bytes)?;
+        Self::decode_minor(payload, Some(header.version.minor))
     }
 
-    /// Decodes and validates a bare postcard payload (no header).
+    /// Decodes and validates a bare postcard payload (no header). Without a header to
+    /// name the minor, the 1.1 tail is read when bytes follow the 1.0 fields.
     pub fn decode_payload(payload: &'a [u8]) -> Result<Model<'a>, FormatError> {
-        let (model, rest) =
+        Self::decode_minor(payload, None)
+    }
+
+    /// The payload of a file of format `1.minor` (`None`: tail optional).
+    fn decode_minor(payload: &'a [u8], minor: Option<u16>) -> Result<Model<'a>, FormatError> {
+        let (mut model, mut rest) =
             postcard::take_from_bytes::<Model<'a>>(payload).map_err(map_postcard)?;
+        if minor.map_or(!rest.is_empty(), |m| m >= 1) {
+            let (tail, after) = postcard::take_from_bytes::<Tail11>(rest).map_err(map_postcard)?;
+            model.no_residual = !tail.residual;
+            rest = after;
+        }
         if !rest.is_empty() {
             return Err(FormatError::TrailingBytes {
                 count: rest.len() as u64,
@@ -426,12 +449,22 @@ impl<'a> Model<'a> {
         }
     }
 
-    /// Encodes the model as a complete file (header + payload) after validating it.
+    /// Encodes the model as a complete file (header + payload) after validating it, in
+    /// the oldest format that holds it: 1.0 for the DESIGN head (readable by every 1.x
+    /// reader), 1.1 with its tail when [`Model::no_residual`] is set.
     #[cfg(feature = "std")]
     pub fn encode(&self) -> Result<std::vec::Vec<u8>, FormatError> {
         self.validate()?;
-        let payload = postcard::to_allocvec(self)
+        let mut payload = postcard::to_allocvec(self)
             .map_err(|_| FormatError::Malformed("serialization failed"))?;
+        let version = if self.no_residual {
+            let tail = postcard::to_allocvec(&Tail11 { residual: false })
+                .map_err(|_| FormatError::Malformed("serialization failed"))?;
+            payload.extend_from_slice(&tail);
+            crate::Version { major: 1, minor: 1 }
+        } else {
+            crate::Version { major: 1, minor: 0 }
+        };
         let len = u32::try_from(payload.len())
             .ok()
             .filter(|&l| l <= crate::MAX_PAYLOAD_LEN)
@@ -440,7 +473,7 @@ impl<'a> Model<'a> {
                 max: crate::MAX_PAYLOAD_LEN,
             })?;
         let header = crate::Header {
-            version: crate::VERSION,
+            version,
             payload_len: len,
             crc: crate::crc32(&payload),
         };

@@ -39,7 +39,8 @@ pub const RELEVANCY_TEMPERATURE: f32 = 10.0;
 /// Exact attention or the precomputed per-code table.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Mode {
-    /// `l = normalize(MLP(P·V + q))` per item.
+    /// `l = normalize(MLP(P·V + q))` per item (`MLP(P·V)` for a model without the
+    /// residual, [`Model::no_residual`]).
     Exact,
     /// `l = code_lang[argmax P]`: no MLP per item.
     Codebook,
@@ -253,6 +254,8 @@ pub struct Head<'a> {
     vocab: Option<Vocab<'a>>,
     negatives_vocab: Option<Vocab<'a>>,
     simd: Simd,
+    /// `a = P·V` instead of `P·V + q` (format 1.1, [`Model::no_residual`]).
+    no_residual: bool,
 }
 
 /// Scratch buffers carved from the caller's slice.
@@ -364,6 +367,7 @@ impl<'a> Head<'a> {
             vocab: model.vocab,
             negatives_vocab: model.negatives,
             simd,
+            no_residual: model.no_residual,
         };
         if let Some(t) = &model.code_lang {
             for k in 0..n {
@@ -641,13 +645,17 @@ impl<'a> Head<'a> {
                     }
                 }
                 Mode::Exact => {
-                    // a = P·V + q, into x (the input is no longer needed).
+                    // a = P·V + q (or P·V), into x (the input is no longer needed).
                     mm.matmul(
                         Weights::F32(&ws[self.lay.values_t..][..d * n]),
                         d,
                         n,
                         s,
-                        Init::Full(q),
+                        if self.no_residual {
+                            Init::Zero
+                        } else {
+                            Init::Full(q)
+                        },
                         x,
                         false,
                     );

@@ -26,8 +26,8 @@ use gala_train::raster::points::read_colmap_points;
 use gala_train::train::head::HeadLayout;
 use gala_train::train::stage2::codebook;
 use gala_train::train::stage2::{
-    code_table, head_to_safetensors, train_stage2, CodebookInit, Stage2Backend, Stage2Config,
-    Stage2View,
+    code_table, head_weights, train_stage2, CodebookInit, Stage2Backend, Stage2Config,
+    Stage2Result, Stage2View,
 };
 use gala_train::Result;
 use std::collections::BTreeMap;
@@ -40,6 +40,10 @@ struct Args {
     /// Training seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Reuse trained parameters from this file (raw f32) when it exists, else train and
+    /// write them there (analyses of one training run).
+    #[arg(long)]
+    params: Option<PathBuf>,
     #[command(flatten)]
     s2: Stage2Config,
 }
@@ -98,10 +102,70 @@ fn main() -> Result<()> {
     let init = init_stats(&train, d, &widths, &cfg, a.seed)?;
 
     let t0 = std::time::Instant::now();
-    let r = train_stage2(&train, &table, dl, &cfg, a.seed, |_, _| {})?;
+    let r = match &a.params {
+        Some(f) if f.is_file() => {
+            let bytes = std::fs::read(f).map_err(|e| gala_train::Error::io(f, e))?;
+            let mut widths = widths.clone();
+            widths.push(dl);
+            let layout = HeadLayout::new(d, cfg.n_codes as usize, &widths)?;
+            Stage2Result {
+                layout,
+                variant: cfg.head,
+                params: bytemuck::cast_slice(&bytes).to_vec(),
+                losses: vec![],
+                usage: vec![],
+            }
+        }
+        _ => {
+            let r = train_stage2(&train, &table, dl, &cfg, a.seed, |_, _| {})?;
+            if let Some(f) = &a.params {
+                std::fs::write(f, bytemuck::cast_slice(&r.params)).map_err(|e| gala_train::Error::io(f, e))?;
+            }
+            r
+        }
+    };
     let secs = t0.elapsed().as_secs_f64();
-    let st = head_to_safetensors(&r.layout, &r.params)?;
-    let head = gala_train::model::safetensors_io::import(&st, Path::new("head"))?;
+    let ctx = Ctx {
+        train: &train,
+        held: &held,
+        gt: &gt,
+        labels: &labels,
+        emb: &emb,
+        d,
+    };
+    let base = serde_json::json!({
+        "init": format!("{:?}", cfg.codebook_init),
+        "restart_every": cfg.restart_every,
+        "entropy_warmup": cfg.entropy_warmup,
+        "lambda_ent": cfg.lambda_ent,
+        "head": format!("{:?}", cfg.head),
+        "seed": a.seed,
+        "at_init": init,
+        "loss_last": r.losses.last(),
+        "usage": r.usage.iter().map(|w| format!("{}:{}{}", w.end, w.codes_used,
+            if w.restarted > 0 { format!("+{}", w.restarted) } else { String::new() }))
+            .collect::<Vec<_>>().join(" "),
+        "seconds": secs,
+    });
+    println!("{}", serde_json::json!({"run": base, "scores": score(&ctx, &r)?}));
+    Ok(())
+}
+
+/// The scene data the scores need.
+struct Ctx<'a> {
+    train: &'a [Stage2View],
+    held: &'a [(gala_train::camera::Camera, Stage2View)],
+    gt: &'a [Vec<u32>],
+    labels: &'a [(String, gala_train::data::lerf::LabelFrame)],
+    emb: &'a Embeddings,
+    d: usize,
+}
+
+/// Codes used, merged instances, agreement and exact / codebook mIoU of one head.
+fn score(c: &Ctx, r: &Stage2Result) -> Result<serde_json::Value> {
+    let (layout, params) = (&r.layout, &r.params[..]);
+    let (train, held, gt, labels, emb, d) = (c.train, c.held, c.gt, c.labels, c.emb, c.d);
+    let head = head_weights(r)?;
     let mut spec = ModelSpec {
         head,
         negatives: emb.negative_vectors(),
@@ -109,15 +173,15 @@ fn main() -> Result<()> {
         scene: "exp".into(),
         source: "codebook_exp".into(),
     };
-    let (ct, codes_used) = code_table(&spec, &train)?;
+    let (ct, codes_used) = code_table(&spec, train)?;
     spec.head.code_lang = Some(ct);
     let bytes = spec.encode(gala_formats::Precision::F32)?;
     let model = gala_train::model::decode(&bytes, Path::new("m"))?;
 
     // Instances vs codes on the training views (masked pixels).
     let mut hist: BTreeMap<u32, BTreeMap<u32, usize>> = BTreeMap::new();
-    for (v, ids) in train.iter().zip(&gt) {
-        let codes = codebook::assign(&r.layout, &r.params, &v.features);
+    for (v, ids) in train.iter().zip(gt) {
+        let codes = codebook::assign(layout, params, &v.features);
         for (p, &m) in v.mask_ids.iter().enumerate() {
             if m >= 0 {
                 *hist.entry(ids[p]).or_default().entry(codes[p]).or_default() += 1;
@@ -136,7 +200,7 @@ fn main() -> Result<()> {
     let mut out = vec![];
     for mode in [Mode::Exact, Mode::Codebook] {
         let mut maps: Maps = vec![];
-        for (cam, v) in &held {
+        for (cam, v) in held {
             let map = NpyArray {
                 shape: vec![cam.height as usize, cam.width as usize, d],
                 data: NpyData::F16(v.features.iter().map(|&x| f16::from_f32(x)).collect()),
@@ -155,7 +219,7 @@ fn main() -> Result<()> {
                 maps.push((cam.name.clone(), cat, rel, cam.width, cam.height));
             }
         }
-        let m = lerf_ovs::evaluate(&labels, lerf_ovs::MASK_THRESH, |f, c| {
+        let m = lerf_ovs::evaluate(labels, lerf_ovs::MASK_THRESH, |f, c| {
             let (_, _, r, w, h) = maps.iter().find(|(mf, mc, ..)| mf == f && mc == c).unwrap();
             Ok(Relevancy {
                 w: *w as usize,
@@ -166,44 +230,47 @@ fn main() -> Result<()> {
         out.push((m, maps));
     }
     let agree = agreement(&out[0].1, &out[1].1);
-    let usage: Vec<String> = r
-        .usage
-        .iter()
-        .map(|w| {
-            format!(
-                "{}:{}{}",
-                w.end,
-                w.codes_used,
-                if w.restarted > 0 {
-                    format!("+{}", w.restarted)
-                } else {
-                    String::new()
-                }
-            )
-        })
-        .collect();
-    println!(
-        "{}",
-        serde_json::json!({
-            "init": format!("{:?}", cfg.codebook_init),
-            "restart_every": cfg.restart_every,
-            "entropy_warmup": cfg.entropy_warmup,
-            "lambda_ent": cfg.lambda_ent,
-            "seed": a.seed,
-            "at_init": init,
-            "codes_used": codes_used,
-            "instances": hist.len(),
-            "merged": merged,
-            "majority_code": hist.keys().zip(&major).map(|(i, c)| format!("{i}:{c}")).collect::<Vec<_>>().join(" "),
-            "agreement": agree,
-            "miou_exact": out[0].0.miou, "macc_exact": out[0].0.macc,
-            "miou_codebook": out[1].0.miou, "macc_codebook": out[1].0.macc,
-            "loss_last": r.losses.last(),
-            "usage": usage.join(" "),
-            "seconds": secs,
-        })
-    );
-    Ok(())
+    // Held-out pixels: how close codebook mode's vector is to exact mode's, on pixels
+    // with and without a mask, and how many land on a code no training pixel won.
+    let mut trained_code = vec![false; layout.n_c];
+    for v in train {
+        for (p, &c) in codebook::assign(layout, params, &v.features).iter().enumerate() {
+            if v.mask_ids[p] >= 0 {
+                trained_code[c as usize] = true;
+            }
+        }
+    }
+    let (mut cos_m, mut n_m, mut cos_u, mut n_u, mut orphan) = (0f64, 0usize, 0f64, 0usize, 0usize);
+    for (cam, v) in held {
+        let map = NpyArray {
+            shape: vec![cam.height as usize, cam.width as usize, d],
+            data: NpyData::F16(v.features.iter().map(|&x| f16::from_f32(x)).collect()),
+        };
+        let run = |mode| {
+            let eo = EvalOptions { mode, text: None, negatives: None, simd: Simd::detect() };
+            evaluate(&model, &map, Path::new("v"), &eo)
+        };
+        let (e, c) = (run(Mode::Exact)?, run(Mode::Codebook)?);
+        let dl = e.d_lang;
+        for (p, &m) in v.mask_ids.iter().enumerate() {
+            let cs: f32 = e.lang[p * dl..(p + 1) * dl].iter().zip(&c.lang[p * dl..(p + 1) * dl]).map(|(a, b)| a * b).sum();
+            if m >= 0 { cos_m += cs as f64; n_m += 1; } else { cos_u += cs as f64; n_u += 1; }
+            orphan += !trained_code[e.codes[p] as usize] as usize;
+        }
+    }
+    Ok(serde_json::json!({
+        "held_cos_masked": cos_m / n_m.max(1) as f64,
+        "held_cos_unmasked": cos_u / n_u.max(1) as f64,
+        "held_unmasked_frac": n_u as f64 / (n_m + n_u).max(1) as f64,
+        "held_orphan_frac": orphan as f64 / (n_m + n_u).max(1) as f64,
+        "codes_used": codes_used,
+        "instances": hist.len(),
+        "merged": merged,
+        "majority_code": hist.keys().zip(&major).map(|(i, c)| format!("{i}:{c}")).collect::<Vec<_>>().join(" "),
+        "agreement": agree,
+        "miou_exact": out[0].0.miou, "macc_exact": out[0].0.macc,
+        "miou_codebook": out[1].0.miou, "macc_codebook": out[1].0.macc,
+    }))
 }
 
 /// Attention statistics at initialisation for random and k-means codebooks: codes

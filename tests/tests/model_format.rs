@@ -64,6 +64,52 @@ fn quantized_round_trip_is_within_one_step() {
     }
 }
 
+/// Format 1.1: a head without the residual is written as 1.1 (its tail after `meta`),
+/// every other head as 1.0, so 1.0 readers keep reading them; the flag survives f32,
+/// f16 and int8 files; a 1.0 reader's policy (older minors only) is kept; a 1.1 header
+/// without the tail, or a 1.0 header with one, is refused.
+#[test]
+fn no_residual_is_format_1_1_and_survives_quantization() {
+    let mut s = spec(&[12, 10]);
+    let plain = s.encode(Precision::F32).unwrap();
+    assert_eq!(u16::from_le_bytes([plain[6], plain[7]]), 0);
+    assert!(!Model::decode(&plain).unwrap().no_residual);
+    s.head.no_residual = true;
+    for p in [Precision::F32, Precision::F16, Precision::I8] {
+        let bytes = s.encode(p).unwrap();
+        assert_eq!(u16::from_le_bytes([bytes[6], bytes[7]]), 1, "{p:?}");
+        let m = Model::decode(&bytes).unwrap();
+        assert!(m.no_residual, "{p:?}");
+        let back = ModelSpec::from_model(&m);
+        assert!(back.head.no_residual);
+        if p == Precision::F32 {
+            assert_eq!(back, s, "f32 1.1 files round-trip bit for bit");
+        }
+        // Re-encoding a decoded file (what `model quantize` and `export` do) keeps it.
+        let again = back.encode(Precision::I8).unwrap();
+        assert!(Model::decode(&again).unwrap().no_residual);
+        // The same payload is also a bare payload with its tail.
+        assert!(Model::decode_payload(&bytes[HEADER_LEN..]).unwrap().no_residual);
+    }
+    let bytes = s.encode(Precision::F32).unwrap();
+    let payload = &bytes[HEADER_LEN..];
+    // The tail is one postcard bool (false = no residual) after the 1.0 fields.
+    assert_eq!(&payload[..payload.len() - 1], &plain[HEADER_LEN..]);
+    assert_eq!(payload[payload.len() - 1], 0);
+    assert!(matches!(
+        Model::decode(&reheader(payload, 1, 0)),
+        Err(FormatError::TrailingBytes { count: 1 })
+    ));
+    assert!(Model::decode(&reheader(&plain[HEADER_LEN..], 1, 1)).is_err());
+    // A 1.1 file whose tail says "residual" is the 1.0 head.
+    let mut with = plain[HEADER_LEN..].to_vec();
+    with.push(1);
+    assert!(!Model::decode(&reheader(&with, 1, 1)).unwrap().no_residual);
+    let mut bad = plain[HEADER_LEN..].to_vec();
+    bad.push(7);
+    assert!(Model::decode(&reheader(&bad, 1, 1)).is_err(), "bad bool");
+}
+
 fn reheader(payload: &[u8], major: u16, minor: u16) -> Vec<u8> {
     let mut out = b"GALA".to_vec();
     out.extend_from_slice(&major.to_le_bytes());
@@ -98,15 +144,15 @@ fn every_rejection_is_a_typed_error() {
         e,
         FormatError::UnsupportedVersion {
             file: Version { major: 2, minor: 0 },
-            reader: Version { major: 1, minor: 0 }
+            reader: Version { major: 1, minor: 1 }
         }
     );
     assert!(
-        e.to_string().contains("2.0") && e.to_string().contains("1.0"),
+        e.to_string().contains("2.0") && e.to_string().contains("1.1"),
         "{e}"
     );
     assert!(matches!(
-        Model::decode(&reheader(payload, 1, 1)),
+        Model::decode(&reheader(payload, 1, 2)),
         Err(FormatError::UnsupportedVersion { .. })
     ));
     assert!(matches!(

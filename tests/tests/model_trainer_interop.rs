@@ -5,8 +5,8 @@ use gala_formats::{Model, Precision};
 use gala_infer::{Features, Head, Mode, Outputs, Simd};
 use gala_train::model::{safetensors_io, ModelSpec};
 use gala_train::rng::Rng;
-use gala_train::train::head::{head_forward, HeadLayout};
-use gala_train::train::stage2::head_to_safetensors;
+use gala_train::train::head::{head_forward, head_forward_variant, HeadLayout};
+use gala_train::train::stage2::{head_to_safetensors, head_weights, HeadVariant, Stage2Result};
 use std::path::Path;
 
 #[test]
@@ -55,4 +55,78 @@ fn trainer_export_imports_and_evaluates_identically() {
     }
     // f32 evaluation against the trainer's f64 forward.
     assert!(worst < 1e-5, "{worst}");
+}
+
+/// `--head attn-no-residual`: the trainer's result → model file (format 1.1) → gala-infer
+/// (exact mode, both kernel sets) equals the twin's `head_forward_variant(AttnNoResidual)`,
+/// and differs from the full head's output (so the flag is what is being tested).
+#[test]
+fn attn_no_residual_model_evaluates_as_the_twin() {
+    let (d, n_c, dl) = (16, 8, 24);
+    let layout = HeadLayout::new(d, n_c, &[16, 32, dl]).unwrap();
+    let trained = Stage2Result {
+        params: layout.init(5),
+        layout,
+        variant: HeadVariant::AttnNoResidual,
+        losses: vec![],
+        usage: vec![],
+    };
+    let head = head_weights(&trained).unwrap();
+    assert!(head.no_residual);
+    let spec = ModelSpec {
+        head,
+        negatives: None,
+        vocab: None,
+        scene: String::new(),
+        source: String::new(),
+    };
+    let bytes = spec.encode(Precision::F32).unwrap();
+    let m = Model::decode(&bytes).unwrap();
+    assert!(m.no_residual);
+    let n = 64;
+    let mut r = Rng::new(2);
+    let feats: Vec<f32> = (0..n * d).map(|_| r.normal()).collect();
+    let p64: Vec<f64> = trained.params.iter().map(|&v| v as f64).collect();
+    // The host's scalar reference (`model bench`'s baseline) honours the flag too.
+    let mut reference = gala_train::model::reference::Reference::new(&spec.head);
+    let (mut lr, mut pr) = (vec![0f32; dl], vec![0f32; n_c]);
+    for i in 0..n {
+        let m64: Vec<f64> = feats[i * d..][..d].iter().map(|&v| v as f64).collect();
+        let (l, _) = head_forward_variant(&trained.layout, &p64, &m64, HeadVariant::AttnNoResidual);
+        reference.eval(&feats[i * d..][..d], &mut lr, &mut pr);
+        for (a, b) in l.iter().zip(&lr) {
+            assert!((a - *b as f64).abs() < 1e-5, "reference item {i}: {a} vs {b}");
+        }
+    }
+    let mut simds = vec![Simd::portable()];
+    if Simd::detect() != Simd::portable() {
+        simds.push(Simd::detect());
+    }
+    for simd in simds {
+        let sizes = Head::sizes(&m);
+        let (mut ws, mut sc) = (vec![0.0; sizes.workspace], vec![0.0; sizes.scratch]);
+        let h = Head::new(&m, &mut ws, &mut sc, simd).unwrap();
+        let mut lang = vec![0.0; n * dl];
+        let out = Outputs {
+            lang: Some(&mut lang),
+            probs: None,
+            codes: None,
+        };
+        h.eval(Mode::Exact, Features::F32(&feats), &mut sc, out)
+            .unwrap();
+        let (mut worst, mut full_gap) = (0f64, 0f64);
+        for i in 0..n {
+            let m64: Vec<f64> = feats[i * d..][..d].iter().map(|&v| v as f64).collect();
+            let (l, _) =
+                head_forward_variant(&trained.layout, &p64, &m64, HeadVariant::AttnNoResidual);
+            let (lf, _) = head_forward(&trained.layout, &p64, &m64);
+            for ((a, b), c) in l.iter().zip(&lang[i * dl..][..dl]).zip(&lf) {
+                worst = worst.max((a - *b as f64).abs());
+                full_gap = full_gap.max((c - *b as f64).abs());
+            }
+        }
+        // f32 evaluation against the twin's f64 forward (as the full head's test).
+        assert!(worst < 1e-5, "{simd:?}: {worst}");
+        assert!(full_gap > 0.1, "{simd:?}: the residual barely matters ({full_gap})");
+    }
 }

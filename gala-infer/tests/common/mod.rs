@@ -116,6 +116,7 @@ impl Owned {
                 scene: "test",
                 source: "gala-infer tests",
             },
+            no_residual: false,
         }
     }
 }

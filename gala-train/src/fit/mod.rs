@@ -305,14 +305,6 @@ pub fn fit_run(
     cfg.stage1.validate()?;
     if stages != Stages::Stage1Only {
         cfg.stage2.validate()?;
-        if cfg.stage2.head == crate::train::stage2::HeadVariant::AttnNoResidual {
-            // Checked before stage 1 spends hours: the result could not be saved.
-            return Err(Error::invalid(
-                "--head attn-no-residual cannot be written as model.gala (the model file's head \
-                 always adds the residual q); it is available to the library's trainer \
-                 (train::stage2) for ablations",
-            ));
-        }
     }
     let run = RunDir {
         root: cfg.out.clone(),

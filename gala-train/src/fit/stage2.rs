@@ -12,7 +12,7 @@ use crate::query::renderer::RunRenderer;
 use crate::train::stage2::codebook::code_table;
 use crate::train::stage2::dataset::{collect, Stage2Data};
 use crate::train::stage2::{
-    head_to_safetensors, train_stage2_on, uses_device, Stage2Config, Stage2Result,
+    head_weights, train_stage2_on, uses_device, Stage2Config, Stage2Result,
 };
 use crate::{Error, Result};
 use gala_formats::Precision;
@@ -149,8 +149,7 @@ pub fn train_and_write(
 /// The model file's content: the trained head (through the same safetensors import users
 /// take), the scene's vocabulary and negatives when it has `embeddings.json`.
 pub fn model_spec(trained: &Stage2Result, data: &Dataset) -> Result<ModelSpec> {
-    let st = head_to_safetensors(&trained.layout, &trained.params)?;
-    let head = crate::model::safetensors_io::import(&st, std::path::Path::new("stage 2"))?;
+    let head = head_weights(trained)?;
     let path = data.root.join("embeddings.json");
     let emb = if path.is_file() {
         let e = Embeddings::load(&path)?;

@@ -56,6 +56,9 @@ pub struct HeadWeights {
     pub lift: Vec<LinearF32>,
     /// Optional per-code language table `[N_c, d_lang]`.
     pub code_lang: Option<Vec<f32>>,
+    /// The MLP reads `a = P·V` instead of `P·V + q` (`--head attn-no-residual`; written
+    /// as format 1.1).
+    pub no_residual: bool,
 }
 
 /// Named vectors (negatives or a vocabulary), `[names.len(), dim]`.
@@ -227,6 +230,7 @@ impl ModelSpec {
                 scene: &self.scene,
                 source: &self.source,
             },
+            no_residual: h.no_residual,
         };
         model
             .encode()
@@ -266,6 +270,7 @@ impl ModelSpec {
                     })
                     .collect(),
                 code_lang: m.code_lang.as_ref().map(v),
+                no_residual: m.no_residual,
             },
             negatives: m.negatives.as_ref().map(named),
             vocab: m.vocab.as_ref().map(named),

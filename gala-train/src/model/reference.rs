@@ -134,8 +134,9 @@ impl<'h> Reference<'h> {
         let best = self.attend(m, probs);
         let (d, n) = (self.h.d_ins, self.h.n_codes);
         let mut a = std::mem::take(&mut self.resid);
+        let residual = !self.h.no_residual;
         for (j, aj) in a.iter_mut().enumerate() {
-            *aj = self.q[j];
+            *aj = if residual { self.q[j] } else { 0.0 };
             for k in 0..n {
                 *aj += probs[k] * self.values[k * d + j];
             }

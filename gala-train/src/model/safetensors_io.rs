@@ -184,6 +184,8 @@ pub fn import(bytes: &[u8], path: &Path) -> Result<HeadWeights> {
         codebook_lang,
         lift,
         code_lang,
+        // A state dict has no architecture flag: the DESIGN head.
+        no_residual: false,
     })
 }
 

@@ -54,6 +54,7 @@ pub fn random_head(seed: u64, d: usize, n_codes: usize, widths: &[usize]) -> Hea
         codebook_lang,
         lift,
         code_lang: None,
+        no_residual: false,
     }
 }
 

@@ -39,6 +39,8 @@ pub struct Stage2View {
 pub struct Stage2Result {
     /// The head's tensor layout.
     pub layout: HeadLayout,
+    /// The variant trained (decides the model file's residual flag).
+    pub variant: HeadVariant,
     /// Trained parameters (flat, see [`HeadLayout`]).
     pub params: Vec<f32>,
     /// Loss per step.
@@ -325,10 +327,20 @@ pub fn train_stage2_on(
     }
     Ok(Stage2Result {
         layout,
+        variant: cfg.head,
         params,
         losses,
         usage: windows,
     })
+}
+
+/// The trained head as model-file weights: the parameters through the same safetensors
+/// import users take, with the variant's residual flag (`attn-no-residual` → format 1.1).
+pub fn head_weights(r: &Stage2Result) -> Result<crate::model::HeadWeights> {
+    let st = head_to_safetensors(&r.layout, &r.params)?;
+    let mut head = crate::model::safetensors_io::import(&st, std::path::Path::new("stage 2"))?;
+    head.no_residual = r.variant == HeadVariant::AttnNoResidual;
+    Ok(head)
 }
 
 /// Serialises trained head parameters as a safetensors file with PyTorch state-dict
