@@ -119,7 +119,8 @@ fn main() -> Result<()> {
         _ => {
             let r = train_stage2(&train, &table, dl, &cfg, a.seed, |_, _| {})?;
             if let Some(f) = &a.params {
-                std::fs::write(f, bytemuck::cast_slice(&r.params)).map_err(|e| gala_train::Error::io(f, e))?;
+                std::fs::write(f, bytemuck::cast_slice(&r.params))
+                    .map_err(|e| gala_train::Error::io(f, e))?;
             }
             r
         }
@@ -147,7 +148,10 @@ fn main() -> Result<()> {
             .collect::<Vec<_>>().join(" "),
         "seconds": secs,
     });
-    println!("{}", serde_json::json!({"run": base, "scores": score(&ctx, &r)?}));
+    println!(
+        "{}",
+        serde_json::json!({"run": base, "scores": score(&ctx, &r)?})
+    );
     Ok(())
 }
 
@@ -234,7 +238,10 @@ fn score(c: &Ctx, r: &Stage2Result) -> Result<serde_json::Value> {
     // with and without a mask, and how many land on a code no training pixel won.
     let mut trained_code = vec![false; layout.n_c];
     for v in train {
-        for (p, &c) in codebook::assign(layout, params, &v.features).iter().enumerate() {
+        for (p, &c) in codebook::assign(layout, params, &v.features)
+            .iter()
+            .enumerate()
+        {
             if v.mask_ids[p] >= 0 {
                 trained_code[c as usize] = true;
             }
@@ -247,14 +254,29 @@ fn score(c: &Ctx, r: &Stage2Result) -> Result<serde_json::Value> {
             data: NpyData::F16(v.features.iter().map(|&x| f16::from_f32(x)).collect()),
         };
         let run = |mode| {
-            let eo = EvalOptions { mode, text: None, negatives: None, simd: Simd::detect() };
+            let eo = EvalOptions {
+                mode,
+                text: None,
+                negatives: None,
+                simd: Simd::detect(),
+            };
             evaluate(&model, &map, Path::new("v"), &eo)
         };
         let (e, c) = (run(Mode::Exact)?, run(Mode::Codebook)?);
         let dl = e.d_lang;
         for (p, &m) in v.mask_ids.iter().enumerate() {
-            let cs: f32 = e.lang[p * dl..(p + 1) * dl].iter().zip(&c.lang[p * dl..(p + 1) * dl]).map(|(a, b)| a * b).sum();
-            if m >= 0 { cos_m += cs as f64; n_m += 1; } else { cos_u += cs as f64; n_u += 1; }
+            let cs: f32 = e.lang[p * dl..(p + 1) * dl]
+                .iter()
+                .zip(&c.lang[p * dl..(p + 1) * dl])
+                .map(|(a, b)| a * b)
+                .sum();
+            if m >= 0 {
+                cos_m += cs as f64;
+                n_m += 1;
+            } else {
+                cos_u += cs as f64;
+                n_u += 1;
+            }
             orphan += !trained_code[e.codes[p] as usize] as usize;
         }
     }

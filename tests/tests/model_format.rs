@@ -89,7 +89,11 @@ fn no_residual_is_format_1_1_and_survives_quantization() {
         let again = back.encode(Precision::I8).unwrap();
         assert!(Model::decode(&again).unwrap().no_residual);
         // The same payload is also a bare payload with its tail.
-        assert!(Model::decode_payload(&bytes[HEADER_LEN..]).unwrap().no_residual);
+        assert!(
+            Model::decode_payload(&bytes[HEADER_LEN..])
+                .unwrap()
+                .no_residual
+        );
     }
     let bytes = s.encode(Precision::F32).unwrap();
     let payload = &bytes[HEADER_LEN..];

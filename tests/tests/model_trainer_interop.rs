@@ -95,7 +95,10 @@ fn attn_no_residual_model_evaluates_as_the_twin() {
         let (l, _) = head_forward_variant(&trained.layout, &p64, &m64, HeadVariant::AttnNoResidual);
         reference.eval(&feats[i * d..][..d], &mut lr, &mut pr);
         for (a, b) in l.iter().zip(&lr) {
-            assert!((a - *b as f64).abs() < 1e-5, "reference item {i}: {a} vs {b}");
+            assert!(
+                (a - *b as f64).abs() < 1e-5,
+                "reference item {i}: {a} vs {b}"
+            );
         }
     }
     let mut simds = vec![Simd::portable()];
@@ -127,6 +130,9 @@ fn attn_no_residual_model_evaluates_as_the_twin() {
         }
         // f32 evaluation against the twin's f64 forward (as the full head's test).
         assert!(worst < 1e-5, "{simd:?}: {worst}");
-        assert!(full_gap > 0.1, "{simd:?}: the residual barely matters ({full_gap})");
+        assert!(
+            full_gap > 0.1,
+            "{simd:?}: the residual barely matters ({full_gap})"
+        );
     }
 }
