@@ -80,6 +80,11 @@ fn no_residual_is_format_1_1_and_survives_quantization() {
         assert_eq!(u16::from_le_bytes([bytes[6], bytes[7]]), 1, "{p:?}");
         let m = Model::decode(&bytes).unwrap();
         assert!(m.no_residual, "{p:?}");
+        let info = gala_train::model::info::describe(&bytes, &m);
+        assert!(
+            info.contains("format 1.1") && info.contains("no residual"),
+            "{info}"
+        );
         let back = ModelSpec::from_model(&m);
         assert!(back.head.no_residual);
         if p == Precision::F32 {

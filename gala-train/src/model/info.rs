@@ -28,6 +28,15 @@ pub fn describe(bytes: &[u8], m: &Model<'_>) -> String {
         nw - 1,
         if nw == 2 { "" } else { "s" }
     );
+    let _ = writeln!(
+        s,
+        "head: {}",
+        if m.no_residual {
+            "a = P·V (no residual, format 1.1)"
+        } else {
+            "a = P·V + q"
+        }
+    );
     let mut by_prec = [
         (Precision::F32, 0u64, 0u64),
         (Precision::F16, 0, 0),
