@@ -8,7 +8,7 @@ use gala_train::gpu;
 use gala_train::synth::{generate, SynthConfig};
 use gala_train::train::stage1::config::Stage1Config;
 use gala_train::train::stage2::{HeadVariant, Stage2Backend, Stage2Config};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("gala-fit2-{name}-{}", std::process::id()));
@@ -114,6 +114,29 @@ fn fit_trains_both_stages_and_retrains_the_head() {
     let saved = gala_train::fit::read_run_config(&cfg.out).unwrap();
     assert_eq!(saved.stage2.head, HeadVariant::MlpOnly);
     assert_ne!(bytes, std::fs::read(cfg.out.join("model.gala")).unwrap());
+
+    // --head attn-no-residual is accepted and written as a format-1.1 head without q.
+    let nr = FitConfig {
+        stage2: Stage2Config {
+            steps: 10,
+            head: HeadVariant::AttnNoResidual,
+            ..cfg.stage2.clone()
+        },
+        ..cfg.clone()
+    };
+    fit(
+        &nr,
+        true,
+        Stages::Stage2Only,
+        gpu::test_context().unwrap(),
+        &mut Quiet,
+    )
+    .unwrap();
+    let nr_bytes = std::fs::read(cfg.out.join("model.gala")).unwrap();
+    assert_eq!(u16::from_le_bytes([nr_bytes[6], nr_bytes[7]]), 1, "minor 1");
+    let nr_model = gala_train::model::decode(&nr_bytes, Path::new("model.gala")).unwrap();
+    assert!(nr_model.no_residual);
+    assert!(nr_model.code_lang.is_some());
 
     // fit --ply: the baked reconstruction as a user's 3DGS PLY; geometry frozen.
     let ply_run = FitConfig {
