@@ -239,10 +239,7 @@ fn gpu_step_matches_cpu_twin() {
         "Σw {total} vs Σα {alpha}"
     );
     assert!(w.iter().all(|&x| x >= -1e-6), "weights are non-negative");
-    assert!(
-        w.iter().any(|&x| x == 0.0),
-        "culled Gaussians weigh nothing"
-    );
+    assert!(w.contains(&0.0), "culled Gaussians weigh nothing");
     gpu::assert_clean(t.ctx());
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -320,7 +320,7 @@ mod tests {
                 .map(|p| c.world_to_camera.transform_point3(Vec3::from(*p)))
                 .filter(|q| {
                     let (u, v) = (c.fx * q.x / q.z + c.cx, c.fy * q.y / q.z + c.cy);
-                    q.z > 0.0 && u >= 0.0 && u < 64.0 && v >= 0.0 && v < 48.0
+                    q.z > 0.0 && (0.0..64.0).contains(&u) && (0.0..48.0).contains(&v)
                 })
                 .map(|q| q.z)
                 .collect();
