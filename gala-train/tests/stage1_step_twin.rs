@@ -220,6 +220,20 @@ fn gpu_step_matches_cpu_twin() {
         assert!((g - c).abs() <= CURVE_TOL * c, "step {i}: gpu {g} cpu {c}");
     }
 
+    // A view renders the same whatever was decoded and rendered before it (A, B, A).
+    let (a, b) = (views[view].camera, views[(view + 3) % views.len()].camera);
+    let first = t.render(a, bg).unwrap();
+    let _ = t.render(b, bg).unwrap();
+    let again = t.render(a, bg).unwrap();
+    assert!(
+        first.color == again.color,
+        "colour depends on the previous view"
+    );
+    assert!(
+        first.features == again.features,
+        "features depend on the previous view"
+    );
+
     // Blend weights (what the PLY bake keeps Gaussians by): Σ over Gaussians of Σ_p α·T
     // is Σ_p of the rendered alpha (compositing's partition of each pixel's coverage).
     let cam = views[view].camera;
