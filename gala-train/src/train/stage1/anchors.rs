@@ -193,9 +193,10 @@ pub const COVERAGE_GRID: u32 = 32;
 
 /// Points behind the scene's SfM content along the training cameras' rays through image
 /// regions SfM left empty (distant lawn, sky, textureless walls and tables): each image is
-/// split into a [`COVERAGE_GRID`]² grid, a cell no point projects into is *empty*, and
-/// each of the `n` points lies on the ray of a uniformly drawn pixel of a uniformly drawn
-/// empty cell (over all cameras), at a camera-space depth log-uniform in `[d₉₀, 4·d₉₀]`
+/// split into a [`COVERAGE_GRID`]² grid, a cell no point projects into is *empty*; `n`
+/// (the count for views that are all empty) is scaled by the empty fraction of all cells,
+/// and each point lies on the ray of a uniformly drawn pixel of a uniformly drawn empty
+/// cell (over all cameras), at a camera-space depth log-uniform in `[d₉₀, 4·d₉₀]`
 /// where `d₉₀` is the 90th percentile depth of the points that camera sees. Behind the
 /// content they cannot occlude it in a training view, unlike random points in the cameras'
 /// bounds (which become floaters); a scene SfM covers gets none, and anchors no view needs
