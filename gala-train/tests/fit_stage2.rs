@@ -6,6 +6,7 @@
 use gala_train::fit::{fit, FitConfig, Quiet, Stages};
 use gala_train::gpu;
 use gala_train::synth::{generate, SynthConfig};
+mod common;
 use gala_train::train::stage1::config::Stage1Config;
 use gala_train::train::stage2::{HeadVariant, Stage2Backend, Stage2Config};
 use std::path::{Path, PathBuf};
@@ -33,16 +34,7 @@ fn fit_trains_both_stages_and_retrains_the_head() {
         return;
     };
     let dir = tmp("both");
-    let scene = dir.join("scene");
-    let sc = SynthConfig {
-        width: 64,
-        height: 48,
-        views: 8,
-        points_per_view: 150,
-        dim: 16,
-        ..Default::default()
-    };
-    generate(&sc, &scene, false).unwrap();
+    let scene = common::small_synth_scene(&dir);
     let cfg = FitConfig {
         scene: scene.clone(),
         out: dir.join("run"),

@@ -17,25 +17,27 @@ fn tmp(name: &str) -> PathBuf {
 }
 
 fn run(args: &[&str]) -> (i32, String, String) {
-    let o = Command::new(env!("CARGO_BIN_EXE_gala-train"))
-        .args(args)
-        .output()
-        .unwrap();
-    (
-        o.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&o.stdout).into_owned(),
-        String::from_utf8_lossy(&o.stderr).into_owned(),
-    )
+    run_env(args, &[])
 }
 
 /// Exit code 2 and exactly one stderr line, starting `error:`.
 fn assert_one_line_error(args: &[&str]) -> String {
-    let (code, _, err) = run(args);
-    assert_eq!(code, 2, "{args:?}: exit {code}, stderr {err:?}");
-    let lines: Vec<&str> = err.lines().collect();
-    assert_eq!(lines.len(), 1, "{args:?}: {err:?}");
-    assert!(lines[0].starts_with("error: "), "{args:?}: {err:?}");
-    lines[0].to_string()
+    assert_one_line_error_env(args, &[])
+}
+
+/// A small random f32 model at `d/m.gala`.
+fn small_model(d: &Path) -> PathBuf {
+    use gala_train::model::{synthetic, ModelSpec};
+    let spec = ModelSpec {
+        head: synthetic::random_head(5, 8, 16, &[16, 32]),
+        negatives: None,
+        vocab: None,
+        scene: "t".into(),
+        source: "test".into(),
+    };
+    let mp = d.join("m.gala");
+    std::fs::write(&mp, spec.encode(gala_formats::Precision::F32).unwrap()).unwrap();
+    mp
 }
 
 fn mkfifo(p: &Path) {
@@ -652,7 +654,7 @@ fn camera_values_that_overflow_f32_are_refused() {
     assert!(transforms::parse_transforms(j, Path::new("/x/transforms.json")).is_err());
 }
 
-/// `run` with extra environment variables.
+/// Runs the CLI with extra environment variables (and never the caller's GALA_VERBOSE).
 fn run_env(args: &[&str], env: &[(&str, &str)]) -> (i32, String, String) {
     let o = Command::new(env!("CARGO_BIN_EXE_gala-train"))
         .args(args)
@@ -667,7 +669,7 @@ fn run_env(args: &[&str], env: &[(&str, &str)]) -> (i32, String, String) {
     )
 }
 
-/// Like [`assert_one_line_error`], with extra environment variables.
+/// [`assert_one_line_error`] with extra environment variables.
 fn assert_one_line_error_env(args: &[&str], env: &[(&str, &str)]) -> String {
     let (code, _, err) = run_env(args, env);
     assert_eq!(code, 2, "{args:?}: exit {code}, stderr {err:?}");
@@ -682,17 +684,8 @@ fn assert_one_line_error_env(args: &[&str], env: &[(&str, &str)]) -> String {
 /// is its only line.
 #[test]
 fn model_commands_print_status_lines_only_when_asked() {
-    use gala_train::model::{synthetic, ModelSpec};
     let d = tmp("modelstatus");
-    let spec = ModelSpec {
-        head: synthetic::random_head(5, 8, 16, &[16, 32]),
-        negatives: None,
-        vocab: None,
-        scene: "t".into(),
-        source: "test".into(),
-    };
-    let mp = d.join("m.gala");
-    std::fs::write(&mp, spec.encode(gala_formats::Precision::F32).unwrap()).unwrap();
+    let mp = small_model(&d);
     let fp = d.join("f.npy");
     npy::write_npy(&fp, &[4, 8], &[0.5f32; 32]).unwrap();
     let (m, f) = (mp.to_str().unwrap(), fp.to_str().unwrap());
@@ -975,17 +968,8 @@ fn a_fifo_or_device_is_never_taken_for_an_absent_file() {
 /// only regular files (a FIFO made here stands in for the device).
 #[test]
 fn outputs_never_replace_a_device_or_fifo() {
-    use gala_train::model::{synthetic, ModelSpec};
     let d = tmp("outfifo");
-    let spec = ModelSpec {
-        head: synthetic::random_head(5, 8, 16, &[16, 32]),
-        negatives: None,
-        vocab: None,
-        scene: "t".into(),
-        source: "test".into(),
-    };
-    let mp = d.join("m.gala");
-    std::fs::write(&mp, spec.encode(gala_formats::Precision::F32).unwrap()).unwrap();
+    let mp = small_model(&d);
     let f = d.join("fifo");
     mkfifo(&f);
     let e = assert_one_line_error(&[

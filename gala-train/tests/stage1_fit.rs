@@ -7,24 +7,14 @@
 use gala_train::data::dataset::{load_dataset, DatasetOptions, Holdout};
 use gala_train::fit::{fit, image_quality, train_views, FitConfig, Observer, Quiet, Stages};
 use gala_train::gpu;
-use gala_train::synth::{generate, SynthConfig};
+mod common;
 use gala_train::train::stage1::anchors::{init_anchors, median_nn_distance};
 use gala_train::train::stage1::config::Stage1Config;
 use gala_train::train::stage1::trainer::Stage1Trainer;
 use std::path::{Path, PathBuf};
 
 fn scene(dir: &Path) -> PathBuf {
-    let p = dir.join("scene");
-    let cfg = SynthConfig {
-        width: 64,
-        height: 48,
-        views: 8,
-        points_per_view: 150,
-        dim: 16,
-        ..Default::default()
-    };
-    generate(&cfg, &p, false).unwrap();
-    p
+    common::small_synth_scene(dir)
 }
 
 fn tmp(name: &str) -> PathBuf {

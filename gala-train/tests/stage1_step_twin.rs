@@ -21,7 +21,7 @@
 use gala_train::data::dataset::{load_dataset, DatasetOptions};
 use gala_train::fit::train_views;
 use gala_train::gpu;
-use gala_train::synth::{generate, SynthConfig};
+mod common;
 use gala_train::train::stage1::anchors::{init_anchors, median_nn_distance};
 use gala_train::train::stage1::config::Stage1Config;
 use gala_train::train::stage1::step_reference::{gradients_reference, step_reference};
@@ -65,20 +65,7 @@ fn gpu_step_matches_cpu_twin() {
     };
     let dir = std::env::temp_dir().join(format!("gala-steptwin-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let scene = dir.join("scene");
-    generate(
-        &SynthConfig {
-            width: 64,
-            height: 48,
-            views: 8,
-            points_per_view: 150,
-            dim: 16,
-            ..Default::default()
-        },
-        &scene,
-        false,
-    )
-    .unwrap();
+    let scene = common::small_synth_scene(&dir);
     let data = load_dataset(&scene, &DatasetOptions::default()).unwrap();
     let views: Vec<TrainView<'_>> = train_views(&data)
         .into_iter()

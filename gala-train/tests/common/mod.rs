@@ -189,3 +189,19 @@ pub fn assert_same_images(
     }
     assert_eq!(a.n_contrib, b.n_contrib, "{what}: per-pixel counts differ");
 }
+
+/// The small synthetic scene the stage-1/stage-2 tests train on (64×48, 8 views, 150 SfM
+/// points per view, 16-d language features), generated at `dir/scene`.
+pub fn small_synth_scene(dir: &std::path::Path) -> std::path::PathBuf {
+    let p = dir.join("scene");
+    let cfg = gala_train::synth::SynthConfig {
+        width: 64,
+        height: 48,
+        views: 8,
+        points_per_view: 150,
+        dim: 16,
+        ..Default::default()
+    };
+    gala_train::synth::generate(&cfg, &p, false).unwrap();
+    p
+}
