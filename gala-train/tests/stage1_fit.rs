@@ -236,6 +236,34 @@ fn fit_learns_resumes_and_rejects_bad_input() {
     }
     assert!((m.psnr - m2.psnr).abs() < 0.5, "{} vs {}", m.psnr, m2.psnr);
 
+    // A finished run extended with `--resume --stage1-iters 150` continues from its
+    // checkpoint at 120 (the log goes on from there, config.json says 150); one shorter
+    // than the checkpoint is refused.
+    let longer = FitConfig {
+        stage1: Stage1Config {
+            iterations: 150,
+            ..base.stage1.clone()
+        },
+        ..base.clone()
+    };
+    let ctx = gpu::test_context().unwrap();
+    let m3 = fit(&longer, true, Stages::Stage1Only, ctx, &mut Quiet).unwrap();
+    assert_eq!(m3.iterations, 150);
+    let steps: Vec<u64> = losses(&base.out).iter().map(|(s, _)| *s).collect();
+    assert_eq!(steps, (1..=15).map(|i| i * 10).collect::<Vec<_>>());
+    let saved = gala_train::fit::read_run_config(&base.out).unwrap();
+    assert_eq!(saved.stage1.iterations, 150);
+    let shorter = FitConfig {
+        stage1: Stage1Config {
+            iterations: 100,
+            ..base.stage1.clone()
+        },
+        ..base.clone()
+    };
+    let ctx = gpu::test_context().unwrap();
+    let e = fit(&shorter, true, Stages::Stage1Only, ctx, &mut Quiet).unwrap_err();
+    assert!(e.to_string().contains("at step 150"), "{e}");
+
     // Bad input: one line, nothing written.
     let bad = FitConfig {
         scene: dir.join("nope"),

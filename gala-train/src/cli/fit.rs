@@ -110,9 +110,8 @@ pub fn run(args: Args) -> Result<()> {
         merged.out = cfg.out.clone();
         cfg = merged;
     } else if args.resume {
-        let mut saved = crate::fit::read_run_config(&cfg.out)?;
-        saved.out = cfg.out.clone();
-        cfg = saved;
+        let saved = crate::fit::read_run_config(&cfg.out)?;
+        cfg = resume_overlay(&saved, &cfg, &given)?;
     } else if let Some(path) = &args.config {
         // The file, with every flag given on the command line applied over it.
         let mut from = overlay(&crate::fit::read_config(path)?, &cfg, &given)?;
@@ -187,41 +186,106 @@ fn arg_ids<T: clap::Args>() -> Vec<String> {
         .collect()
 }
 
-/// `base` with the fields named by `given` (flag ids = field names) taken from `cli`. Each
-/// id belongs to one of the three structs (the stage sections, else the top level), so
-/// same-named fields of another section stay untouched.
-pub fn overlay(base: &FitConfig, cli: &FitConfig, given: &[String]) -> Result<FitConfig> {
+/// Where the field of flag `id` lives in a serialized [`FitConfig`] (a JSON pointer): in
+/// its own section (`/stage1`, `/stage2`, else the top level), directly or one struct
+/// further down (stage 1's `densify`), so same-named fields of another section stay
+/// untouched.
+fn field_pointer(cfg: &serde_json::Value, id: &str) -> Option<String> {
     use crate::train::stage1::config::Stage1Config;
     use crate::train::stage2::Stage2Config;
-    let json = |c: &FitConfig| {
-        serde_json::to_value(c).map_err(|e| crate::Error::invalid(format!("config: {e}")))
+    let section = if arg_ids::<Stage2Config>().iter().any(|a| a == id) {
+        "/stage2"
+    } else if arg_ids::<Stage1Config>().iter().any(|a| a == id) {
+        "/stage1"
+    } else {
+        ""
     };
-    let (mut out, from) = (json(base)?, json(cli)?);
-    let (s1, s2) = (arg_ids::<Stage1Config>(), arg_ids::<Stage2Config>());
+    let root = if section.is_empty() {
+        cfg.as_object()?
+    } else {
+        cfg.pointer(section)?.as_object()?
+    };
+    if root.contains_key(id) {
+        return Some(format!("{section}/{id}"));
+    }
+    root.iter()
+        .find(|(_, v)| v.as_object().is_some_and(|o| o.contains_key(id)))
+        .map(|(k, _)| format!("{section}/{k}/{id}"))
+}
+
+fn to_json(c: &FitConfig) -> Result<serde_json::Value> {
+    serde_json::to_value(c).map_err(|e| crate::Error::invalid(format!("config: {e}")))
+}
+
+/// `base` with the fields named by `given` (flag ids = field names) taken from `cli`.
+pub fn overlay(base: &FitConfig, cli: &FitConfig, given: &[String]) -> Result<FitConfig> {
+    let (mut out, from) = (to_json(base)?, to_json(cli)?);
     for id in given {
-        let section = if s2.contains(id) {
-            Some("stage2")
-        } else if s1.contains(id) {
-            Some("stage1")
-        } else {
-            None
-        };
-        let pick = |v: &serde_json::Value| match section {
-            Some(s) => v.get(s).and_then(|t| t.get(id)).cloned(),
-            None => v.get(id).cloned(),
-        };
-        let (Some(value), Some(obj)) = (
-            pick(&from),
-            match section {
-                Some(s) => out.get_mut(s).and_then(|t| t.as_object_mut()),
-                None => out.as_object_mut(),
-            },
-        ) else {
+        let Some(ptr) = field_pointer(&from, id) else {
             continue;
         };
-        obj.insert(id.clone(), value);
+        if let (Some(value), Some(slot)) = (from.pointer(&ptr).cloned(), out.pointer_mut(&ptr)) {
+            *slot = value;
+        }
     }
     serde_json::from_value(out).map_err(|e| crate::Error::invalid(format!("config: {e}")))
+}
+
+/// The command-line spelling of flag `id` (`iterations` → `--stage1-iters`).
+fn flag_name(id: &str) -> String {
+    use clap::Args as _;
+    FitConfig::augment_args(clap::Command::new("fit"))
+        .get_arguments()
+        .find(|a| a.get_id().as_str() == id)
+        .and_then(|a| a.get_long().map(|l| format!("--{l}")))
+        .unwrap_or_else(|| id.to_string())
+}
+
+/// Stage-1 flags `--resume` may change: how long the run is and how often it reports.
+/// Extending `--stage1-iters` continues on the longer run's schedules (learning rates and
+/// densification are functions of step / iterations), so the steps after the checkpoint
+/// follow an N-step run's curve, not the original's.
+const RESUME_STAGE1: [&str; 3] = ["iterations", "eval_every", "checkpoint_every"];
+
+/// The saved configuration of a run being resumed, with the flags given now that `--resume`
+/// may change (`RESUME_STAGE1` and every stage-2 flag: stage 2 starts afresh after stage
+/// 1). Any other flag given with a value different from the run's is an error: silently
+/// ignoring it would train something other than what was asked for.
+pub fn resume_overlay(saved: &FitConfig, cli: &FitConfig, given: &[String]) -> Result<FitConfig> {
+    use crate::train::stage2::Stage2Config;
+    let s2 = arg_ids::<Stage2Config>();
+    let mut saved = saved.clone();
+    saved.out = cli.out.clone();
+    let (allowed, rest): (Vec<String>, Vec<String>) = given
+        .iter()
+        .filter(|id| id.as_str() != "out")
+        .cloned()
+        .partition(|id| s2.contains(id) || RESUME_STAGE1.contains(&id.as_str()));
+    let merged = overlay(&saved, cli, &allowed)?;
+    let (have, want) = (to_json(&merged)?, to_json(cli)?);
+    let same_path = |a: &std::path::Path, b: &std::path::Path| {
+        a == b || matches!((a.canonicalize(), b.canonicalize()), (Ok(x), Ok(y)) if x == y)
+    };
+    // A flag given again with the run's own value changes nothing and is fine.
+    let changed: Vec<String> = rest
+        .iter()
+        .filter(|id| match id.as_str() {
+            "scene" => !same_path(&merged.scene, &cli.scene),
+            _ => field_pointer(&want, id).is_some_and(|p| have.pointer(&p) != want.pointer(&p)),
+        })
+        .map(|id| flag_name(id))
+        .collect();
+    if !changed.is_empty() {
+        return Err(crate::Error::invalid(format!(
+            "--resume continues {} with its saved configuration and {} would change it; \
+             resume takes --stage1-iters, --eval-every, --checkpoint-every and stage-2 flags \
+             (start a new run with --config {}/config.json to change the rest)",
+            cli.out.display(),
+            changed.join(", "),
+            cli.out.display()
+        )));
+    }
+    Ok(merged)
 }
 
 #[cfg(test)]
@@ -286,5 +350,86 @@ mod tests {
         assert_eq!(m.seed, 0);
         assert_eq!(m.stage2.lr, 1e-3, "`lr` is stage 2's flag");
         assert_eq!(m.stage1.lr, base.stage1.lr, "stage 1's rates untouched");
+    }
+
+    /// `--resume` takes the run-length flags and stage-2 flags, keeps the saved rest, and
+    /// refuses (naming the flag as typed) any other flag whose value would differ — also
+    /// one nested in stage 1's `densify` section.
+    #[test]
+    fn resume_takes_run_length_and_refuses_other_changes() {
+        let saved = parse(&[
+            "--scene",
+            "s",
+            "--out",
+            "o",
+            "--stage1-iters",
+            "500",
+            "--seed",
+            "4",
+        ]);
+        let ids = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        let cli = parse(&[
+            "--scene",
+            "s",
+            "--out",
+            "o2",
+            "--stage1-iters",
+            "900",
+            "--stage2-iters",
+            "33",
+            "--seed",
+            "4",
+        ]);
+        let m = resume_overlay(
+            &saved,
+            &cli,
+            &ids(&["scene", "out", "iterations", "steps", "seed"]),
+        )
+        .unwrap();
+        assert_eq!(m.stage1.iterations, 900);
+        assert_eq!(m.stage2.steps, 33);
+        assert_eq!((m.seed, m.out.clone()), (4, std::path::PathBuf::from("o2")));
+        let cli = parse(&[
+            "--scene",
+            "s",
+            "--out",
+            "o",
+            "--offsets",
+            "5",
+            "--seed",
+            "9",
+        ]);
+        let e = resume_overlay(&saved, &cli, &ids(&["scene", "k", "seed"])).unwrap_err();
+        let e = e.to_string();
+        assert!(
+            e.contains("--offsets") && e.contains("--seed") && !e.contains('\n'),
+            "{e}"
+        );
+        let cli = parse(&["--scene", "s", "--out", "o", "--grow-grad", "0.001"]);
+        let e = resume_overlay(&saved, &cli, &ids(&["grad_threshold"])).unwrap_err();
+        assert!(e.to_string().contains("--grow-grad"), "{e}");
+        let cli = parse(&["--scene", "elsewhere", "--out", "o"]);
+        let e = resume_overlay(&saved, &cli, &ids(&["scene"])).unwrap_err();
+        assert!(e.to_string().contains("--scene"), "{e}");
+    }
+
+    /// A flag of a nested section (`densify`) given over a `--config` file is taken.
+    #[test]
+    fn overlay_reaches_nested_sections() {
+        let base = parse(&["--scene", "s", "--out", "o"]);
+        let cli = parse(&[
+            "--scene",
+            "s",
+            "--out",
+            "o",
+            "--grow-grad",
+            "0.001",
+            "--grow-stat",
+            "absgrad",
+        ]);
+        let m = overlay(&base, &cli, &["grad_threshold".into(), "stat".into()]).unwrap();
+        assert_eq!(m.stage1.densify.grad_threshold, Some(0.001));
+        assert_eq!(m.stage1.densify.stat, cli.stage1.densify.stat);
+        assert_ne!(m.stage1.densify.stat, base.stage1.densify.stat);
     }
 }

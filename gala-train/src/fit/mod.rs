@@ -466,6 +466,13 @@ fn stage1_scaffold(
         let ck = checkpoint::read(&run.checkpoint())?;
         let t = checkpoint::restore(ctx, &cfg.stage1, ck, &views, cfg.seed)?;
         let s = t.step();
+        if s > cfg.stage1.iterations {
+            return Err(Error::invalid(format!(
+                "the checkpoint in {} is at step {s}: --stage1-iters {} would end before it",
+                run.root.display(),
+                cfg.stage1.iterations
+            )));
+        }
         if stages == Stages::Stage2Only && s < cfg.stage1.iterations {
             return Err(Error::invalid(format!(
                 "--stage2-only: stage 1 stopped at step {s} of {}; resume it first (--resume)",
@@ -479,7 +486,8 @@ fn stage1_scaffold(
         let t = Stage1Trainer::new(ctx, s, anchors, &views, voxel, extent, cfg.seed)?;
         (t, 0)
     };
-    if !have_run {
+    // A resumed run may have been extended (`--stage1-iters`): config.json says so.
+    if !have_run || read_run_config(&run.root)? != *cfg {
         write_json_atomic(&run.config(), cfg)?;
     }
     let mut log = open_log(run)?;
