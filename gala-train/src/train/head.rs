@@ -492,37 +492,47 @@ where
         dv: vec![z; n * d],
         loss: 0.0,
     };
+    // Deterministic reduction: a fixed partition of the batch into at most `GROUPS`
+    // contiguous runs of blocks (independent of the thread count and of work
+    // stealing), one accumulator per run, summed in run order, so that a training run
+    // is bit-reproducible.
     let blocks = b.div_ceil(BLOCK);
-    let acc = (0..blocks)
+    let per = blocks.div_ceil(GROUPS).max(1);
+    let parts: Vec<Grads<T>> = (0..blocks.div_ceil(per))
         .into_par_iter()
-        .fold(new, |mut acc, k| {
-            let r = k * BLOCK..((k + 1) * BLOCK).min(b);
-            backward_block(
-                l,
-                p,
-                &c,
-                &ms[r.start * d..r.end * d],
-                &targets[r.start * dl..r.end * dl],
-                inv_b,
-                lam,
-                variant,
-                &mut acc,
-            );
+        .map(|gi| {
+            let mut acc = new();
+            for k in gi * per..((gi + 1) * per).min(blocks) {
+                let r = k * BLOCK..((k + 1) * BLOCK).min(b);
+                backward_block(
+                    l,
+                    p,
+                    &c,
+                    &ms[r.start * d..r.end * d],
+                    &targets[r.start * dl..r.end * dl],
+                    inv_b,
+                    lam,
+                    variant,
+                    &mut acc,
+                );
+            }
             acc
         })
-        .reduce(new, |mut a, b| {
-            for (x, y) in a.g.iter_mut().zip(&b.g) {
-                *x += *y;
-            }
-            for (x, y) in a.dk.iter_mut().zip(&b.dk) {
-                *x += *y;
-            }
-            for (x, y) in a.dv.iter_mut().zip(&b.dv) {
-                *x += *y;
-            }
-            a.loss += b.loss;
-            a
-        });
+        .collect();
+    let mut parts = parts.into_iter();
+    let mut acc = parts.next().unwrap_or_else(new);
+    for b in parts {
+        for (x, y) in acc.g.iter_mut().zip(&b.g) {
+            *x += *y;
+        }
+        for (x, y) in acc.dk.iter_mut().zip(&b.dk) {
+            *x += *y;
+        }
+        for (x, y) in acc.dv.iter_mut().zip(&b.dv) {
+            *x += *y;
+        }
+        acc.loss += b.loss;
+    }
     let Grads {
         mut g,
         dk,
@@ -562,6 +572,10 @@ pub(crate) fn split_two<'a, T>(
 /// Samples per block of the backward pass: weight-gradient rows are updated once per
 /// block (a small GEMM) instead of once per sample, which keeps them in cache.
 const BLOCK: usize = 32;
+
+/// Most accumulators of one backward pass (each holds a full gradient vector): enough
+/// runs of blocks to keep every core busy, few enough to bound memory.
+const GROUPS: usize = 16;
 
 #[allow(clippy::too_many_arguments)]
 fn backward_block<T: Real>(
@@ -862,6 +876,37 @@ mod tests {
         assert!((la - 0.5 * (l1 + l2)).abs() < 1e-12);
         for i in 0..l.len {
             assert!((ga[i] - 0.5 * (g1[i] + g2[i])).abs() < 1e-12, "param {i}");
+        }
+    }
+
+    /// The batch gradient is bit-identical whatever the thread count (1, 2 or 5 rayon
+    /// threads) and between repeated calls: the reduction order is fixed, so stage-2
+    /// training runs are reproducible (a work-stealing fold/reduce is not: its partial
+    /// sums depend on scheduling).
+    #[test]
+    fn batch_gradient_is_bit_reproducible() {
+        let l = HeadLayout::new(16, 8, &[16, 24, 32]).unwrap();
+        let p = l.init(4);
+        let mut rng = Rng::new(9);
+        let b = 1000;
+        let ms: Vec<f32> = (0..b * 16).map(|_| rng.normal()).collect();
+        let ts: Vec<f32> = (0..b * 32).map(|_| rng.normal()).collect();
+        let loss = HeadLoss { lambda_ent: 10.0 };
+        let run = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| head_loss_grad(&l, &p, &ms, &ts, loss))
+        };
+        let (l1, g1) = run(1);
+        for threads in [2, 5, 5] {
+            let (l2, g2) = run(threads);
+            assert_eq!(l1.to_bits(), l2.to_bits(), "{threads} threads: loss");
+            assert!(
+                g1.iter().zip(&g2).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{threads} threads: gradient"
+            );
         }
     }
 

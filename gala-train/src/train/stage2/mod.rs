@@ -434,6 +434,50 @@ mod tests {
         assert_eq!(parsed.tensor("codebook_ins").unwrap().shape(), &[6, 4]);
     }
 
+    /// Two trainings with the same seed and data give bit-identical parameters and
+    /// losses, on 1 and on 3 threads (k-means start, restarts and the usage term on, as
+    /// by default): comparisons between configurations are not blurred by the trainer.
+    #[test]
+    fn training_is_bit_reproducible() {
+        let (w, h, dl, d) = (16u32, 12u32, 8usize, 4usize);
+        let mut rng = Rng::new(21);
+        let table: Vec<f32> = (0..5 * dl).map(|_| rng.normal()).collect();
+        let mut features = vec![];
+        let mut mask_ids = vec![];
+        for p in 0..(w * h) as usize {
+            let k = p % 6;
+            features.extend((0..d).map(|i| (k * d + i) as f32 * 0.1 + 0.05 * rng.normal()));
+            mask_ids.push(if k == 5 { -1 } else { k as i32 });
+        }
+        let views = [Stage2View {
+            width: w,
+            height: h,
+            features,
+            mask_ids,
+        }];
+        let cfg = Stage2Config {
+            steps: 30,
+            batch: 150,
+            lr: 1e-2,
+            n_codes: 6,
+            hidden: vec![16],
+            restart_every: 10,
+            codebook_pixels: 100,
+            ..Default::default()
+        };
+        let run = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| train_stage2(&views, &table, dl, &cfg, 5, |_, _| {}).unwrap())
+        };
+        let (a, b) = (run(1), run(3));
+        assert_eq!(a.losses, b.losses);
+        assert!(a.params.iter().zip(&b.params).all(|(x, y)| x.to_bits() == y.to_bits()));
+        assert_eq!(a.usage, b.usage);
+    }
+
     /// Per-row Adam is one Adam until a row is reset; a reset row restarts as a fresh
     /// Adam (first step = lr · sign(g)) while the other rows keep their state.
     #[test]
