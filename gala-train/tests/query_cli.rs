@@ -243,11 +243,15 @@ fn query_writes_maps_equal_to_the_library_in_both_modes() {
             }
         }
     }
-    // --cameras: every camera of a COLMAP model, named by image stem. A view rendered after
-    // others differs from the same view rendered first by ≤ 1e-4 in relevancy on ~2% of
-    // pixels, with the baked PLY on the GPU rasterizer as with the live decoders (measured;
-    // some render state depends on the frames before), hence the tolerance.
-    for (run_dir, tag, tol) in [(&fx.baked, "baked", 1e-3f32), (&fx.run, "live", 1e-3)] {
+    // --cameras: every camera of a COLMAP model, named by image stem, rendered in the
+    // model's order, so `f0` is drawn after other views: its file is byte-identical to the
+    // one `--view f0` wrote (no state carries over between views), and so is `--view B f0`.
+    for (run_dir, tag) in [(&fx.baked, "baked"), (&fx.run, "live")] {
+        let alone = fx
+            .dir
+            .join(format!("q-{tag}-exact"))
+            .join(f0)
+            .join(format!("{}.npy", texts[0]));
         let out = fx.dir.join(format!("q-cams-{tag}"));
         ok(&[
             "query",
@@ -263,23 +267,27 @@ fn query_writes_maps_equal_to_the_library_in_both_modes() {
             s(&out),
         ]);
         assert_eq!(std::fs::read_dir(&out).unwrap().count(), 8);
-        let a = f32s(&out.join(f0).join(format!("{}.npy", texts[0]))).1;
-        let b = f32s(
-            &fx.dir
-                .join(format!("q-{tag}-exact"))
-                .join(f0)
-                .join(format!("{}.npy", texts[0])),
-        )
-        .1;
-        let worst = a
-            .iter()
-            .zip(&b)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0f32, f32::max);
-        assert!(
-            worst <= tol,
-            "{tag}: --cameras and --view differ by {worst}"
-        );
+        let after = fx.dir.join(format!("q-after-{tag}"));
+        let other = fx.labels.iter().map(|(f, _)| f).find(|f| *f != f0).unwrap();
+        ok(&[
+            "query",
+            "--run",
+            s(run_dir),
+            "--view",
+            other,
+            f0,
+            "--text",
+            &texts[0],
+            "--format",
+            "npy",
+            "--out",
+            s(&after),
+        ]);
+        let want = std::fs::read(&alone).unwrap();
+        for d in [&out, &after] {
+            let got = std::fs::read(d.join(f0).join(format!("{}.npy", texts[0]))).unwrap();
+            assert!(got == want, "{tag}: {} differs from --view {f0}", d.display());
+        }
     }
     // --format npy writes no PNG.
     let out = fx.dir.join("q-npy");
@@ -782,4 +790,49 @@ fn clip_text_encoder_embeds_the_phrases() {
         assert_eq!(&got, want, "{t}");
     }
     assert_ne!(lib[0], lib[1]);
+}
+
+/// A view queried after another is bit-identical to the same view queried alone: the
+/// render, the head's output and every relevancy map, with the live decoders and with the
+/// baked PLY, in both modes (the query loop reuses the renderer between views).
+#[test]
+fn a_view_after_another_is_bit_identical_to_the_view_alone() {
+    let Some(fx) = fixture() else { return };
+    let (f0, cats) = &fx.labels[0];
+    let texts: Vec<String> = cats.iter().take(2).cloned().collect();
+    for run_dir in [&fx.run, &fx.baked] {
+        let cfg = gala_train::fit::read_run_config(run_dir).unwrap();
+        let (qm, table, negs) =
+            query_setup(run_dir, &TextSource::Model, &texts, Precision::F32).unwrap();
+        let m = qm.model().unwrap();
+        let cams = run_cameras(&cfg, None).unwrap();
+        let a = find_view(&cams, f0).unwrap();
+        let b = cams.iter().find(|c| c.name != a.name).unwrap();
+        let t: Vec<&[f32]> = texts.iter().map(|x| table.require(x).unwrap()).collect();
+        for mode in [Mode::Exact, Mode::Codebook] {
+            let ctx = gala_train::gpu::test_context().unwrap();
+            let mut r = RunRenderer::open(run_dir, ctx).unwrap();
+            let alone = query_view(&mut r, &m, a, &t, &negs, mode, cfg.background).unwrap();
+            let ctx = gala_train::gpu::test_context().unwrap();
+            let mut r = RunRenderer::open(run_dir, ctx).unwrap();
+            query_view(&mut r, &m, b, &t, &negs, mode, cfg.background).unwrap();
+            let after = query_view(&mut r, &m, a, &t, &negs, mode, cfg.background).unwrap();
+            let tag = format!("{} {mode:?}", run_dir.display());
+            let diff = |x: &[f32], y: &[f32]| {
+                x.iter()
+                    .zip(y)
+                    .filter(|(p, q)| p.to_bits() != q.to_bits())
+                    .count()
+            };
+            assert_eq!(diff(&alone.1.color, &after.1.color), 0, "{tag}: colour");
+            assert_eq!(
+                diff(&alone.1.features, &after.1.features),
+                0,
+                "{tag}: instance features"
+            );
+            for (i, (x, y)) in alone.0.iter().zip(&after.0).enumerate() {
+                assert_eq!(diff(x, y), 0, "{tag}: relevancy of {}", texts[i]);
+            }
+        }
+    }
 }

@@ -33,30 +33,87 @@ fn stem(name: &str) -> String {
 
 /// The scene cameras of a run at its training resolution (`images_scale`; intrinsics
 /// rescaled to the `images_N/` files when they exist, as training read them): `scene`
-/// overrides the scene path in its `config.json`. (Blender layout: the cameras of
-/// `transforms_train.json`.)
+/// overrides the scene path in its `config.json`. See [`scene_cameras`].
 pub fn run_cameras(cfg: &FitConfig, scene: Option<&Path>) -> Result<Vec<Camera>> {
-    let src = scene.unwrap_or(&cfg.scene);
-    let scale = cfg.images_scale.max(1);
-    Ok(crate::data::scene::load_views(src, scale, false)?
-        .into_iter()
-        .map(|v| {
-            if scale > 1 && v.image.is_none() {
-                v.camera.downscaled(scale)
-            } else {
-                v.camera
-            }
-        })
-        .collect())
+    scene_cameras(scene.unwrap_or(&cfg.scene), cfg.images_scale.max(1))
 }
 
-/// The camera of image `name`, given with or without its extension (or a folder).
-pub fn find_view<'a>(cams: &'a [Camera], name: &str) -> Result<&'a Camera> {
-    if let Some(c) = cams.iter().find(|c| c.name == name) {
-        return Ok(c);
+/// The Blender (NeRF-synthetic) splits beside `transforms_train.json`, in the order their
+/// cameras are listed.
+const BLENDER_SPLITS: [&str; 3] = ["train", "val", "test"];
+
+/// The cameras of the scene at `src` at downscale `scale` (1, 2, 4, 8), named by image
+/// stem. In the Blender layout (`transforms_train.json`) every split that is present —
+/// train, val and test, the evaluation split — is listed, each camera named
+/// `<split>/<stem>` (`test/r_0`), because the splits reuse stems; [`find_view`] takes
+/// such a name, with or without extension or `./`, or a stem that only one split has.
+pub fn scene_cameras(src: &Path, scale: u32) -> Result<Vec<Camera>> {
+    let load = |p: &Path| -> Result<Vec<Camera>> {
+        Ok(crate::data::scene::load_views(p, scale, false)?
+            .into_iter()
+            .map(|v| {
+                if scale > 1 && v.image.is_none() {
+                    v.camera.downscaled(scale)
+                } else {
+                    v.camera
+                }
+            })
+            .collect())
+    };
+    let train = match crate::data::cameras::locate(src)? {
+        crate::data::cameras::CameraSource::Transforms(f)
+            if f.file_name().is_some_and(|n| n == "transforms_train.json") =>
+        {
+            f
+        }
+        _ => return load(src),
+    };
+    let mut out = Vec::new();
+    for split in BLENDER_SPLITS {
+        let f = train.with_file_name(format!("transforms_{split}.json"));
+        if split != "train" && !crate::data::safe_io::present(&f)? {
+            continue;
+        }
+        out.extend(load(&f)?.into_iter().map(|c| Camera {
+            name: format!("{split}/{}", c.name),
+            ..c
+        }));
     }
+    Ok(out)
+}
+
+/// The camera of image `name`: its camera name (`frame_00001`, Blender `test/r_0`), with or
+/// without extension and leading `./`, or a stem that names exactly one camera (a folder
+/// in `name` must then be the camera's own, when the camera name has one).
+pub fn find_view<'a>(cams: &'a [Camera], name: &str) -> Result<&'a Camera> {
+    let bare = name.trim_start_matches("./");
+    let no_ext = Path::new(bare).with_extension("");
+    let no_ext = no_ext.to_string_lossy();
     let want = stem(name);
-    let hits: Vec<&Camera> = cams.iter().filter(|c| stem(&c.name) == want).collect();
+    let exact: Vec<&Camera> = cams
+        .iter()
+        .filter(|c| c.name == name || c.name == bare || c.name == no_ext)
+        .collect();
+    // A stem matches unless both names carry a folder and the folders differ (Blender's
+    // `test/r_1` is not `train/r_1`).
+    let folder = |n: &str| {
+        Path::new(n.trim_start_matches("./"))
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_default()
+    };
+    let asked = folder(name);
+    let hits = if exact.is_empty() {
+        cams.iter()
+            .filter(|c| {
+                let f = folder(&c.name);
+                stem(&c.name) == want
+                    && (f.as_os_str().is_empty() || asked.as_os_str().is_empty() || f == asked)
+            })
+            .collect()
+    } else {
+        exact
+    };
     match hits.as_slice() {
         [c] => Ok(c),
         [] => {
@@ -67,10 +124,14 @@ pub fn find_view<'a>(cams: &'a [Camera], name: &str) -> Result<&'a Camera> {
                 some.join(", ")
             )))
         }
-        _ => Err(Error::invalid(format!(
-            "{name:?} names {} views; give the full image name",
-            hits.len()
-        ))),
+        many => {
+            let names: Vec<&str> = many.iter().take(8).map(|c| c.name.as_str()).collect();
+            Err(Error::invalid(format!(
+                "{name:?} names {} views ({}); give one of those names",
+                many.len(),
+                names.join(", ")
+            )))
+        }
     }
 }
 
@@ -513,4 +574,72 @@ pub fn export_model(
         None => QueryModel::load(&path, precision, None)?,
     };
     Ok(m.bytes().to_vec())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A Blender-layout scene (train/val/test transforms, sizes in the JSON, no images).
+    fn blender(dir: &Path, splits: &[(&str, &[&str])]) {
+        std::fs::create_dir_all(dir).unwrap();
+        for (split, frames) in splits {
+            let frames: Vec<serde_json::Value> = frames
+                .iter()
+                .map(|f| {
+                    serde_json::json!({"file_path": format!("./{split}/{f}"),
+                        "transform_matrix": [[0,0,1,4],[1,0,0,0],[0,1,0,0],[0,0,0,1]]})
+                })
+                .collect();
+            let j = serde_json::json!({"camera_angle_x": 0.69, "w": 8, "h": 6, "frames": frames});
+            std::fs::write(dir.join(format!("transforms_{split}.json")), j.to_string()).unwrap();
+        }
+    }
+
+    /// `query --view` on a Blender scene finds the test and val views (the evaluation
+    /// split), not only the training ones: by `<split>/<stem>` with or without extension
+    /// and `./`, or by a stem only one split has; a stem several splits share is a
+    /// one-line error naming them.
+    #[test]
+    fn blender_views_of_every_split_are_found() {
+        let d = std::env::temp_dir().join(format!("gala-blender-views-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        blender(
+            &d,
+            &[
+                ("train", &["r_0", "r_1"]),
+                ("val", &["r_0"]),
+                ("test", &["r_0", "r_7"]),
+            ],
+        );
+        let cams = scene_cameras(&d, 1).unwrap();
+        let names: Vec<&str> = cams.iter().map(|c| c.name.as_str()).collect();
+        assert_eq!(names, ["train/r_0", "train/r_1", "val/r_0", "test/r_0", "test/r_7"]);
+        for (ask, want) in [
+            ("test/r_0", "test/r_0"),
+            ("test/r_0.png", "test/r_0"),
+            ("./test/r_0.png", "test/r_0"),
+            ("./val/r_0", "val/r_0"),
+            ("train/r_0", "train/r_0"),
+            ("r_7", "test/r_7"),
+            ("r_7.png", "test/r_7"),
+            ("r_1", "train/r_1"),
+        ] {
+            assert_eq!(find_view(&cams, ask).unwrap().name, want, "{ask}");
+        }
+        let e = find_view(&cams, "r_0").unwrap_err().to_string();
+        assert_eq!(e.lines().count(), 1);
+        assert!(
+            e.contains("3 views") && e.contains("test/r_0") && e.contains("val/r_0"),
+            "{e}"
+        );
+        assert!(find_view(&cams, "test/r_1").is_err());
+        // Without val/test files only the training split is listed.
+        let d2 = d.join("only-train");
+        blender(&d2, &[("train", &["r_0"])]);
+        let cams = scene_cameras(&d2, 1).unwrap();
+        assert_eq!(find_view(&cams, "r_0").unwrap().name, "train/r_0");
+        assert_eq!(cams.len(), 1);
+        std::fs::remove_dir_all(&d).unwrap();
+    }
 }
