@@ -700,6 +700,40 @@ impl<'a> Head<'a> {
         Ok(())
     }
 
+    /// The model's [`negative_scores`] of every item of `lang` (`[N, d_lang]`) into
+    /// `out[..N]`: computed once per query, then [`relevancy_map_with`] per phrase.
+    pub fn negative_scores(&self, lang: &[f32], out: &mut [f32]) -> R<()> {
+        if self.n_neg == 0 {
+            return Err(InferError::NoNegatives);
+        }
+        negative_scores(lang, self.d_lang, self.negatives(), out)
+    }
+
+    /// The [`negative_score`] of every code's language vector into `out[..N_c]` (once per
+    /// query; each phrase then needs [`Head::code_relevancy_with`]).
+    pub fn code_negative_scores(&self, out: &mut [f32]) -> R<()> {
+        need("code negative scores", self.n, out.len())?;
+        if self.n_neg == 0 {
+            return Err(InferError::NoNegatives);
+        }
+        for (k, o) in out[..self.n].iter_mut().enumerate() {
+            *o = negative_score(self.code_lang(k), self.negatives())?;
+        }
+        Ok(())
+    }
+
+    /// [`Head::code_relevancy`] given the codes' [`Head::code_negative_scores`] `negatives
+    /// [N_c]`: the same values.
+    pub fn code_relevancy_with(&self, text: &[f32], negatives: &[f32], out: &mut [f32]) -> R<()> {
+        check_text(self.d_lang, text)?;
+        need("code negative scores", self.n, negatives.len())?;
+        need("code relevancy", self.n, out.len())?;
+        for (k, o) in out[..self.n].iter_mut().enumerate() {
+            *o = relevancy_with(self.code_lang(k), text, negatives[k]);
+        }
+        Ok(())
+    }
+
     /// Relevancy of every code's language vector into `out[..N_c]`: codebook-mode queries
     /// then cost one table lookup per item ([`gather`]).
     pub fn code_relevancy(&self, text: &[f32], out: &mut [f32]) -> R<()> {
@@ -771,23 +805,81 @@ fn load_block(feats: Features<'_>, d: usize, b0: usize, nb: usize, x: &mut [f32]
 
 /// LERF relevancy: `min_j exp(τ·l·t) / (exp(τ·l·t) + exp(τ·l·n_j))` with τ = 10, computed
 /// stably as `sigmoid(τ·(l·t − max_j l·n_j))`. `negatives` is `[n_neg, d]` row-major.
+///
+/// The negatives' part `max_j l·n_j` does not depend on the phrase: a query with several
+/// phrases computes it once per item with [`negative_scores`] and scores each phrase with
+/// [`relevancy_with`] / [`relevancy_map_with`] (bit-identical to this function).
 pub fn relevancy(lang: &[f32], text: &[f32], negatives: &[f32]) -> R<f32> {
     let d = lang.len();
+    check_text(d, text)?;
+    let worst = negative_score(lang, negatives)?;
+    Ok(relevancy_with(lang, text, worst))
+}
+
+fn check_text(d: usize, text: &[f32]) -> R<()> {
     if text.len() != d {
         return Err(InferError::DimMismatch {
             expected: d,
             got: text.len(),
         });
     }
+    Ok(())
+}
+
+/// `max_j l·n_j` of one language vector `lang [d]` over `negatives [n_neg, d]`.
+pub fn negative_score(lang: &[f32], negatives: &[f32]) -> R<f32> {
+    let d = lang.len();
     if d == 0 || negatives.is_empty() || !negatives.len().is_multiple_of(d) {
         return Err(InferError::NoNegatives);
     }
-    let pos = dot(lang, text);
     let mut worst = f32::NEG_INFINITY;
     for n in negatives.chunks_exact(d) {
         worst = worst.max(dot(lang, n));
     }
-    Ok(1.0 / (1.0 + libm::expf(-RELEVANCY_TEMPERATURE * (pos - worst))))
+    Ok(worst)
+}
+
+/// [`negative_score`] of every item of `lang [N, d]` into `out[..N]` (caller-owned): the
+/// phrase-independent half of [`relevancy`], computed once per query.
+pub fn negative_scores(lang: &[f32], d: usize, negatives: &[f32], out: &mut [f32]) -> R<()> {
+    if d == 0 || !lang.len().is_multiple_of(d) {
+        return Err(InferError::DimMismatch {
+            expected: d,
+            got: lang.len(),
+        });
+    }
+    need("negative scores", lang.len() / d, out.len())?;
+    for (o, l) in out.iter_mut().zip(lang.chunks_exact(d)) {
+        *o = negative_score(l, negatives)?;
+    }
+    Ok(())
+}
+
+/// [`relevancy`] of `lang [d]` for the unit `text [d]` given its [`negative_score`]
+/// `negative`: `sigmoid(τ·(l·t − negative))`. The caller checks `text.len() == d`
+/// ([`relevancy_map_with`] does).
+pub fn relevancy_with(lang: &[f32], text: &[f32], negative: f32) -> f32 {
+    let pos = dot(lang, text);
+    1.0 / (1.0 + libm::expf(-RELEVANCY_TEMPERATURE * (pos - negative)))
+}
+
+/// [`relevancy`] of every item of `lang [N, d]` into `out[..N]`, with the items'
+/// [`negative_scores`] `negatives [N]` computed beforehand (once for all phrases).
+pub fn relevancy_map_with(lang: &[f32], text: &[f32], negatives: &[f32], out: &mut [f32]) -> R<()> {
+    let d = text.len();
+    if d == 0 || !lang.len().is_multiple_of(d) {
+        return Err(InferError::DimMismatch {
+            expected: d,
+            got: lang.len(),
+        });
+    }
+    let n = lang.len() / d;
+    need("negative scores", n, negatives.len())?;
+    need("relevancy", n, out.len())?;
+    for ((o, l), &w) in out.iter_mut().zip(lang.chunks_exact(d)).zip(negatives) {
+        *o = relevancy_with(l, text, w);
+    }
+    Ok(())
 }
 
 fn dot(a: &[f32], b: &[f32]) -> f32 {

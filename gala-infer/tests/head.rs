@@ -269,3 +269,69 @@ fn runs_in_a_small_stack() {
         .unwrap();
     assert!(handle.join().unwrap().is_finite());
 }
+
+/// The negatives' half of the relevancy computed once per query (`negative_scores`,
+/// `code_negative_scores`) gives bit-identical relevancy to the per-phrase entry points
+/// for every phrase, allocates nothing, and rejects short buffers.
+#[test]
+fn negatives_once_per_query_equal_per_phrase_relevancy() {
+    let o = random(5, 16, 24, &[32, 40], Precision::F32, false);
+    let layers = o.layers();
+    let m = o.model(&layers);
+    let sizes = Head::sizes(&m);
+    let mut ws = vec![0.0; sizes.workspace];
+    let mut scratch = vec![0.0; sizes.scratch];
+    let head = Head::new(&m, &mut ws, &mut scratch, Simd::detect()).unwrap();
+    assert!(!head.negatives().is_empty());
+    let n = 53;
+    let x = features(8, n, 16);
+    let r = run(&head, Mode::Exact, Features::F32(&x), n);
+    // Phrases: a few items' own vectors (high relevancy somewhere) and a code row.
+    let phrases: Vec<Vec<f32>> = [0usize, 17, 40]
+        .iter()
+        .map(|&i| r.lang[i * 40..][..40].to_vec())
+        .chain([head.code_lang(3).to_vec()])
+        .collect();
+    let (mut neg, mut old, mut new) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+    let (mut cneg, mut cold, mut cnew) = (vec![0.0; 24], vec![0.0; 24], vec![0.0; 24]);
+    let before = allocs();
+    head.negative_scores(&r.lang, &mut neg).unwrap();
+    head.code_negative_scores(&mut cneg).unwrap();
+    let mut same = true;
+    for t in &phrases {
+        head.relevancy_map(&r.lang, t, &mut old).unwrap();
+        gala_infer::relevancy_map_with(&r.lang, t, &neg, &mut new).unwrap();
+        head.code_relevancy(t, &mut cold).unwrap();
+        head.code_relevancy_with(t, &cneg, &mut cnew).unwrap();
+        same &= old.iter().zip(&new).all(|(a, b)| a.to_bits() == b.to_bits());
+        same &= cold.iter().zip(&cnew).all(|(a, b)| a.to_bits() == b.to_bits());
+    }
+    assert_eq!(allocs(), before, "allocations in the relevancy path");
+    assert!(same, "per-query negatives changed a relevancy value");
+    // The values are not trivial: they spread over (0, 1).
+    let (lo, hi) = old.iter().fold((1f32, 0f32), |(a, b), &v| (a.min(v), b.max(v)));
+    assert!(lo < 0.4 && hi > 0.6, "{lo} {hi}");
+    let free = gala_infer::negative_scores(&r.lang, 40, head.negatives(), &mut new);
+    assert!(free.is_ok() && new == neg);
+    use gala_infer::InferError;
+    assert!(matches!(
+        head.negative_scores(&r.lang, &mut neg[..n - 1]),
+        Err(InferError::BufferTooSmall { .. })
+    ));
+    assert!(matches!(
+        gala_infer::relevancy_map_with(&r.lang, &phrases[0], &neg[..3], &mut new),
+        Err(InferError::BufferTooSmall { .. })
+    ));
+    assert!(matches!(
+        gala_infer::relevancy_map_with(&r.lang[..41], &phrases[0], &neg, &mut new),
+        Err(InferError::DimMismatch { .. })
+    ));
+    assert!(matches!(
+        head.code_relevancy_with(&phrases[0][..39], &cneg, &mut cnew),
+        Err(InferError::DimMismatch { .. })
+    ));
+    assert!(matches!(
+        gala_infer::negative_scores(&r.lang, 40, &[], &mut new),
+        Err(InferError::NoNegatives)
+    ));
+}

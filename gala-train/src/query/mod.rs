@@ -310,16 +310,68 @@ pub fn relevancy(r: &EvalResult, text: &[f32], negatives: &[f32]) -> Result<Vec<
 /// [`relevancy`] of a result computed in `mode`. In codebook mode every item's language
 /// vector is the `code_lang` row of its code, so each code in use is scored once and the
 /// scores gathered: the same values as [`relevancy`], `N_c` relevancy passes instead of
-/// one per item (items without a valid code are scored one by one).
+/// one per item (items without a valid code are scored one by one). For several phrases
+/// use [`relevancy_maps`], which shares the negatives' half between them.
 pub fn relevancy_in(
     mode: Mode,
     r: &EvalResult,
     text: &[f32],
     negatives: &[f32],
 ) -> Result<Vec<f32>> {
+    let neg = negative_scores(mode, r, negatives)?;
+    relevancy_given(mode, r, text, &neg)
+}
+
+/// The relevancy maps of `texts` (each `[d_lang]`, unit) over `r`, in text order: the
+/// negatives' half (`max_j l·n_j`, [`gala_infer::negative_score`]) is computed once per
+/// item (per code in codebook mode) and shared by every phrase. Equal to
+/// [`relevancy_in`] per phrase, bit for bit.
+pub fn relevancy_maps(
+    mode: Mode,
+    r: &EvalResult,
+    texts: &[&[f32]],
+    negatives: &[f32],
+) -> Result<Vec<Vec<f32>>> {
+    let neg = negative_scores(mode, r, negatives)?;
+    texts
+        .iter()
+        .map(|t| relevancy_given(mode, r, t, &neg))
+        .collect()
+}
+
+fn infer_error(e: gala_infer::InferError) -> Error {
+    Error::invalid(e.to_string())
+}
+
+/// `max_j l·n_j` of every item of `r` (`[items]`) against `negatives [n, d_lang]`: the
+/// phrase-independent half of the relevancy. Codebook mode scores each code in use once.
+pub fn negative_scores(mode: Mode, r: &EvalResult, negatives: &[f32]) -> Result<Vec<f32>> {
+    let dl = r.d_lang;
+    let one = |l: &[f32]| gala_infer::negative_score(l, negatives).map_err(infer_error);
     if mode != Mode::Codebook {
-        return relevancy(r, text, negatives);
+        let mut out = vec![0f32; r.lang.len() / dl.max(1)];
+        out.par_iter_mut()
+            .zip(r.lang.par_chunks(dl))
+            .try_for_each(|(o, l)| one(l).map(|v| *o = v))?;
+        return Ok(out);
     }
+    let mut per_code: Vec<Option<f32>> = vec![None; r.n_codes];
+    let mut out = Vec::with_capacity(r.codes.len());
+    for (i, &c) in r.codes.iter().enumerate() {
+        let l = &r.lang[i * dl..(i + 1) * dl];
+        let v = match per_code.get_mut(c as usize) {
+            Some(Some(v)) => *v,
+            Some(slot) => *slot.insert(one(l)?),
+            None => one(l)?,
+        };
+        out.push(v);
+    }
+    Ok(out)
+}
+
+/// The relevancy of every item of `r` for the unit `text`, given the items'
+/// [`negative_scores`] `neg` (`[items]`); codebook mode scores each code once.
+pub fn relevancy_given(mode: Mode, r: &EvalResult, text: &[f32], neg: &[f32]) -> Result<Vec<f32>> {
     let dl = r.d_lang;
     if text.len() != dl {
         return Err(Error::invalid(format!(
@@ -327,26 +379,31 @@ pub fn relevancy_in(
             text.len()
         )));
     }
-    let score = |i: usize| {
-        gala_infer::relevancy(&r.lang[i * dl..(i + 1) * dl], text, negatives)
-            .map_err(|e| Error::invalid(e.to_string()))
-    };
-    let mut per_code: Vec<Option<f32>> = vec![None; r.n_codes];
-    let mut out = Vec::with_capacity(r.codes.len());
-    for (i, &c) in r.codes.iter().enumerate() {
-        let c = c as usize;
-        let v = match per_code.get(c) {
-            Some(Some(v)) => *v,
-            Some(None) => {
-                let v = score(i)?;
-                per_code[c] = Some(v);
-                v
-            }
-            None => score(i)?,
-        };
-        out.push(v);
+    let n = r.lang.len() / dl.max(1);
+    if neg.len() != n {
+        return Err(Error::invalid(format!(
+            "{} negative scores for {n} items",
+            neg.len()
+        )));
     }
-    Ok(out)
+    let one = |i: usize| gala_infer::relevancy_with(&r.lang[i * dl..(i + 1) * dl], text, neg[i]);
+    if mode != Mode::Codebook {
+        let mut out = vec![0f32; n];
+        out.par_iter_mut()
+            .enumerate()
+            .for_each(|(i, o)| *o = one(i));
+        return Ok(out);
+    }
+    let mut per_code: Vec<Option<f32>> = vec![None; r.n_codes];
+    Ok(r.codes
+        .iter()
+        .enumerate()
+        .map(|(i, &c)| match per_code.get_mut(c as usize) {
+            Some(Some(v)) => *v,
+            Some(slot) => *slot.insert(one(i)),
+            None => one(i),
+        })
+        .collect())
 }
 
 /// Parses a mode name: `exact` or `codebook`.
@@ -388,6 +445,15 @@ mod tests {
             let a = relevancy(&r, &text.vectors, &negs.vectors).unwrap();
             let b = relevancy_in(mode, &r, &text.vectors, &negs.vectors).unwrap();
             assert_eq!(a, b);
+            // Several phrases at once (negatives shared): the same bits per phrase.
+            let other = random_vectors(9, &["chair"], 24);
+            let texts = [&text.vectors[..], &other.vectors[..]];
+            let maps = relevancy_maps(mode, &r, &texts, &negs.vectors).unwrap();
+            for (t, got) in texts.iter().zip(&maps) {
+                let want = relevancy(&r, t, &negs.vectors).unwrap();
+                assert!(want.iter().zip(got).all(|(x, y)| x.to_bits() == y.to_bits()));
+            }
+            assert_ne!(maps[0], maps[1]);
             assert_eq!(a.len(), 120);
         }
         assert!(eval_map(&m, &feats[..100], 12, 10, Mode::Exact).is_err());

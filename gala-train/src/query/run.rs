@@ -11,7 +11,7 @@ use gala_infer::Mode;
 
 use super::renderer::RunRenderer;
 use super::select::{gaussian_relevancy, select, write_selection};
-use super::{eval_map, negatives_for, relevancy_in, QueryModel, TextTable};
+use super::{eval_map, negatives_for, relevancy_maps, QueryModel, TextTable};
 use crate::data::embeddings::Embeddings;
 use crate::data::lerf::LabelFrame;
 use crate::data::names::path_inside;
@@ -266,10 +266,7 @@ pub fn query_view(
     let img = renderer.render(cam, background)?;
     let t1 = Instant::now();
     let r = eval_map(m, &img.features, cam.width, cam.height, mode)?;
-    let maps = texts
-        .iter()
-        .map(|t| relevancy_in(mode, &r, t, negatives))
-        .collect::<Result<Vec<_>>>()?;
+    let maps = relevancy_maps(mode, &r, texts, negatives)?;
     let t2 = Instant::now();
     let timing = ViewTiming {
         view: stem(&cam.name),
@@ -428,8 +425,10 @@ pub fn label_relevancy(
         let cam = camera_at(cam, f.info.width, f.info.height);
         let img = render(&cam)?;
         let r = eval_map(m, &img.features, cam.width, cam.height, mode)?;
-        for cat in f.categories() {
-            let rel = relevancy_in(mode, &r, table.require(&cat)?, negatives)?;
+        let cats = f.categories();
+        let texts: Vec<&[f32]> = cats.iter().map(|c| table.require(c)).collect::<Result<_>>()?;
+        let rels = relevancy_maps(mode, &r, &texts, negatives)?;
+        for (cat, rel) in cats.into_iter().zip(rels) {
             maps.push((frame.clone(), cat, rel, cam.width, cam.height));
         }
     }

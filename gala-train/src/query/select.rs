@@ -7,7 +7,7 @@ use std::path::Path;
 use gala_formats::Model;
 use gala_infer::Mode;
 
-use super::{eval_gaussians, relevancy_in, TextTable};
+use super::{eval_gaussians, negative_scores, relevancy_given, relevancy_maps, TextTable};
 use crate::data::lerf::LabelFrame;
 use crate::eval::knn::KdTree;
 use crate::eval::lerf_ovs_3d as l3;
@@ -36,10 +36,7 @@ pub fn gaussian_relevancy(
         .map(|p| table.require(p))
         .collect::<Result<_>>()?;
     let r = eval_gaussians(m, g, mode)?;
-    texts
-        .iter()
-        .map(|t| relevancy_in(mode, &r, t, negatives))
-        .collect()
+    relevancy_maps(mode, &r, &texts, negatives)
 }
 
 /// The GPU rasterizer as the protocol's alpha renderer (uploads each subset).
@@ -63,8 +60,11 @@ pub fn evaluate_3d(
     mode: Mode,
 ) -> Result<l3::Metrics3d> {
     let r = eval_gaussians(m, g, mode)?;
-    let scores =
-        |cat: &str| -> Result<Vec<f32>> { relevancy_in(mode, &r, table.require(cat)?, negatives) };
+    // The negatives' half of the relevancy once for every category.
+    let neg = negative_scores(mode, &r, negatives)?;
+    let scores = |cat: &str| -> Result<Vec<f32>> {
+        relevancy_given(mode, &r, table.require(cat)?, &neg)
+    };
     let gpu = std::cell::RefCell::new(gpu);
     let render = |sub: &Gaussians, cam: &Camera| -> Result<Vec<f32>> {
         gpu_alpha(&mut gpu.borrow_mut(), sub, cam)
