@@ -315,3 +315,74 @@ fn default_scene_is_consistent() {
         .contains("LERF-OVS"));
     let _ = std::fs::remove_dir_all(dir);
 }
+
+/// The Blender-layout scene reads back as a Blender scene with no SfM points, its cameras
+/// look at the table (the target projects to the image centre, which is opaque), and the
+/// transparent background is composited over `--background` (white minus black is
+/// `1 - alpha`: 1 on the sky, 0 on the table).
+#[test]
+fn blender_layout_reads_back_with_alpha_over_the_background() {
+    use gala_train::data::dataset::{load_dataset, DatasetOptions, SceneKind};
+    use gala_train::synth::blender::generate_blender;
+    let dir = tmp("blender");
+    let cfg = SynthConfig {
+        seed: 3,
+        width: 48,
+        height: 40,
+        views: 6,
+        ..SynthConfig::default()
+    };
+    let summary = generate_blender(&cfg, &dir).unwrap();
+    assert_eq!((summary.train, summary.test), (6, 2));
+    let again = tmp("blender-again");
+    generate_blender(&cfg, &again).unwrap();
+    assert_eq!(files(&dir), files(&again), "same seed, same bytes");
+    let load = |background| {
+        let opts = DatasetOptions {
+            background,
+            ..DatasetOptions::default()
+        };
+        load_dataset(&dir, &opts).unwrap()
+    };
+    let (white, black) = (load([1.0; 3]), load([0.0; 3]));
+    assert_eq!(white.kind, SceneKind::Blender);
+    assert!(white.points.is_empty());
+    assert_eq!((white.train.len(), white.test.len()), (6, 2));
+    let target = glam::Vec3::new(0.0, 0.0, 0.5);
+    for (w, b) in white
+        .train
+        .iter()
+        .chain(&white.test)
+        .zip(black.train.iter().chain(&black.test))
+    {
+        let c = &w.camera;
+        let p = c.world_to_camera.transform_point3(target);
+        assert!(p.z > 1.5, "{}: target {p} is not in front", w.name);
+        let (u, v) = (c.fx * p.x / p.z + c.cx, c.fy * p.y / p.z + c.cy);
+        assert!(
+            (u - c.width as f32 / 2.0).abs() < 0.5 && (v - c.height as f32 / 2.0).abs() < 0.5,
+            "{}: target at ({u}, {v})",
+            w.name
+        );
+        let one_minus_alpha: Vec<f32> = w.rgb.iter().zip(&b.rgb).map(|(x, y)| x - y).collect();
+        let centre = (c.height as usize / 2 * c.width as usize + c.width as usize / 2) * 3;
+        assert!(
+            one_minus_alpha[centre..centre + 3]
+                .iter()
+                .all(|d| d.abs() < 1e-6),
+            "{}: centre is not opaque",
+            w.name
+        );
+        let sky = one_minus_alpha
+            .iter()
+            .filter(|d| (**d - 1.0).abs() < 1e-6)
+            .count();
+        assert!(
+            sky * 10 > one_minus_alpha.len(),
+            "{}: only {sky} background samples",
+            w.name
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&again);
+}

@@ -25,6 +25,20 @@ pub struct Args {
     /// Also write the COLMAP model as text.
     #[arg(long)]
     pub text: bool,
+    /// `colmap`: the room with SfM points, language features and labels; `blender`: the
+    /// table and its objects in the NeRF-synthetic layout (RGBA, transforms_*.json, no
+    /// points, no features; `--views` training views and a third as many test views).
+    #[arg(long, value_enum, default_value_t = Layout::Colmap)]
+    pub layout: Layout,
+}
+
+/// Scene layout written by `synth`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Layout {
+    /// COLMAP model + LangSplat features + LERF labels (the default).
+    Colmap,
+    /// NeRF-synthetic ("Blender") layout.
+    Blender,
 }
 
 /// Runs `gala-train synth`.
@@ -37,6 +51,17 @@ pub fn run(a: Args) -> crate::Result<()> {
         text: a.text,
         ..Default::default()
     };
+    if a.layout == Layout::Blender {
+        let s = crate::synth::blender::generate_blender(&cfg, &a.out)?;
+        println!(
+            "wrote {}: Blender layout, {} training and {} test views of {} objects",
+            a.out.display(),
+            s.train,
+            s.test,
+            s.objects
+        );
+        return Ok(());
+    }
     let s = generate(&cfg, &a.out, true)?;
     println!(
         "wrote {}: {} views, {} objects ({}), {} SfM points, {} labelled frames",

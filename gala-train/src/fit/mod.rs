@@ -430,7 +430,13 @@ pub fn initial_anchors(
     let behind = (s.background_anchors as f64 * data.points.len() as f64) as usize;
     if behind > 0 {
         let train_cams: Vec<crate::Camera> = data.train.iter().map(|v| v.camera.clone()).collect();
-        let bg = background_points(&train_cams, &data.points, behind, seed ^ 0xbac6);
+        let bg = background_points(
+            &train_cams,
+            &data.points,
+            behind,
+            s.background_depth,
+            seed ^ 0xbac6,
+        );
         obs.note(&format!(
             "{} background points behind the SfM content, on rays through image regions without points",
             bg.len()

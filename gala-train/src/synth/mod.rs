@@ -9,6 +9,7 @@
 
 /// The project-wide RNG (re-exported here for older paths).
 pub use crate::rng;
+pub mod blender;
 pub mod sam;
 pub mod scene;
 

@@ -282,6 +282,12 @@ impl Shape {
 impl Scene {
     /// Nearest hit of a unit-direction ray, room included.
     pub fn cast(&self, o: Vec3, d: Vec3) -> Option<Hit> {
+        let best = self.cast_objects(o, d);
+        self.room_hit(o, d, best)
+    }
+
+    /// Nearest hit of a unit-direction ray on the objects alone (no room).
+    pub fn cast_objects(&self, o: Vec3, d: Vec3) -> Option<Hit> {
         let mut best: Option<Hit> = None;
         for (i, ob) in self.objects.iter().enumerate() {
             if let Some((t, n, part)) = ob.shape.hit(o, d) {
@@ -295,7 +301,11 @@ impl Scene {
                 }
             }
         }
-        // Room interior: the exit point of the room box.
+        best
+    }
+
+    /// `best`, or the room box's exit point where that is nearer.
+    fn room_hit(&self, o: Vec3, d: Vec3, mut best: Option<Hit>) -> Option<Hit> {
         let mut t_room = f32::INFINITY;
         let mut room_n = Vec3::ZERO;
         let mut room_id = 0;

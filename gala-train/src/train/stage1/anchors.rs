@@ -191,20 +191,86 @@ pub fn init_anchors(
 /// Cells per image side of the coverage grid [`background_points`] draws rays from.
 pub const COVERAGE_GRID: u32 = 32;
 
+/// How [`background_points`] picks the depth of a point on its ray.
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum BackgroundDepth {
+    /// Where the ray leaves one sphere shared by every camera ([`BackgroundShell`]): the
+    /// views' background points form one consistent surface, so a novel view sees them
+    /// where its neighbours put them (an environment sphere, as far surfaces behave).
+    Shell,
+    /// Camera-space depth log-uniform in `[d₉₀, 4·d₉₀]` per camera: a slab of points at
+    /// independent depths (the first version; novel views see its layers' parallax as haze).
+    Slab,
+}
+
+/// The sphere of [`BackgroundDepth::Shell`]: centred at the SfM points' per-axis median,
+/// radius twice the cameras' median distance from it, raised to 1.1× the farthest camera
+/// so every camera is inside and each ray leaves the sphere exactly once.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BackgroundShell {
+    /// Centre, world units.
+    pub centre: glam::Vec3,
+    /// Radius, world units.
+    pub radius: f32,
+}
+
+impl BackgroundShell {
+    /// The shell for `cams` around `points` (`None` without finite points or cameras).
+    pub fn fit(cams: &[crate::Camera], points: &[[f32; 3]]) -> Option<BackgroundShell> {
+        let median = |axis: usize| {
+            let mut v: Vec<f32> = points
+                .iter()
+                .map(|p| p[axis])
+                .filter(|x| x.is_finite())
+                .collect();
+            if v.is_empty() {
+                return None;
+            }
+            let m = v.len() / 2;
+            Some(*v.select_nth_unstable_by(m, f32::total_cmp).1)
+        };
+        let centre = glam::Vec3::new(median(0)?, median(1)?, median(2)?);
+        let mut dist: Vec<f32> = cams
+            .iter()
+            .map(|c| (c.world_to_camera.inverse().w_axis.truncate() - centre).length())
+            .filter(|d| d.is_finite())
+            .collect();
+        if dist.is_empty() {
+            return None;
+        }
+        dist.sort_by(f32::total_cmp);
+        let radius = (2.0 * dist[dist.len() / 2]).max(1.1 * dist[dist.len() - 1]);
+        (radius > 0.0).then_some(BackgroundShell { centre, radius })
+    }
+
+    /// Distance along the unit direction `dir` from `origin` (inside the sphere) to where
+    /// the ray leaves it.
+    pub fn exit_distance(&self, origin: glam::Vec3, dir: glam::Vec3) -> f32 {
+        let oc = origin - self.centre;
+        let b = dir.dot(oc);
+        let c = oc.length_squared() - self.radius * self.radius;
+        -b + (b * b - c).max(0.0).sqrt()
+    }
+}
+
 /// Points behind the scene's SfM content along the training cameras' rays through image
 /// regions SfM left empty (distant lawn, sky, textureless walls and tables): each image is
 /// split into a [`COVERAGE_GRID`]² grid, a cell no point projects into is *empty*; `n`
 /// (the count for views that are all empty) is scaled by the empty fraction of all cells,
 /// and each point lies on the ray of a uniformly drawn pixel of a uniformly drawn empty
-/// cell (over all cameras), at a camera-space depth log-uniform in `[d₉₀, 4·d₉₀]`
-/// where `d₉₀` is the 90th percentile depth of the points that camera sees. Behind the
-/// content they cannot occlude it in a training view, unlike random points in the cameras'
-/// bounds (which become floaters); a scene SfM covers gets none, and anchors no view needs
-/// are pruned by Scaffold-GS's opacity rule.
+/// cell (over all cameras), at the depth `depth` picks — never nearer than `d₉₀`, the 90th
+/// percentile depth of the points that camera sees. Behind the content they cannot occlude
+/// it in a training view, unlike random points in the cameras' bounds (which become
+/// floaters); a scene SfM covers gets none, and anchors no view needs are pruned by
+/// Scaffold-GS's opacity rule.
 pub fn background_points(
     cams: &[crate::Camera],
     points: &[[f32; 3]],
     n: usize,
+    depth: BackgroundDepth,
     seed: u64,
 ) -> Vec<[f32; 3]> {
     use glam::Vec3;
@@ -260,15 +326,27 @@ pub fn background_points(
         .iter()
         .map(|(c, _, _)| c.world_to_camera.inverse())
         .collect();
+    let shell = match depth {
+        BackgroundDepth::Shell => BackgroundShell::fit(cams, points),
+        BackgroundDepth::Slab => None,
+    };
     let mut rng = Rng::fork(seed, 0xbac6_9a0d);
     (0..n)
         .filter_map(|_| {
             let (i, (x0, y0, x1, y1)) = cells[rng.below(cells.len())];
             let (c, d90, _) = &per_cam[i];
             let (u, v) = (rng.range(x0, x1), rng.range(y0, y1));
-            let z = d90 * (rng.f32() * 4f32.ln()).exp();
-            let q = Vec3::new((u - c.cx) / c.fx * z, (v - c.cy) / c.fy * z, z);
-            let p = to_world[i].transform_point3(q);
+            // Camera-space ray with z = 1.
+            let ray = Vec3::new((u - c.cx) / c.fx, (v - c.cy) / c.fy, 1.0);
+            let z = match &shell {
+                Some(sh) => {
+                    let origin = to_world[i].w_axis.truncate();
+                    let dir = to_world[i].transform_vector3(ray).normalize();
+                    (sh.exit_distance(origin, dir) / ray.length()).max(*d90)
+                }
+                None => d90 * (rng.f32() * 4f32.ln()).exp(),
+            };
+            let p = to_world[i].transform_point3(ray * z);
             p.is_finite().then(|| p.to_array())
         })
         .collect()
@@ -312,9 +390,12 @@ mod tests {
                 ]
             })
             .collect();
-        let bg = background_points(&cams, &points, 600, 7);
+        let bg = background_points(&cams, &points, 600, BackgroundDepth::Slab, 7);
         assert!(bg.len() > 150 && bg.len() < 600, "{} points", bg.len());
-        assert_eq!(bg, background_points(&cams, &points, 600, 7));
+        assert_eq!(
+            bg,
+            background_points(&cams, &points, 600, BackgroundDepth::Slab, 7)
+        );
         let d90 = |c: &crate::Camera| {
             let mut d: Vec<f32> = points
                 .iter()
@@ -340,7 +421,7 @@ mod tests {
             });
             assert!(ok, "{p:?} is not behind the content of any camera");
         }
-        assert!(background_points(&[], &points, 10, 1).is_empty());
+        assert!(background_points(&[], &points, 10, BackgroundDepth::Slab, 1).is_empty());
         // Rays only through cells no point projects into: the slab covers x ≥ −0.5/2.5·60
         // px left of the centre at most, so camera a's left border columns are empty...
         let left = bg
@@ -358,6 +439,77 @@ mod tests {
                 [(u - 32.0) / 60.0 * z, (v - 24.0) / 60.0 * z, z]
             })
             .collect();
-        assert!(background_points(&cams[..1], &dense, 50, 1).is_empty());
+        assert!(background_points(&cams[..1], &dense, 50, BackgroundDepth::Shell, 1).is_empty());
+    }
+
+    /// Shell mode: every point is where its camera's ray leaves the shared sphere (or at
+    /// that camera's d₉₀ where the sphere is nearer), behind the content and in the image.
+    #[test]
+    fn shell_points_lie_on_one_sphere_behind_the_content() {
+        let cams = [
+            camera("a", Vec3::ZERO),
+            camera("b", Vec3::new(0.5, 0.0, 0.0)),
+            camera("c", Vec3::new(0.0, 0.3, -0.5)),
+        ];
+        let mut rng = Rng::new(5);
+        let points: Vec<[f32; 3]> = (0..400)
+            .map(|_| {
+                [
+                    rng.range(-0.2, 0.6),
+                    rng.range(-0.3, 0.3),
+                    rng.range(1.5, 2.0),
+                ]
+            })
+            .collect();
+        let sh = BackgroundShell::fit(&cams, &points).unwrap();
+        // Median of the points ≈ (0.2, 0, 1.75); camera distances ≈ 1.76, 1.78, 2.27.
+        assert!(
+            (sh.centre - Vec3::new(0.2, 0.0, 1.75)).length() < 0.08,
+            "{:?}",
+            sh.centre
+        );
+        let mut d: Vec<f32> = cams
+            .iter()
+            .map(|c| (c.world_to_camera.inverse().w_axis.truncate() - sh.centre).length())
+            .collect();
+        d.sort_by(f32::total_cmp);
+        let want = (2.0 * d[1]).max(1.1 * d[2]);
+        assert!(
+            (sh.radius - want).abs() < 1e-5,
+            "{} vs {want} ({d:?})",
+            sh.radius
+        );
+        let bg = background_points(&cams, &points, 900, BackgroundDepth::Shell, 3);
+        assert!(bg.len() > 100, "{}", bg.len());
+        let mut on_sphere = 0;
+        for p in &bg {
+            let p = Vec3::from(*p);
+            let r = (p - sh.centre).length();
+            let on = (r - sh.radius).abs() <= 1e-4 * sh.radius;
+            on_sphere += on as usize;
+            let seen = cams.iter().any(|c| {
+                let q = c.world_to_camera.transform_point3(p);
+                let (u, v) = (c.fx * q.x / q.z + c.cx, c.fy * q.y / q.z + c.cy);
+                q.z >= 1.9 && (0.0..64.0).contains(&u) && (0.0..48.0).contains(&v)
+            });
+            assert!(
+                seen,
+                "{p:?} is not behind the content (depth ≥ d₉₀ ≈ 1.95) of any camera"
+            );
+            assert!(
+                on || r < sh.radius,
+                "{p:?}: off the sphere only when pulled nearer"
+            );
+        }
+        assert!(
+            on_sphere * 10 >= bg.len() * 9,
+            "{on_sphere} of {} on the sphere",
+            bg.len()
+        );
+        assert_eq!(
+            bg,
+            background_points(&cams, &points, 900, BackgroundDepth::Shell, 3)
+        );
+        assert!(BackgroundShell::fit(&cams, &[]).is_none());
     }
 }

@@ -2,6 +2,7 @@
 //! `RUN/config.json` (serde) and the trainer's input. Defaults are Scaffold-GS's (30k
 //! iterations) with GALA's choices (K = 3, 16-d features, λ_ins = 0.001).
 
+use super::anchors::BackgroundDepth;
 use super::densify::DensifyParams;
 
 /// Stage-1 (Scaffold-GS + instance field) settings.
@@ -22,6 +23,10 @@ pub struct Stage1Config {
     /// empty fraction of the views (`anchors::background_points`; 0 = off).
     #[arg(long, default_value_t = 2.0)]
     pub background_anchors: f32,
+    /// Depth of the background anchors on their rays (`shell`: one sphere around the scene
+    /// shared by every view; `slab`: per-camera random depths in [d₉₀, 4·d₉₀]).
+    #[arg(long, value_enum, default_value_t = BackgroundDepth::Slab)]
+    pub background_depth: BackgroundDepth,
     /// Neural Gaussians per anchor K.
     #[arg(long = "offsets", default_value_t = 3)]
     pub k: usize,
@@ -144,6 +149,7 @@ impl Default for Stage1Config {
             voxel: None,
             random_anchors: 0.0,
             background_anchors: 2.0,
+            background_depth: BackgroundDepth::Slab,
             k: 3,
             feat_dim: 16,
             seg_dim: 16,

@@ -474,7 +474,11 @@ mod tests {
         };
         let (a, b) = (run(1), run(3));
         assert_eq!(a.losses, b.losses);
-        assert!(a.params.iter().zip(&b.params).all(|(x, y)| x.to_bits() == y.to_bits()));
+        assert!(a
+            .params
+            .iter()
+            .zip(&b.params)
+            .all(|(x, y)| x.to_bits() == y.to_bits()));
         assert_eq!(a.usage, b.usage);
     }
 
