@@ -373,6 +373,11 @@ fn blender_layout_reads_back_with_alpha_over_the_background() {
             "{}: centre is not opaque",
             w.name
         );
+        let alpha = w.alpha.as_ref().expect("RGBA views keep their alpha");
+        for (k, a) in alpha.iter().enumerate() {
+            let d = one_minus_alpha[3 * k];
+            assert!((1.0 - a - d).abs() < 1e-5, "{}: alpha {a} at {k}", w.name);
+        }
         let sky = one_minus_alpha
             .iter()
             .filter(|d| (**d - 1.0).abs() < 1e-6)

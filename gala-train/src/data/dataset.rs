@@ -137,6 +137,10 @@ pub struct View {
     pub valid: Option<Vec<f32>>,
     /// `[H][W]` LangSplat level-3 mask ids, −1 = none, resized nearest to `H×W`.
     pub sam: Option<Vec<i32>>,
+    /// `[H][W]` the file's alpha in `[0, 1]` at the loaded resolution (box-averaged like
+    /// `rgb`); `None` without an alpha channel, and for distorted cameras (undistortion
+    /// resamples colour only).
+    pub alpha: Option<Vec<f32>>,
     /// The image file the pixels came from.
     pub image_path: PathBuf,
     /// The distortion that was removed (zero for pinhole cameras).
@@ -431,18 +435,19 @@ fn size_error(p: &Path, got: (u32, u32), want: String) -> Error {
 
 fn load_view(f: &Frame, opts: &DatasetOptions, features_dir: &Path) -> Result<View> {
     let s = opts.images_scale;
-    let composite = |img: super::images::Image| -> Vec<f32> {
+    let composite = |img: super::images::Image| -> (Vec<f32>, Option<Vec<f32>>) {
         let mut rgb = img.rgb;
-        if let Some(a) = img.alpha {
-            for (px, &a) in rgb.chunks_exact_mut(3).zip(&a) {
+        if let Some(a) = &img.alpha {
+            for (px, &a) in rgb.chunks_exact_mut(3).zip(a) {
                 for (v, bg) in px.iter_mut().zip(opts.background) {
                     *v = *v * a + bg * (1.0 - a);
                 }
             }
         }
-        rgb
+        let alpha = img.alpha.filter(|_| f.distortion.is_identity());
+        (rgb, alpha)
     };
-    let (camera, rgb, valid, image_path) = if let Some(p) = &f.scaled {
+    let (camera, rgb, valid, alpha, image_path) = if let Some(p) = &f.scaled {
         let img = read_image(p)?;
         let (w, h) = (img.width, img.height);
         let c = &f.camera;
@@ -470,9 +475,9 @@ fn load_view(f: &Frame, opts: &DatasetOptions, features_dir: &Path) -> Result<Vi
             cy: c.cy * sy,
             ..c.clone()
         };
-        let rgb = composite(img);
+        let (rgb, alpha) = composite(img);
         let (rgb, valid) = undistort(&cam, &f.distortion, rgb);
-        (cam, rgb, valid, p.clone())
+        (cam, rgb, valid, alpha, p.clone())
     } else {
         let p = f.full.as_ref().ok_or_else(|| Error::invalid("no image"))?;
         let img = read_image(p)?;
@@ -484,11 +489,12 @@ fn load_view(f: &Frame, opts: &DatasetOptions, features_dir: &Path) -> Result<Vi
                 format!("{}×{}", c.width, c.height),
             ));
         }
-        let rgb = composite(img);
+        let (rgb, alpha) = composite(img);
         let (rgb, valid) = undistort(c, &f.distortion, rgb);
         if s > 1 {
             let (w, h) = (c.width as usize, c.height as usize);
             let (rgb, ow, oh) = downscale_area(&rgb, w, h, 3, s as usize);
+            let alpha = alpha.map(|a| downscale_area(&a, w, h, 1, s as usize).0);
             let valid = valid.map(|v| downscale_min(&v, w, h, s as usize));
             let sf = s as f32;
             let cam = Camera {
@@ -500,9 +506,9 @@ fn load_view(f: &Frame, opts: &DatasetOptions, features_dir: &Path) -> Result<Vi
                 cy: c.cy / sf,
                 ..c.clone()
             };
-            (cam, rgb, valid, p.clone())
+            (cam, rgb, valid, alpha, p.clone())
         } else {
-            (c.clone(), rgb, valid, p.clone())
+            (c.clone(), rgb, valid, alpha, p.clone())
         }
     };
     let name = camera.name.clone();
@@ -524,6 +530,7 @@ fn load_view(f: &Frame, opts: &DatasetOptions, features_dir: &Path) -> Result<Vi
         rgb,
         valid,
         sam,
+        alpha,
         image_path,
         distortion: f.distortion,
     })
@@ -619,10 +626,25 @@ pub fn resize_nearest(src: &[i32], sw: usize, sh: usize, dw: usize, dh: usize) -
 /// contributes the point one "scene size" ahead of it (the diagonal of the centres' box,
 /// at least 1). Deterministic in `seed`; empty when `cams` is empty.
 pub fn random_points_in_camera_bounds(cams: &[Camera], n: usize, seed: u64) -> Vec<[f32; 3]> {
-    use glam::{DMat3, DVec3};
-    if cams.is_empty() || n == 0 {
+    let Some((lo, hi)) = camera_bounds(cams).filter(|_| n > 0) else {
         return Vec::new();
-    }
+    };
+    let mut rng = crate::rng::Rng::new(seed);
+    (0..n)
+        .map(|_| {
+            [
+                rng.range(lo.x, hi.x),
+                rng.range(lo.y, hi.y),
+                rng.range(lo.z, hi.z),
+            ]
+        })
+        .collect()
+}
+
+/// The box of [`random_points_in_camera_bounds`] as (min, max) corners; `None` without a
+/// camera with a finite pose.
+pub fn camera_bounds(cams: &[Camera]) -> Option<(glam::Vec3, glam::Vec3)> {
+    use glam::{DMat3, DVec3};
     let (cs, axes): (Vec<DVec3>, Vec<DVec3>) = cams
         .iter()
         .map(|c| {
@@ -635,7 +657,7 @@ pub fn random_points_in_camera_bounds(cams: &[Camera], n: usize, seed: u64) -> V
         .filter(|(c, a)| c.is_finite() && a.is_finite())
         .unzip();
     if cs.is_empty() {
-        return Vec::new();
+        return None;
     }
     let mut lo = DVec3::splat(f64::INFINITY);
     let mut hi = DVec3::splat(f64::NEG_INFINITY);
@@ -670,15 +692,5 @@ pub fn random_points_in_camera_bounds(cams: &[Camera], n: usize, seed: u64) -> V
     if let Some(p) = centre {
         grow(p);
     }
-    let mut rng = crate::rng::Rng::new(seed);
-    let (lo, hi) = (lo.as_vec3(), hi.as_vec3());
-    (0..n)
-        .map(|_| {
-            [
-                rng.range(lo.x, hi.x),
-                rng.range(lo.y, hi.y),
-                rng.range(lo.z, hi.z),
-            ]
-        })
-        .collect()
+    Some((lo.as_vec3(), hi.as_vec3()))
 }

@@ -17,3 +17,4 @@ pub mod scannet;
 pub mod scene;
 pub mod transforms;
 pub mod undistort;
+pub mod visual_hull;

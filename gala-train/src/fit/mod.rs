@@ -395,8 +395,33 @@ pub fn fit_run(
     Ok((metrics, model))
 }
 
-/// Stage 1's initial anchors and voxel size for `data`: the SfM points (random points in
-/// the cameras' bounds for a scene without any), plus `--random-anchors` and
+/// Random initial points for a scene without SfM points (3DGS's count for NeRF-synthetic).
+const RANDOM_INIT_POINTS: usize = 100_000;
+/// Fewer points than this in the visual hull means the masks do not outline the content.
+const MIN_HULL_POINTS: usize = 1000;
+
+/// Random points in the visual hull of the training views' alpha masks when every
+/// training view has alpha (`data::visual_hull`); empty otherwise.
+fn hull_points(data: &Dataset, cams: &[crate::Camera], seed: u64) -> Vec<[f32; 3]> {
+    let views: Vec<(&crate::Camera, &[f32])> = data
+        .train
+        .iter()
+        .filter_map(|v| v.alpha.as_deref().map(|a| (&v.camera, a)))
+        .collect();
+    if views.is_empty() || views.len() < data.train.len() {
+        return Vec::new();
+    }
+    match dataset::camera_bounds(cams) {
+        Some(b) => {
+            crate::data::visual_hull::visual_hull_points(&views, b, RANDOM_INIT_POINTS, seed)
+        }
+        None => Vec::new(),
+    }
+}
+
+/// Stage 1's initial anchors and voxel size for `data`: the SfM points (for a scene without
+/// any: random points in the visual hull of the training views' alpha masks, or in the
+/// cameras' bounds without masks), plus `--random-anchors` and
 /// `--background-anchors` extras, voxelised (`--voxel` or the points' median 1-NN distance).
 pub fn initial_anchors(
     s: &Stage1Config,
@@ -406,10 +431,19 @@ pub fn initial_anchors(
 ) -> Result<(Anchors, f32)> {
     let cams: Vec<crate::Camera> = data.cameras().cloned().collect();
     let mut points = if data.points.is_empty() {
-        obs.note(
-            "the scene has no points: anchors start from random points in the cameras' bounds",
-        );
-        dataset::random_points_in_camera_bounds(&cams, 100_000, seed)
+        let hull = hull_points(data, &cams, seed);
+        if hull.len() >= MIN_HULL_POINTS {
+            obs.note(&format!(
+                "the scene has no points: anchors start from {} random points in the visual hull of the training views' alpha",
+                hull.len()
+            ));
+            hull
+        } else {
+            obs.note(
+                "the scene has no points: anchors start from random points in the cameras' bounds",
+            );
+            dataset::random_points_in_camera_bounds(&cams, RANDOM_INIT_POINTS, seed)
+        }
     } else {
         data.points.clone()
     };
