@@ -292,3 +292,75 @@ fn fit_learns_resumes_and_rejects_bad_input() {
     );
     assert!(e.is_err() || dir.join("bad2/config.json").is_file());
 }
+
+/// A Blender-layout scene (no SfM points, RGBA views): the anchors start in the visual hull
+/// of the training masks — within a metre of the table's centre, where the cameras' box
+/// spans ±2.2 m — at a voxel no finer than two pixels, and `fit` learns from them.
+#[test]
+fn blender_scene_starts_in_the_visual_hull_and_learns() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let dir = tmp("blender");
+    let scene = dir.join("scene");
+    let cfg = gala_train::synth::SynthConfig {
+        seed: 5,
+        width: 64,
+        height: 64,
+        views: 12,
+        ..Default::default()
+    };
+    gala_train::synth::blender::generate_blender(&cfg, &scene).unwrap();
+    let opts = DatasetOptions {
+        background: [1.0; 3],
+        ..Default::default()
+    };
+    let data = load_dataset(&scene, &opts).unwrap();
+    let s1 = Stage1Config {
+        iterations: 150,
+        eval_every: 50,
+        checkpoint_every: 0,
+        ..Default::default()
+    };
+    let (a, voxel) = gala_train::fit::initial_anchors(&s1, &data, 7, &mut Quiet).unwrap();
+    let centre = glam::Vec3::new(0.0, 0.0, 0.5);
+    for p in a.positions.chunks_exact(3) {
+        let d = (glam::Vec3::from_slice(p) - centre).length();
+        assert!(d < 1.0, "anchor {p:?} is {d} m from the table's centre");
+    }
+    // 1 px at the 2.2 m camera distance with f = 1.1·64: 0.031 m.
+    assert!(voxel >= 2.0 * 2.2 / 70.4 * 0.7, "voxel {voxel}");
+    let mut t0 = Stage1Trainer::new(ctx, &s1, a, &train_views(&data), voxel, 1.0, 7).unwrap();
+    let v = &data.test[0];
+    let out = t0.render(&v.camera, [1.0; 3]).unwrap();
+    let (psnr0, _) =
+        image_quality(&out.color, &v.rgb, None, v.camera.width, v.camera.height).unwrap();
+    drop(t0);
+    let fc = FitConfig {
+        scene,
+        out: dir.join("run"),
+        holdout_every: None,
+        holdout: None,
+        images_scale: 1,
+        background: [1.0; 3],
+        seed: 7,
+        ply: None,
+        stage1: s1,
+        stage2: Default::default(),
+    };
+    let m = fit(
+        &fc,
+        false,
+        Stages::Stage1Only,
+        gpu::test_context().unwrap(),
+        &mut Quiet,
+    )
+    .unwrap();
+    assert_eq!(m.views.len(), data.test.len(), "scored on the test split");
+    assert!(
+        m.psnr > psnr0 + 3.0,
+        "held-out PSNR {:.2} dB after 150 steps vs {psnr0:.2} dB untrained",
+        m.psnr
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

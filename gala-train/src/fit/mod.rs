@@ -397,6 +397,32 @@ pub fn fit_run(
 
 /// Random initial points for a scene without SfM points (3DGS's count for NeRF-synthetic).
 const RANDOM_INIT_POINTS: usize = 100_000;
+/// Smallest voxel for random initial points, in pixels of [`pixel_footprint`].
+const MIN_RANDOM_VOXEL_PX: f32 = 2.0;
+
+/// The median size of one pixel at the depth of `points` (metres per pixel, depth / fx)
+/// over up to 64 cameras × 256 points that the cameras see; 0 when none is seen.
+fn pixel_footprint(cams: &[crate::Camera], points: &[[f32; 3]]) -> f32 {
+    let cam_step = cams.len().div_ceil(64).max(1);
+    let pt_step = points.len().div_ceil(256).max(1);
+    let mut sizes: Vec<f32> = Vec::new();
+    for c in cams.iter().step_by(cam_step) {
+        for p in points.iter().step_by(pt_step) {
+            let q = c.world_to_camera.transform_point3(glam::Vec3::from(*p));
+            let (u, v) = (c.fx * q.x / q.z + c.cx, c.fy * q.y / q.z + c.cy);
+            let inside = u >= 0.0 && v >= 0.0 && u < c.width as f32 && v < c.height as f32;
+            if q.z > 0.0 && inside && c.fx > 0.0 {
+                sizes.push(q.z / c.fx);
+            }
+        }
+    }
+    if sizes.is_empty() {
+        return 0.0;
+    }
+    let mid = sizes.len() / 2;
+    *sizes.select_nth_unstable_by(mid, f32::total_cmp).1
+}
+
 /// Fewer points than this in the visual hull means the masks do not outline the content.
 const MIN_HULL_POINTS: usize = 1000;
 
@@ -422,7 +448,8 @@ fn hull_points(data: &Dataset, cams: &[crate::Camera], seed: u64) -> Vec<[f32; 3
 /// Stage 1's initial anchors and voxel size for `data`: the SfM points (for a scene without
 /// any: random points in the visual hull of the training views' alpha masks, or in the
 /// cameras' bounds without masks), plus `--random-anchors` and
-/// `--background-anchors` extras, voxelised (`--voxel` or the points' median 1-NN distance).
+/// `--background-anchors` extras, voxelised (`--voxel`, or the points' median 1-NN distance,
+/// for random points at least [`MIN_RANDOM_VOXEL_PX`] pixels at their median depth).
 pub fn initial_anchors(
     s: &Stage1Config,
     data: &Dataset,
@@ -449,6 +476,12 @@ pub fn initial_anchors(
     };
     let voxel = match s.voxel {
         Some(v) => v,
+        // Random points' spacing is an artefact of how many were drawn: anchors finer than
+        // the pixels they are seen through only cost (a hull of 100k points gave 0.35-px
+        // voxels and 92k anchors on `synth --layout blender`).
+        None if data.points.is_empty() => {
+            median_nn_distance(&points)?.max(MIN_RANDOM_VOXEL_PX * pixel_footprint(&cams, &points))
+        }
         None => median_nn_distance(&points)?,
     };
     let extra = (s.random_anchors as f64 * data.points.len() as f64) as usize;
@@ -862,4 +895,30 @@ pub fn render_run(
         written.push(path);
     }
     Ok(written)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A camera 4 m from points at its optical axis with fx = 200 sees 2 cm pixels there;
+    /// points behind it or outside its image do not count.
+    #[test]
+    fn pixel_footprint_is_depth_over_focal_length() {
+        let cam = crate::Camera {
+            name: String::new(),
+            width: 100,
+            height: 100,
+            fx: 200.0,
+            fy: 200.0,
+            cx: 50.0,
+            cy: 50.0,
+            world_to_camera: glam::Mat4::from_translation(glam::Vec3::new(0.0, 0.0, 4.0)),
+        };
+        let mut pts = vec![[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.1, 0.5]];
+        pts.extend([[0.0, 0.0, -9.0], [50.0, 0.0, 0.0]]);
+        let f = pixel_footprint(std::slice::from_ref(&cam), &pts);
+        assert!((f - 0.02).abs() < 1e-6, "{f}");
+        assert_eq!(pixel_footprint(&[cam], &[[0.0, 0.0, -5.0]]), 0.0);
+    }
 }
