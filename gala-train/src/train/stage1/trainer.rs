@@ -36,6 +36,32 @@ pub struct TrainView<'a> {
     pub sam: Option<&'a [i32]>,
 }
 
+/// Which stage-1 step path a trainer runs. Both compute the same step (the GPU-vs-twin
+/// and gradient tests hold for either); the baseline is kept so `bench train --baseline`
+/// measures the speed-up as a ratio in one run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StepVariant {
+    /// The default: the feature image is composited only when the instance loss reads it,
+    /// and the compositor's backward runs only the feature terms that are not zero.
+    Fast,
+    /// The step as issue 9 found it (`GALA_STEP_VARIANT=baseline`): features composited
+    /// and the whole feature backward run every step.
+    Baseline,
+}
+
+impl StepVariant {
+    /// `GALA_STEP_VARIANT` = `fast` (default) or `baseline`.
+    pub fn from_env() -> Result<StepVariant> {
+        match std::env::var("GALA_STEP_VARIANT").as_deref() {
+            Err(_) | Ok("") | Ok("fast") => Ok(StepVariant::Fast),
+            Ok("baseline") => Ok(StepVariant::Baseline),
+            Ok(v) => Err(Error::invalid(format!(
+                "GALA_STEP_VARIANT={v:?}: expected fast or baseline"
+            ))),
+        }
+    }
+}
+
 /// The four decoder MLPs, laid out in one flat parameter buffer.
 #[derive(Clone, Debug)]
 pub struct Decoders {
@@ -189,6 +215,7 @@ pub struct Stage1Trainer {
     step: u32,
     seed: u64,
     adam: AdamConfig,
+    variant: StepVariant,
 }
 
 fn work(ctx: &Context, d: &Decoders, dims: &DecodeDims) -> Result<Work> {
@@ -284,8 +311,31 @@ impl Stage1Trainer {
             step: 0,
             seed,
             adam: AdamConfig::default(),
+            variant: StepVariant::from_env()?,
         };
         Ok(t)
+    }
+
+    /// Picks the step path (the default comes from [`StepVariant::from_env`]).
+    pub fn set_step_variant(&mut self, v: StepVariant) {
+        self.variant = v;
+    }
+
+    /// The step path this trainer runs.
+    pub fn step_variant(&self) -> StepVariant {
+        self.variant
+    }
+
+    /// Sets the rasterizer's compositing flags for the next forward + backward:
+    /// `features_read` says whether anything reads the rendered feature image.
+    fn compose_for(&mut self, features_read: bool) -> Result<()> {
+        use crate::raster::{backward, forward};
+        let (f, b) = match self.variant {
+            StepVariant::Baseline => (0, backward::FULL_FEATURE_PASS),
+            StepVariant::Fast if features_read => (0, 0),
+            StepVariant::Fast => (forward::SKIP_FEATURES, 0),
+        };
+        self.raster.set_compose_flags(f, b)
     }
 
     /// The device context.
@@ -390,6 +440,7 @@ impl Stage1Trainer {
         background: [f32; 3],
     ) -> Result<crate::raster::reference::RenderOutput<f32>> {
         self.decode(cam)?;
+        self.compose_for(true)?;
         self.raster.render(&self.work.scene, cam, background)
     }
 
@@ -415,6 +466,8 @@ impl Stage1Trainer {
         };
         self.decode(cam)?;
         lap(0, &mut clock);
+        let instance_on = v.sam.is_some() && self.cfg.lambda_ins > 0.0 && self.cfg.ins_dim > 0;
+        self.compose_for(instance_on)?;
         let stats = self.raster.forward(&self.work.scene, cam, background)?;
         lap(1, &mut clock);
         // Photometric loss on the device, its gradient straight into the rasterizer's input.
@@ -501,6 +554,7 @@ impl Stage1Trainer {
         let cam = v.camera;
         let dims = self.dims();
         self.decode(cam)?;
+        self.compose_for(false)?;
         self.raster.forward(&self.work.scene, cam, background)?;
         // Photometric loss on the device, its gradient straight into the rasterizer's input.
         let terms = self.photometric(view, cam)?;
@@ -541,6 +595,7 @@ impl Stage1Trainer {
     ) -> Result<f32> {
         let cam = views[view].camera;
         self.decode(cam)?;
+        self.compose_for(false)?;
         self.raster.forward(&self.work.scene, cam, background)?;
         Ok(self.photometric(view, cam)?.total)
     }
@@ -975,6 +1030,7 @@ impl Stage1Trainer {
     /// holds exactly Σ_p w(p).
     pub fn blend_weights(&mut self, cam: &Camera) -> Result<Vec<f32>> {
         self.decode(cam)?;
+        self.compose_for(false)?;
         self.raster.forward(&self.work.scene, cam, [0.0; 3])?;
         let px = cam.width as usize * cam.height as usize;
         let red: Vec<f32> = (0..px * 3)
