@@ -130,6 +130,7 @@ fn bench_train(a: TrainArgs) -> Result<()> {
     let start = t.state()?;
     let mut rows: Vec<[f64; 8]> = Vec::new();
     let mut base_rows: Vec<[f64; 8]> = Vec::new();
+    let mut kept: Vec<usize> = Vec::new();
     let row_of = |r: &crate::train::stage1::trainer::StepReport| {
         let mut row = [0.0; 8];
         row[..7].copy_from_slice(&r.phase_ms);
@@ -141,6 +142,7 @@ fn bench_train(a: TrainArgs) -> Result<()> {
         let r = t.train_step(&views, t.view_at(i), [0.0; 3])?;
         if i >= 5 {
             rows.push(row_of(&r));
+            kept.push(r.kept_anchors);
         }
         if let Some(b) = base.as_mut() {
             let r = b.train_step(&views, b.view_at(i), [0.0; 3])?;
@@ -213,6 +215,13 @@ fn bench_train(a: TrainArgs) -> Result<()> {
             Some(c) => println!("  {name:<18} {g:9.2} ms {c:9.2} ms"),
             None => println!("  {name:<18} {g:9.2} ms"),
         }
+    }
+    kept.sort_unstable();
+    if let Some(k) = kept.get(kept.len() / 2) {
+        println!(
+            "  frustum culling: median {k} of {} anchors decoded per step",
+            t.anchors()
+        );
     }
     let (live, peak) = t.ctx().memory_used();
     println!(
