@@ -18,8 +18,8 @@
 //! * negative control: a twin without the volume regulariser is 4.5e-2 (> 10·GRAD_TOL)
 //!   away in the log-scaling gradient;
 //! * frustum culling (both sides cull; 799 of 916 anchors kept in view 0): culled
-//!   anchors' gradients are exactly zero on the GPU and sparse Adam leaves their values and
-//!   first moments bit-identical.
+//!   anchors' gradients are exactly zero on the GPU, and Adam's first step (zero moments)
+//!   leaves their values and first moments bit-identical.
 
 use gala_train::data::dataset::{load_dataset, DatasetOptions};
 use gala_train::fit::train_views;
@@ -212,7 +212,8 @@ fn gpu_step_matches_cpu_twin() {
             "{name}: an update differs by {worst_any:e}"
         );
     }
-    // Sparse Adam: a culled anchor's rows keep their values and moments on the GPU.
+    // A culled anchor's rows have zero gradient: Adam's first step from zero moments
+    // leaves their values and moments bit-identical on the GPU.
     for (k, name) in GROUPS.iter().enumerate().skip(1) {
         let (v1, v0) = (values(&s1)[k], values(&s0)[k]);
         let w = v0.len() / n;

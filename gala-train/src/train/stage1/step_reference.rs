@@ -6,8 +6,8 @@
 //! given, as the trainer's `GpuScene::decoded`) → L1 + D-SSIM
 //! ([`crate::train::loss::reference`]) → rasterizer backward → assemble backward + volume
 //! regulariser → the four MLP backwards → inputs backward → Adam with the trainer's groups
-//! and learning rates ([`super::trainer::group_rates`]), sparse over the anchors (culled
-//! anchors' rows keep their values and moments). This is the trainer's default step path
+//! and learning rates ([`super::trainer::group_rates`]), dense (culled anchors' rows have
+//! zero gradient). This is the trainer's default step path
 //! ([`super::trainer::StepVariant::Fast`]).
 //!
 //! The state is the trainer's own [`TrainerState`] (read with
@@ -24,7 +24,7 @@ use crate::raster::reference::{
     RasterInputs,
 };
 use crate::train::loss::{photometric_loss, LossTerms};
-use crate::train::ops::reference::{adam_step, adam_step_masked, mlp_backward, mlp_forward};
+use crate::train::ops::reference::{adam_step, mlp_backward, mlp_forward};
 use crate::train::ops::AdamConfig;
 use crate::{Error, Result};
 use std::time::Instant;
@@ -279,10 +279,6 @@ pub fn step_reference(
             "step twin: the state needs Adam moments of 5 groups",
         ));
     }
-    let mut keep = vec![0u32; state.anchors.len()];
-    for &r in &out.kept {
-        keep[r as usize] = 1;
-    }
     let rates = group_rates(cfg, state.step, state.extent);
     let t = state.step + 1;
     let adam = AdamConfig::default();
@@ -313,10 +309,8 @@ pub fn step_reference(
                 adam_step(value, grad, m, v, off, len, lr, t, &adam);
             }
         } else {
-            // Sparse Adam: only the kept anchors' rows move (as the trainer's masked step).
-            let w = grad.len().checked_div(keep.len()).unwrap_or(1).max(1);
-            let lr = rates[3 + gi];
-            adam_step_masked(value, grad, m, v, 0, grad.len(), lr, t, &adam, &keep, w);
+            // Dense, as the trainer: culled anchors' rows have zero gradient.
+            adam_step(value, grad, m, v, 0, grad.len(), rates[3 + gi], t, &adam);
         }
     }
     state.step = t;

@@ -41,9 +41,9 @@ pub struct TrainView<'a> {
 /// gradients to every anchor the view can show; the baseline is kept so `bench train
 /// --baseline` measures the speed-up as a ratio in one run. They differ where Scaffold-GS
 /// differs from decoding everything: the default culls anchors outside the view's frustum
-/// (no volume-regulariser gradient and no Adam step for them, no densification
-/// statistics), the baseline decodes all anchors and steps every row. The CPU twin
-/// (`step_reference`) is the default's.
+/// (zero gradient for them, volume regulariser included, and no densification
+/// statistics), the baseline decodes all anchors. The CPU twin (`step_reference`) is the
+/// default's.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum StepVariant {
     /// The default: anchors none of whose neural Gaussians can reach the image are culled
@@ -930,23 +930,18 @@ impl Stage1Trainer {
                 &cfg,
             )?;
         }
-        // After a culled decode only the kept anchors' rows are stepped (sparse Adam: a
-        // culled anchor keeps its parameters and moments, as Scaffold-GS updates only the
-        // anchors it decoded); the decoders are shared by all and always stepped.
-        let keep = self.work.cull.kept.map(|_| &self.work.cull.keep);
+        // Dense over every anchor row, culled ones included: their gradient is zero, and
+        // Adam moves them by their momentum as torch's dense Adam does in Scaffold-GS (its
+        // invisible anchors get zero gradients). A sparse step (`record_step_masked`)
+        // measured −0.17 dB training-view PSNR on a fixed-seed 60-step synthetic fit
+        // against the baseline; this one +0.005 dB (docs/gpu.md).
         for (grp, &rate) in [&self.offsets, &self.feats, &self.seg, &self.scaling]
             .into_iter()
             .zip(&rates[4..])
         {
-            let (len, w) = ((dims.n * grp.width) as u32, grp.width as u32);
-            match keep {
-                Some(k) => grp.adam.record_step_masked(
-                    &mut rec, &grp.value, &grp.grad, 0, len, rate, t, &cfg, k, w,
-                )?,
-                None => grp
-                    .adam
-                    .record_step(&mut rec, &grp.value, &grp.grad, 0, len, rate, t, &cfg)?,
-            }
+            let len = (dims.n * grp.width) as u32;
+            grp.adam
+                .record_step(&mut rec, &grp.value, &grp.grad, 0, len, rate, t, &cfg)?;
         }
         rec.submit_wait()?;
         Ok(())
