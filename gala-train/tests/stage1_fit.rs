@@ -203,7 +203,11 @@ fn fit_learns_resumes_and_rejects_bad_input() {
     );
 
     // Stopped at 50 and resumed: the loss curve follows the uninterrupted run's. The
-    // rasterizer's backward sums with float atomics (order varies), so allow 2%.
+    // rasterizer's backward sums with float atomics (order varies) and densification
+    // decisions flip on those sums, so identical runs drift apart: within 2% for the 30
+    // steps after the resume, 8% later (one view's loss per logged step; a run measured
+    // 4.6% at step 120), and the curves' means within 2%. A wrong view order, schedule or
+    // optimizer state moves single steps by far more.
     let split = FitConfig {
         out: dir.join("split"),
         ..base.clone()
@@ -229,11 +233,19 @@ fn fit_learns_resumes_and_rejects_bad_input() {
     assert_eq!(a.len(), b.len());
     for ((sa, la), (sb, lb)) in a.iter().zip(&b) {
         assert_eq!(sa, sb);
+        let tol = if *sa <= 80 { 0.02 } else { 0.08 };
         assert!(
-            (la - lb).abs() <= 0.02 * la,
+            (la - lb).abs() <= tol * la,
             "step {sa}: {la} vs resumed {lb}"
         );
     }
+    let mean = |c: &[(u64, f64)]| c.iter().map(|(_, l)| l).sum::<f64>() / c.len() as f64;
+    assert!(
+        (mean(&a) - mean(&b)).abs() <= 0.02 * mean(&a),
+        "mean loss {} vs resumed {}",
+        mean(&a),
+        mean(&b)
+    );
     assert!((m.psnr - m2.psnr).abs() < 0.5, "{} vs {}", m.psnr, m2.psnr);
 
     // A finished run extended with `--resume --stage1-iters 150` continues from its
