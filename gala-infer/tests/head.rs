@@ -303,13 +303,21 @@ fn negatives_once_per_query_equal_per_phrase_relevancy() {
         gala_infer::relevancy_map_with(&r.lang, t, &neg, &mut new).unwrap();
         head.code_relevancy(t, &mut cold).unwrap();
         head.code_relevancy_with(t, &cneg, &mut cnew).unwrap();
-        same &= old.iter().zip(&new).all(|(a, b)| a.to_bits() == b.to_bits());
-        same &= cold.iter().zip(&cnew).all(|(a, b)| a.to_bits() == b.to_bits());
+        same &= old
+            .iter()
+            .zip(&new)
+            .all(|(a, b)| a.to_bits() == b.to_bits());
+        same &= cold
+            .iter()
+            .zip(&cnew)
+            .all(|(a, b)| a.to_bits() == b.to_bits());
     }
     assert_eq!(allocs(), before, "allocations in the relevancy path");
     assert!(same, "per-query negatives changed a relevancy value");
     // The values are not trivial: they spread over (0, 1).
-    let (lo, hi) = old.iter().fold((1f32, 0f32), |(a, b), &v| (a.min(v), b.max(v)));
+    let (lo, hi) = old
+        .iter()
+        .fold((1f32, 0f32), |(a, b), &v| (a.min(v), b.max(v)));
     assert!(lo < 0.4 && hi > 0.6, "{lo} {hi}");
     let free = gala_infer::negative_scores(&r.lang, 40, head.negatives(), &mut new);
     assert!(free.is_ok() && new == neg);

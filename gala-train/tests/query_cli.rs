@@ -286,7 +286,11 @@ fn query_writes_maps_equal_to_the_library_in_both_modes() {
         let want = std::fs::read(&alone).unwrap();
         for d in [&out, &after] {
             let got = std::fs::read(d.join(f0).join(format!("{}.npy", texts[0]))).unwrap();
-            assert!(got == want, "{tag}: {} differs from --view {f0}", d.display());
+            assert!(
+                got == want,
+                "{tag}: {} differs from --view {f0}",
+                d.display()
+            );
         }
     }
     // --format npy writes no PNG.

@@ -451,7 +451,10 @@ mod tests {
             let maps = relevancy_maps(mode, &r, &texts, &negs.vectors).unwrap();
             for (t, got) in texts.iter().zip(&maps) {
                 let want = relevancy(&r, t, &negs.vectors).unwrap();
-                assert!(want.iter().zip(got).all(|(x, y)| x.to_bits() == y.to_bits()));
+                assert!(want
+                    .iter()
+                    .zip(got)
+                    .all(|(x, y)| x.to_bits() == y.to_bits()));
             }
             assert_ne!(maps[0], maps[1]);
             assert_eq!(a.len(), 120);

@@ -426,7 +426,10 @@ pub fn label_relevancy(
         let img = render(&cam)?;
         let r = eval_map(m, &img.features, cam.width, cam.height, mode)?;
         let cats = f.categories();
-        let texts: Vec<&[f32]> = cats.iter().map(|c| table.require(c)).collect::<Result<_>>()?;
+        let texts: Vec<&[f32]> = cats
+            .iter()
+            .map(|c| table.require(c))
+            .collect::<Result<_>>()?;
         let rels = relevancy_maps(mode, &r, &texts, negatives)?;
         for (cat, rel) in cats.into_iter().zip(rels) {
             maps.push((frame.clone(), cat, rel, cam.width, cam.height));
@@ -613,7 +616,10 @@ mod tests {
         );
         let cams = scene_cameras(&d, 1).unwrap();
         let names: Vec<&str> = cams.iter().map(|c| c.name.as_str()).collect();
-        assert_eq!(names, ["train/r_0", "train/r_1", "val/r_0", "test/r_0", "test/r_7"]);
+        assert_eq!(
+            names,
+            ["train/r_0", "train/r_1", "val/r_0", "test/r_0", "test/r_7"]
+        );
         for (ask, want) in [
             ("test/r_0", "test/r_0"),
             ("test/r_0.png", "test/r_0"),

@@ -62,9 +62,8 @@ pub fn evaluate_3d(
     let r = eval_gaussians(m, g, mode)?;
     // The negatives' half of the relevancy once for every category.
     let neg = negative_scores(mode, &r, negatives)?;
-    let scores = |cat: &str| -> Result<Vec<f32>> {
-        relevancy_given(mode, &r, table.require(cat)?, &neg)
-    };
+    let scores =
+        |cat: &str| -> Result<Vec<f32>> { relevancy_given(mode, &r, table.require(cat)?, &neg) };
     let gpu = std::cell::RefCell::new(gpu);
     let render = |sub: &Gaussians, cam: &Camera| -> Result<Vec<f32>> {
         gpu_alpha(&mut gpu.borrow_mut(), sub, cam)
