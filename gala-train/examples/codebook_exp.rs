@@ -138,6 +138,7 @@ fn main() -> Result<()> {
         "init": format!("{:?}", cfg.codebook_init),
         "restart_every": cfg.restart_every,
         "entropy_warmup": cfg.entropy_warmup,
+        "mask_balance": cfg.mask_balance,
         "lambda_ent": cfg.lambda_ent,
         "head": format!("{:?}", cfg.head),
         "seed": a.seed,
@@ -234,6 +235,19 @@ fn score(c: &Ctx, r: &Stage2Result) -> Result<serde_json::Value> {
         out.push((m, maps));
     }
     let agree = agreement(&out[0].1, &out[1].1);
+    // Per (frame, query): exact and codebook IoU, to see whether the gap is a few
+    // queries (merged instances) or spread over all of them.
+    let per_query: Vec<String> = out[0]
+        .0
+        .frames
+        .iter()
+        .zip(&out[1].0.frames)
+        .flat_map(|(fe, fc)| {
+            fe.queries.iter().zip(&fc.queries).map(move |(qe, qc)| {
+                format!("{}/{}: {:.2} {:.2}", fe.frame, qe.category, qe.iou, qc.iou)
+            })
+        })
+        .collect();
     // Held-out pixels: how close codebook mode's vector is to exact mode's, on pixels
     // with and without a mask, and how many land on a code no training pixel won.
     let mut trained_code = vec![false; layout.n_c];
@@ -290,6 +304,7 @@ fn score(c: &Ctx, r: &Stage2Result) -> Result<serde_json::Value> {
         "merged": merged,
         "majority_code": hist.keys().zip(&major).map(|(i, c)| format!("{i}:{c}")).collect::<Vec<_>>().join(" "),
         "agreement": agree,
+        "per_query": per_query,
         "miou_exact": out[0].0.miou, "macc_exact": out[0].0.macc,
         "miou_codebook": out[1].0.miou, "macc_codebook": out[1].0.macc,
     }))

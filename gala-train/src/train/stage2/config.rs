@@ -132,6 +132,10 @@ pub struct Stage2Config {
     /// onto one code, so it stays an experiment (docs/stage2-codebook.md).
     #[arg(long = "entropy-on-queries", default_value_t = true, action = clap::ArgAction::Set)]
     pub entropy_on_queries: bool,
+    /// Sampling weight of a masked pixel ∝ (pixels of its mask)^(−α): 0 = uniform over
+    /// pixels (the paper), 1 = uniform over masks (`stage2::PoolSampler`).
+    #[arg(long = "stage2-mask-balance", default_value_t = 1.0)]
+    pub mask_balance: f64,
     /// Steps over which λ_ent ramps linearly from 0 to its value (0 = from the start).
     #[arg(long = "entropy-warmup", default_value_t = 0)]
     pub entropy_warmup: u32,
@@ -158,6 +162,7 @@ impl Default for Stage2Config {
             balance_kind: UsageEntropy::Shannon,
             entropy_on_queries: true,
             entropy_warmup: 0,
+            mask_balance: 1.0,
         }
     }
 }
@@ -188,6 +193,12 @@ impl Stage2Config {
         }
         if !(self.balance.is_finite() && self.balance >= 0.0) {
             return bad(format!("--codebook-balance {} must be ≥ 0", self.balance));
+        }
+        if !(self.mask_balance.is_finite() && (0.0..=2.0).contains(&self.mask_balance)) {
+            return bad(format!(
+                "--stage2-mask-balance {} must be in [0, 2]",
+                self.mask_balance
+            ));
         }
         if !(self.restart_until.is_finite() && (0.0..=1.0).contains(&self.restart_until)) {
             return bad(format!(

@@ -168,6 +168,13 @@ pub fn train_stage2_on(
     if pool.is_empty() {
         return Err(Error::invalid("stage 2: no pixel has a mask"));
     }
+    let sampler = PoolSampler::new(
+        &pool
+            .iter()
+            .map(|&(vi, pi)| views[vi as usize].mask_ids[pi as usize] as u32)
+            .collect::<Vec<_>>(),
+        cfg.mask_balance,
+    );
     let mut widths = vec![d];
     widths.extend(cfg.hidden.iter().map(|&w| w as usize));
     widths.push(d_lang);
@@ -183,7 +190,7 @@ pub fn train_stage2_on(
             ts.clear();
             picked.clear();
             for _ in 0..n {
-                let k = rng.below(pool.len());
+                let k = sampler.draw(rng);
                 picked.push(k as u32);
                 let (vi, pi) = pool[k];
                 let v = &views[vi as usize];
@@ -334,6 +341,54 @@ pub fn train_stage2_on(
     })
 }
 
+/// Draws pool entries (masked pixels) with probability ∝ `n_m^(−α)`, `n_m` the pool
+/// pixels of the entry's mask: α = 0 is uniform over pixels (the paper), α = 1 uniform
+/// over masks. Why: with uniform pixels the usage term (equal attention mass per code)
+/// hands codes out in proportion to area, so the wall, floor and table take most of
+/// them and small objects share one (measured: docs/stage2-codebook.md).
+#[derive(Clone, Debug)]
+pub struct PoolSampler {
+    /// Cumulative weights (empty: uniform).
+    cdf: Vec<f64>,
+    n: usize,
+}
+
+impl PoolSampler {
+    /// A sampler over `rows.len()` entries, entry `i` belonging to mask `rows[i]`.
+    pub fn new(rows: &[u32], alpha: f64) -> Self {
+        if alpha == 0.0 {
+            return PoolSampler {
+                cdf: Vec::new(),
+                n: rows.len(),
+            };
+        }
+        let mut count = std::collections::HashMap::<u32, usize>::new();
+        for &r in rows {
+            *count.entry(r).or_default() += 1;
+        }
+        let mut acc = 0f64;
+        let cdf = rows
+            .iter()
+            .map(|r| {
+                acc += (count[r] as f64).powf(-alpha);
+                acc
+            })
+            .collect();
+        PoolSampler { cdf, n: rows.len() }
+    }
+    /// One entry index (`n > 0`). Uniform draws use `Rng::below`, so α = 0 repeats the
+    /// unweighted sampler's sequence exactly.
+    pub fn draw(&self, rng: &mut Rng) -> usize {
+        match self.cdf.last() {
+            None => rng.below(self.n),
+            Some(&total) => {
+                let u = (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64 * total;
+                self.cdf.partition_point(|&c| c <= u).min(self.n - 1)
+            }
+        }
+    }
+}
+
 /// The trained head as model-file weights: the parameters through the same safetensors
 /// import users take, with the variant's residual flag (`attn-no-residual` → format 1.1).
 pub fn head_weights(r: &Stage2Result) -> Result<crate::model::HeadWeights> {
@@ -474,8 +529,54 @@ mod tests {
         };
         let (a, b) = (run(1), run(3));
         assert_eq!(a.losses, b.losses);
-        assert!(a.params.iter().zip(&b.params).all(|(x, y)| x.to_bits() == y.to_bits()));
+        assert!(a
+            .params
+            .iter()
+            .zip(&b.params)
+            .all(|(x, y)| x.to_bits() == y.to_bits()));
         assert_eq!(a.usage, b.usage);
+    }
+
+    /// The weighted sampler against its definition: α = 0 is exactly `Rng::below`'s
+    /// sequence; α = 1 draws each mask equally often (masks of 1, 10 and 100 pixels), and
+    /// α = 0.5 in proportion to √(pixels), within 4 standard errors of 60k draws.
+    #[test]
+    fn pool_sampler_draws_masks_by_their_weight() {
+        let rows: Vec<u32> = std::iter::repeat_n(7u32, 100)
+            .chain(std::iter::repeat_n(3, 10))
+            .chain(std::iter::once(9))
+            .collect();
+        let (mut a, mut b) = (Rng::new(5), Rng::new(5));
+        let uniform = PoolSampler::new(&rows, 0.0);
+        for _ in 0..1000 {
+            assert_eq!(uniform.draw(&mut a), b.below(rows.len()));
+        }
+        for (alpha, expect) in [
+            (1.0, [1.0 / 3.0; 3]),
+            (0.5, {
+                let w = [100f64.sqrt(), 10f64.sqrt(), 1.0];
+                let t: f64 = w.iter().sum();
+                [w[0] / t, w[1] / t, w[2] / t]
+            }),
+        ] {
+            let s = PoolSampler::new(&rows, alpha);
+            let n = 60_000;
+            let mut hit = [0usize; 3];
+            let mut rng = Rng::new(9);
+            for _ in 0..n {
+                let k = s.draw(&mut rng);
+                hit[match rows[k] {
+                    7 => 0,
+                    3 => 1,
+                    _ => 2,
+                }] += 1;
+            }
+            for (h, p) in hit.iter().zip(expect) {
+                let f = *h as f64 / n as f64;
+                let se = (p * (1.0 - p) / n as f64).sqrt();
+                assert!((f - p).abs() < 4.0 * se, "α {alpha}: {f} vs {p}");
+            }
+        }
     }
 
     /// Per-row Adam is one Adam until a row is reset; a reset row restarts as a fresh
