@@ -778,9 +778,9 @@ mod tests {
 
     /// Ten well-separated instances in a narrow cone: with the default (k-means init +
     /// restarts) every instance keeps a code of its own and codebook mode answers as
-    /// exact mode does. With the paper's settings (random keys, no usage term, no restarts) a
-    /// few codes take every pixel: `paper_settings_collapse` records the failure this
-    /// test guards against.
+    /// exact mode does. With the paper's settings (random keys, no usage term, no restarts,
+    /// uniform pixels) a few codes take every pixel: `paper_settings_collapse` records the
+    /// failure this test guards against.
     #[test]
     fn codebook_separates_instances() {
         let (used, agree) = usage_and_agreement(&toy_cfg());
@@ -794,6 +794,7 @@ mod tests {
             codebook_init: CodebookInit::Random,
             restart_every: 0,
             balance: 0.0,
+            mask_balance: 0.0,
             ..toy_cfg()
         };
         let (used, agree) = usage_and_agreement(&cfg);
