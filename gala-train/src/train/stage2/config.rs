@@ -134,7 +134,7 @@ pub struct Stage2Config {
     pub entropy_on_queries: bool,
     /// Sampling weight of a masked pixel ∝ (pixels of its mask)^(−α): 0 = uniform over
     /// pixels (the paper), 1 = uniform over masks (`stage2::PoolSampler`).
-    #[arg(long = "stage2-mask-balance", default_value_t = 1.0)]
+    #[arg(long = "stage2-mask-balance", default_value_t = 0.0)]
     pub mask_balance: f64,
     /// Steps over which λ_ent ramps linearly from 0 to its value (0 = from the start).
     #[arg(long = "entropy-warmup", default_value_t = 0)]
@@ -162,7 +162,7 @@ impl Default for Stage2Config {
             balance_kind: UsageEntropy::Shannon,
             entropy_on_queries: true,
             entropy_warmup: 0,
-            mask_balance: 1.0,
+            mask_balance: 0.0,
         }
     }
 }
