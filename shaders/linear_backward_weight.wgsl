@@ -1,8 +1,9 @@
 // Weight and bias gradients of the fused linear layer (train/ops/mlp.rs; CPU twin
 // train::ops::reference::linear_backward), reduced over the batch without atomics and in a
 // fixed order (deterministic):
-//   `partials`: per chunk c of pc.rows_per_chunk rows, output o and block of BLK columns
-//     of the [out][in + 1] gradient (column `in` = bias), partial[c][o][i] =
+//   `partials`: per chunk c of pc.rows_per_chunk rows, output o and block of BLK input
+//     columns of the [out][in + 1] gradient (column `in` = bias, with the last block),
+//     partial[c][o][i] =
 //     Σ_{b∈c} dz[b][o]·x̃[b][i]
 //     with dz = dy ⊙ act'(y), x̃ = (x, 1);
 //   `reduce`: per element, Σ_c partial[c][e] in chunk order, written (or added with
@@ -30,10 +31,15 @@ fn partials(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
     let cols = pc.inputs + 1u;
     let i0 = wid.z * BLK;
     let last = pc.inputs - 1u;
+    // The bias column (x̃ = 1) rides along with the last block of inputs as one more
+    // accumulator (no load), rather than a block of its own: with `in` a multiple of BLK
+    // (the hidden layers) that block would compute BLK columns to store one.
+    let bias = i0 + BLK >= pc.inputs;
     var acc: array<f32, BLK>;
     for (var j = 0u; j < BLK; j++) {
         acc[j] = 0.0;
     }
+    var accb = 0.0;
     let b0 = c * pc.rows_per_chunk;
     let b1 = min(b0 + pc.rows_per_chunk, pc.batch);
     for (var b = b0; b < b1; b++) {
@@ -41,19 +47,20 @@ fn partials(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
         let dz = dy[k] * activate_grad(y[k], pc.act);
         let xr = b * pc.inputs;
         for (var j = 0u; j < BLK; j++) {
-            let i = i0 + j;
-            // Column `in` is the bias (x̃ = 1); columns past it are computed in bounds and
-            // never stored.
-            let xv = select(x[xr + min(i, last)], 1.0, i == pc.inputs);
-            acc[j] = fma(dz, xv, acc[j]);
+            // Columns past the inputs are computed in bounds and never stored.
+            acc[j] = fma(dz, x[xr + min(i0 + j, last)], acc[j]);
         }
+        accb = fma(dz, 1.0, accb);
     }
     let pr = (c * pc.outputs + o) * cols;
     for (var j = 0u; j < BLK; j++) {
         let i = i0 + j;
-        if i < cols {
+        if i < pc.inputs {
             partial[pr + i] = acc[j];
         }
+    }
+    if bias {
+        partial[pr + pc.inputs] = accb;
     }
 }
 

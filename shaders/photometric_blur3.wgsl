@@ -1,5 +1,7 @@
 // Photometric loss, pass 3: horizontal 11-tap blur of the three SSIM partials (the adjoint
 // of a zero-padded "same" convolution with a symmetric kernel is the same convolution).
+// One lane per run of RUN pixels of one channel in a row, its RUN + 10 taps loaded once
+// (as pass 1; same per-output order of sums).
 #include "photometric_common.wgsl"
 
 @group(0) @binding(0) var<storage, read> d3: array<vec4<f32>>;       // (∂S/∂μx, ∂S/∂E[x²], ∂S/∂E[xy], 0)
@@ -7,22 +9,34 @@
 
 @compute @workgroup_size(256)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = linear(gid, nwg);
-    if i >= pc.n {
+    let t = linear(gid, nwg);
+    let runs = (pc.width + RUN - 1u) / RUN;
+    if t >= runs * pc.height * 3u {
         return;
     }
-    let p = i / 3u;
-    let row = p / pc.width;
-    let col = i32(p - row * pc.width);
+    let ch = t % 3u;
+    let q = t / 3u;
+    let row = q / runs;
+    let col0 = i32((q - row * runs) * RUN);
     let w = i32(pc.width);
-    var acc = vec4<f32>(0.0);
-    for (var k = 0; k < 11; k++) {
-        let cc = col + k - RADIUS;
-        if cc >= 0 && cc < w {
-            let j = u32(i32(i) + 3 * (k - RADIUS));
-            let g = WIN[k];
-            acc += g * d3[j];
+    let base = row * pc.width;
+    var win: array<vec4<f32>, SPAN>;
+    for (var k = 0u; k < SPAN; k++) {
+        let c = col0 + i32(k) - RADIUS;
+        var v = vec4<f32>(0.0);
+        if c >= 0 && c < w {
+            v = d3[(base + u32(c)) * 3u + ch];
+        }
+        win[k] = v;
+    }
+    for (var r = 0u; r < RUN; r++) {
+        let col = col0 + i32(r);
+        if col < w {
+            var acc = vec4<f32>(0.0);
+            for (var k = 0u; k < 11u; k++) {
+                acc += WIN[k] * win[r + k];
+            }
+            h3[(base + u32(col)) * 3u + ch] = acc;
         }
     }
-    h3[i] = acc;
 }

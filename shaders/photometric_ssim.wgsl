@@ -1,5 +1,8 @@
 // Photometric loss, pass 2: vertical 11-tap blur of pass 1's maps → μx, μy, E[x²], E[y²],
-// E[xy]; the SSIM map and its partials with respect to μx, E[x²] and E[xy].
+// E[xy]; the SSIM map and its partials with respect to μx, E[x²] and E[xy]. One lane per
+// run of RUN rows of one element column (consecutive lanes: consecutive elements of a
+// row), its RUN + 10 taps loaded once (same per-output order of sums as one lane per
+// element).
 #include "photometric_common.wgsl"
 
 @group(0) @binding(0) var<storage, read> h4: array<vec4<f32>>;   // (x, y, x², y²) row-blurred
@@ -9,40 +12,59 @@
 
 @compute @workgroup_size(256)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = linear(gid, nwg);
-    if i < pc.n {
-        let p = i / 3u;
-        let row = i32(p / pc.width);
-        let h = i32(pc.height);
-        let stride = 3 * i32(pc.width);
-        var e4 = vec4<f32>(0.0);
-        var exy = 0.0;
-        for (var k = 0; k < 11; k++) {
-            let r = row + k - RADIUS;
-            if r >= 0 && r < h {
-                let j = u32(i32(i) + stride * (k - RADIUS));
-                let g = WIN[k];
-                e4 += g * h4[j];
-                exy += g * hxy[j];
-            }
+    let t = linear(gid, nwg);
+    let cols = 3u * pc.width;
+    let runs = (pc.height + RUN - 1u) / RUN;
+    if t >= cols * runs {
+        return;
+    }
+    let rr = t / cols;
+    let e = t - rr * cols;
+    let row0 = i32(rr * RUN);
+    let h = i32(pc.height);
+    var w4: array<vec4<f32>, SPAN>;
+    var wxy: array<f32, SPAN>;
+    for (var k = 0u; k < SPAN; k++) {
+        let r = row0 + i32(k) - RADIUS;
+        var a = vec4<f32>(0.0);
+        var b = 0.0;
+        if r >= 0 && r < h {
+            let j = u32(r) * cols + e;
+            a = h4[j];
+            b = hxy[j];
         }
-        let mx = e4.x;
-        let my = e4.y;
-        let exx = e4.z;
-        let eyy = e4.w;
-        let mx2 = mx * mx;
-        let my2 = my * my;
-        let mxy = mx * my;
-        let a1 = 2.0 * mxy + C1;
-        let a2 = 2.0 * (exy - mxy) + C2;
-        let b1 = mx2 + my2 + C1;
-        let b2 = (exx - mx2) + (eyy - my2) + C2;
-        let den = b1 * b2;
-        let s = (a1 * a2) / den;
-        let d_mu = (2.0 * my * (a2 - a1)) / den - 2.0 * mx * s * (1.0 / b1 - 1.0 / b2);
-        let d_xx = -s / b2;
-        let d_xy = (2.0 * a1) / den;
-        d3[i] = vec4<f32>(d_mu, d_xx, d_xy, 0.0);
-        smap[i] = s;
+        w4[k] = a;
+        wxy[k] = b;
+    }
+    for (var q = 0u; q < RUN; q++) {
+        let row = row0 + i32(q);
+        if row < h {
+            var e4 = vec4<f32>(0.0);
+            var exy = 0.0;
+            for (var k = 0u; k < 11u; k++) {
+                let g = WIN[k];
+                e4 += g * w4[q + k];
+                exy += g * wxy[q + k];
+            }
+            let mx = e4.x;
+            let my = e4.y;
+            let exx = e4.z;
+            let eyy = e4.w;
+            let mx2 = mx * mx;
+            let my2 = my * my;
+            let mxy = mx * my;
+            let a1 = 2.0 * mxy + C1;
+            let a2 = 2.0 * (exy - mxy) + C2;
+            let b1 = mx2 + my2 + C1;
+            let b2 = (exx - mx2) + (eyy - my2) + C2;
+            let den = b1 * b2;
+            let s = (a1 * a2) / den;
+            let d_mu = (2.0 * my * (a2 - a1)) / den - 2.0 * mx * s * (1.0 / b1 - 1.0 / b2);
+            let d_xx = -s / b2;
+            let d_xy = (2.0 * a1) / den;
+            let i = u32(row) * cols + e;
+            d3[i] = vec4<f32>(d_mu, d_xx, d_xy, 0.0);
+            smap[i] = s;
+        }
     }
 }

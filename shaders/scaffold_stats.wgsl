@@ -3,6 +3,8 @@
 // statistic Scaffold-GS thresholds) — or, with stats_slot = 7, of the per-pixel absolute
 // sum (AbsGS) — and a count; per anchor in the view (centre in front of
 // the camera and inside the image), the sum of its positive opacities and a count.
+// With use_rows (a culled step) row a of the inputs is anchor rows[a] of the statistics;
+// culled anchors are not visited, so they count as not seen.
 
 #include "scaffold_params.wgsl"
 
@@ -14,6 +16,7 @@
 @group(0) @binding(5) var<storage, read_write> grad_count: array<f32>; // [N·K]
 @group(0) @binding(6) var<storage, read_write> opacity_accum: array<f32>; // [N]
 @group(0) @binding(7) var<storage, read_write> anchor_count: array<f32>;  // [N]
+@group(0) @binding(8) var<storage, read> rows: array<u32>;             // [n] kept anchors
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -33,19 +36,24 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     if !visible {
         return;
     }
+    var row = a;
+    if pc.use_rows != 0u {
+        row = rows[a];
+    }
     var osum = 0.0;
     for (var k = 0u; k < pc.k; k++) {
         let g = a * pc.k + k;
+        let gs = row * pc.k + k;
         let o = opacity[g];
         osum += max(o, 0.0);
         let r = radii[g];
         if o > 0.0 && (r.x > 0 || r.y > 0) {
             let gx = record[g * pc.grad_stride + pc.stats_slot] * 0.5 * f32(pc.width);
             let gy = record[g * pc.grad_stride + pc.stats_slot + 1u] * 0.5 * f32(pc.height);
-            grad_accum[g] += sqrt(gx * gx + gy * gy);
-            grad_count[g] += 1.0;
+            grad_accum[gs] += sqrt(gx * gx + gy * gy);
+            grad_count[gs] += 1.0;
         }
     }
-    opacity_accum[a] += osum;
-    anchor_count[a] += 1.0;
+    opacity_accum[row] += osum;
+    anchor_count[row] += 1.0;
 }

@@ -270,3 +270,193 @@ fn assemble_backward_matches_finite_differences() {
         }
     }
 }
+
+/// Frustum culling (`scaffold_cull.wgsl`) against its twin: the same kept anchors exactly,
+/// rows/slots/count consistent; a culled anchor's Gaussians are culled by the projection
+/// twin even with the largest outputs the decoders allow (opacity 1, scale e^{ls[3..6]},
+/// any rotation), so culling changes no pixel. Then the densification statistics of a
+/// culled step (`record_stats_rows`: compact rows, statistics indexed by anchor) against
+/// the twin run on the kept rows.
+#[test]
+fn cull_matches_twin_and_keeps_every_drawable_anchor() {
+    use gala_train::raster::reference::{project, CameraModel};
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let mut rng = Rng(23);
+    for &(n, k) in &[(1usize, 1usize), (2000, 3), (5000, 10)] {
+        let dims = DecodeDims {
+            n,
+            k,
+            feat_dim: 4,
+            ins_dim: 0,
+        };
+        let m = n * k;
+        let cam = camera(64, 48, Vec3::new(0.3, -0.2, 3.0));
+        // Anchors around and behind the camera, scales from tiny to a third of the scene.
+        let anchors = rand(&mut rng, n * 3, -6.0, 6.0);
+        let offsets = rand(&mut rng, m * 3, -1.0, 1.0);
+        let ls = rand(&mut rng, n * 6, -4.0, -0.5);
+        let p = DecodeParams::new(&dims, &cam, 0, 0.0);
+        let up = |v: &[f32]| ctx.upload(v).unwrap();
+        let (b_anchors, b_off, b_ls) = (up(&anchors), up(&offsets), up(&ls));
+        let u = || ctx.upload(&vec![7u32; n]).unwrap();
+        let (keep, rows, slot, count) = (u(), u(), u(), ctx.upload(&[7u32]).unwrap());
+        let cb = dec::CullBuffers {
+            keep: &keep,
+            rows: &rows,
+            slot: &slot,
+            count: &count,
+        };
+        let mut rec = ctx.record().unwrap();
+        dec::record_cull(&mut rec, &p, &b_anchors, &b_off, &b_ls, &cb).unwrap();
+        rec.submit_wait().unwrap();
+        let want = r::cull_anchors(&dims, &cam, &anchors, &offsets, &ls);
+        let kept = count.read(&ctx).unwrap()[0] as usize;
+        let (keep, rows, slot) = (
+            keep.read(&ctx).unwrap(),
+            rows.read(&ctx).unwrap(),
+            slot.read(&ctx).unwrap(),
+        );
+        eprintln!("n {n} k {k}: kept {kept}");
+        assert_eq!(rows[..kept], want[..], "kept anchors differ from the twin");
+        for a in 0..n {
+            let s = slot[a];
+            assert_eq!(
+                keep[a] != 0,
+                s != u32::MAX,
+                "anchor {a}: flag and slot disagree"
+            );
+            if s != u32::MAX {
+                assert_eq!(rows[s as usize], a as u32, "anchor {a}: slot {s}");
+            }
+        }
+        if n > 1 {
+            assert!(kept > n / 20 && kept < n - n / 20, "{kept} of {n} kept");
+        }
+        // Conservative: the projection culls every Gaussian of a culled anchor.
+        let model = CameraModel::<f32>::new(&cam);
+        let mut drawn_kept = 0;
+        for a in 0..n {
+            let s0: [f32; 3] = std::array::from_fn(|c| ls[a * 6 + c].exp());
+            let s1: [f32; 3] = std::array::from_fn(|c| ls[a * 6 + 3 + c].exp());
+            let means: Vec<[f32; 3]> = (0..k)
+                .map(|j| {
+                    std::array::from_fn(|c| {
+                        anchors[a * 3 + c] + offsets[(a * k + j) * 3 + c] * s0[c]
+                    })
+                })
+                .collect();
+            let mut drawn = false;
+            for q in 0..8 {
+                let quat = if q == 0 {
+                    [1.0, 0.0, 0.0, 0.0]
+                } else {
+                    [
+                        rng.range(-1.0, 1.0),
+                        rng.range(-1.0, 1.0),
+                        rng.range(-1.0, 1.0),
+                        rng.range(-1.0, 1.0),
+                    ]
+                };
+                let sp = project(&model, &means, &vec![quat; k], &vec![s1; k], &vec![1.0; k]);
+                drawn |= sp.iter().any(|s| s.visible());
+            }
+            if keep[a] == 0 {
+                assert!(
+                    !drawn,
+                    "anchor {a} culled but one of its Gaussians is drawn"
+                );
+            } else {
+                drawn_kept += drawn as usize;
+            }
+        }
+        eprintln!(
+            "  kept anchors the projection draws at the largest outputs: {drawn_kept}/{kept}"
+        );
+
+        // Statistics of a culled step: kernel rows are the kept anchors.
+        let cd = DecodeDims { n: kept, ..dims };
+        let cm = kept * k;
+        let stride = 12;
+        let c_anchors: Vec<f32> = want
+            .iter()
+            .flat_map(|&a| anchors[a as usize * 3..a as usize * 3 + 3].to_vec())
+            .collect();
+        let radii: Vec<[i32; 2]> = (0..cm.max(1)).map(|i| [(i % 3) as i32, 0]).collect();
+        let opacity = rand(&mut rng, cm.max(1), -1.0, 1.0);
+        let record = rand(&mut rng, cm.max(1) * stride, -1.0, 1.0);
+        let z = |len: usize| ctx.buffer::<f32>(len.max(1)).unwrap();
+        let (s_ga, s_gc, s_oa, s_ac) = (z(m), z(m), z(n), z(n));
+        let b_rows = ctx.upload(&rows).unwrap();
+        let (b_ca, b_radii, b_op, b_rec) = (
+            up(&pad(&c_anchors)),
+            ctx.upload(&radii).unwrap(),
+            up(&opacity),
+            up(&record),
+        );
+        let sb = dec::StatsBuffers {
+            grad_accum: &s_ga,
+            grad_count: &s_gc,
+            opacity_accum: &s_oa,
+            anchor_count: &s_ac,
+        };
+        let cp = DecodeParams::new(&cd, &cam, stride as u32, 0.0);
+        let mut rec = ctx.record().unwrap();
+        dec::record_stats_rows(
+            &mut rec,
+            &cp,
+            Some((&b_rows, n)),
+            &b_ca,
+            &b_radii,
+            &b_op,
+            &b_rec,
+            &sb,
+        )
+        .unwrap();
+        rec.submit_wait().unwrap();
+        let (mut ga, mut gc, mut oa, mut ac) = (
+            vec![0.0; cm],
+            vec![0.0; cm],
+            vec![0.0; kept],
+            vec![0.0; kept],
+        );
+        r::accumulate_stats(
+            &cd,
+            &cam,
+            &c_anchors,
+            &radii[..cm],
+            &opacity[..cm],
+            &record,
+            stride,
+            0,
+            &mut ga,
+            &mut gc,
+            &mut oa,
+            &mut ac,
+        );
+        let (mut fga, mut fgc, mut foa, mut fac) =
+            (vec![0.0; m], vec![0.0; m], vec![0.0; n], vec![0.0; n]);
+        for (i, &a) in want.iter().enumerate() {
+            let a = a as usize;
+            foa[a] = oa[i];
+            fac[a] = ac[i];
+            fga[a * k..a * k + k].copy_from_slice(&ga[i * k..i * k + k]);
+            fgc[a * k..a * k + k].copy_from_slice(&gc[i * k..i * k + k]);
+        }
+        let rd = |b: &gpu::Buffer<f32>, len: usize| b.read_range(&ctx, 0, len).unwrap();
+        close("culled grad accum", &rd(&s_ga, m), &fga);
+        close("culled grad count", &rd(&s_gc, m), &fgc);
+        close("culled opacity accum", &rd(&s_oa, n), &foa);
+        close("culled anchor count", &rd(&s_ac, n), &fac);
+    }
+    gpu::assert_clean(&ctx);
+}
+
+fn pad(v: &[f32]) -> Vec<f32> {
+    if v.is_empty() {
+        vec![0.0]
+    } else {
+        v.to_vec()
+    }
+}

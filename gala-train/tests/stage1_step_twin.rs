@@ -16,7 +16,10 @@
 //! * loss curve over 5 further steps: |gpu − cpu| ≤ CURVE_TOL · cpu = 1e-6 (measured
 //!   ≤ 1.9e-7);
 //! * negative control: a twin without the volume regulariser is 4.5e-2 (> 10·GRAD_TOL)
-//!   away in the log-scaling gradient.
+//!   away in the log-scaling gradient;
+//! * frustum culling (both sides cull; 799 of 916 anchors kept in view 0): culled
+//!   anchors' gradients are exactly zero on the GPU, and Adam's first step (zero moments)
+//!   leaves their values and first moments bit-identical.
 
 use gala_train::data::dataset::{load_dataset, DatasetOptions};
 use gala_train::fit::train_views;
@@ -102,6 +105,28 @@ fn gpu_step_matches_cpu_twin() {
         "{} intersections",
         twin.intersections
     );
+    // Frustum culling is exercised: some anchors are culled, and the GPU gives their rows
+    // exactly zero gradient (no regulariser term either) as the twin does.
+    let kept = &twin.kept;
+    eprintln!("frustum culling kept {} of {n} anchors", kept.len());
+    assert!(
+        kept.len() > n / 4 && kept.len() < n,
+        "{} of {n} kept",
+        kept.len()
+    );
+    let mut culled = vec![true; n];
+    for &a in kept {
+        culled[a as usize] = false;
+    }
+    for (k, name) in GROUPS.iter().enumerate().skip(1) {
+        let w = gpu_grads[k].len() / n;
+        let bad = (0..n)
+            .find(|&a| culled[a] && gpu_grads[k][a * w..(a + 1) * w].iter().any(|&x| x != 0.0));
+        assert!(
+            bad.is_none(),
+            "{name}: culled anchor {bad:?} has a gradient"
+        );
+    }
     let l = twin.terms.total;
     assert!(
         (gpu_total - l).abs() <= 1e-5 * (1.0 + l.abs()),
@@ -186,6 +211,19 @@ fn gpu_step_matches_cpu_twin() {
             worst_any <= 2.0 * rate,
             "{name}: an update differs by {worst_any:e}"
         );
+    }
+    // A culled anchor's rows have zero gradient: Adam's first step from zero moments
+    // leaves their values and moments bit-identical on the GPU.
+    for (k, name) in GROUPS.iter().enumerate().skip(1) {
+        let (v1, v0) = (values(&s1)[k], values(&s0)[k]);
+        let w = v0.len() / n;
+        for a in (0..n).filter(|&a| culled[a]) {
+            let r = a * w..(a + 1) * w;
+            assert!(
+                v1[r.clone()] == v0[r.clone()] && s1.adam[k].0[r.clone()] == s0.adam[k].0[r],
+                "{name}: culled anchor {a} moved"
+            );
+        }
     }
     for (mg, mc) in s1.adam.iter().zip(&c1.adam) {
         assert!(spread(&mg.0, &mc.0) <= GRAD_TOL, "Adam m differs");

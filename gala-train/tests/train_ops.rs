@@ -480,6 +480,96 @@ fn adam_matches_twin() {
     gpu::assert_clean(&ctx);
 }
 
+/// Sparse Adam: rows with keep 0 stay exactly as they were (values and moments), the
+/// others match the twin to 1e-6 as the dense step; the flags change from step to step.
+#[test]
+fn masked_adam_matches_twin() {
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let mut rng = Rng(5);
+    let (rows, width) = (137usize, 6usize);
+    let len = rows * width;
+    let cfg = AdamConfig::default();
+    let mut params = rand_vec(&mut rng, len, -1.0, 1.0);
+    let pbuf = ctx.upload(&params).unwrap();
+    let gbuf = ctx.buffer::<f32>(len).unwrap();
+    let kbuf = ctx.buffer::<u32>(rows).unwrap();
+    let state = AdamState::new(&ctx, len).unwrap();
+    let (mut m, mut v) = (vec![0f32; len], vec![0f32; len]);
+    let never = 3usize; // a row no step keeps
+    let before = params[never * width..(never + 1) * width].to_vec();
+    for step in 1..=5u32 {
+        let grads = rand_vec(&mut rng, len, -1.0, 1.0);
+        let keep: Vec<u32> = (0..rows)
+            .map(|r| (r != never && !(r as u32 + step).is_multiple_of(3)) as u32)
+            .collect();
+        gbuf.write(&ctx, &grads).unwrap();
+        kbuf.write(&ctx, &keep).unwrap();
+        let (m0, v0, p0) = (m.clone(), v.clone(), params.clone());
+        let mut rec = ctx.record().unwrap();
+        state
+            .record_step_masked(
+                &mut rec,
+                &pbuf,
+                &gbuf,
+                0,
+                len as u32,
+                1e-2,
+                step,
+                &cfg,
+                &kbuf,
+                width as u32,
+            )
+            .unwrap();
+        r::adam_step_masked(
+            &mut params,
+            &grads,
+            &mut m,
+            &mut v,
+            0,
+            len,
+            1e-2,
+            step,
+            &cfg,
+            &keep,
+            width,
+        );
+        rec.submit_wait().unwrap();
+        for (r, &kr) in keep.iter().enumerate() {
+            let s = r * width..(r + 1) * width;
+            let same = params[s.clone()] == p0[s.clone()] && m[s.clone()] == m0[s.clone()];
+            assert_eq!(
+                same,
+                kr == 0,
+                "row {r}: twin moved a culled row or kept one still"
+            );
+            assert!(kr == 0 || v[s.clone()] != v0[s], "row {r}: v unchanged");
+        }
+        assert_close("params", &pbuf.read(&ctx).unwrap(), &params, 1e-6);
+        assert_close("m", &state.m().read(&ctx).unwrap(), &m, 1e-6);
+        assert_close("v", &state.v().read(&ctx).unwrap(), &v, 1e-6);
+    }
+    assert_eq!(
+        pbuf.read(&ctx).unwrap()[never * width..(never + 1) * width],
+        before[..]
+    );
+    assert_eq!(
+        state.m().read(&ctx).unwrap()[never * width..(never + 1) * width],
+        [0.0; 6]
+    );
+    // Partial rows or too few flags: one error, no dispatch.
+    let mut rec = ctx.record().unwrap();
+    assert!(state
+        .record_step_masked(&mut rec, &pbuf, &gbuf, 0, 7, 1e-2, 1, &cfg, &kbuf, 6)
+        .is_err());
+    assert!(state
+        .record_step_masked(&mut rec, &pbuf, &gbuf, 0, len as u32, 1e-2, 1, &cfg, &kbuf, 1)
+        .is_err());
+    drop(rec);
+    gpu::assert_clean(&ctx);
+}
+
 #[test]
 fn gather_and_remap_match_twin() {
     let Some(ctx) = gpu::test_context() else {

@@ -18,6 +18,10 @@ var<immediate> pc: Params;
 const WIN = array<f32, 11>(0.0010283801, 0.007598758, 0.036000773, 0.10936069, 0.21300554,
     0.26601171, 0.21300554, 0.10936069, 0.036000773, 0.007598758, 0.0010283801);
 const RADIUS: i32 = 5;
+// The blur passes: pixels per lane along the blurred direction, and the taps they cover.
+// photometric.rs sizes the grids with the same RUN (BLUR_RUN).
+const RUN: u32 = 8u;
+const SPAN: u32 = 18u; // RUN + 2·RADIUS
 const C1: f32 = 0.0001;   // 0.01²
 const C2: f32 = 0.0009;   // 0.03²
 

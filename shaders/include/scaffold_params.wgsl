@@ -17,6 +17,9 @@ struct Params {
     grad_stride: u32,     // floats per Gaussian in the raster gradient record
     reg_scale: f32,       // ∂/∂Π(scale) of the volume regulariser per kept Gaussian
     stats_slot: u32,      // record slot of the densification statistic (0 grad, 7 absgrad)
+    use_rows: u32,        // scaffold_stats: row a is anchor rows[a] (culled step), 0 = identity
+    pad0: u32,
+    pad1: u32,
 }
 
 var<immediate> pc: Params;

@@ -82,6 +82,11 @@ pub struct TrainArgs {
     /// views as the GPU's first steps (median reported; 0 skips the twin).
     #[arg(long, default_value_t = 3)]
     pub twin_iters: u32,
+    /// Also run the baseline step path (`GALA_STEP_VARIANT=baseline`, the step as issue 9
+    /// found it) in lock-step from the same state on the same views (its own device
+    /// context), and print it beside the default with the ratio.
+    #[arg(long)]
+    pub baseline: bool,
 }
 
 /// Runs `bench train`: per-phase median milliseconds of a stage-1 step (no densification
@@ -90,7 +95,7 @@ fn bench_train(a: TrainArgs) -> Result<()> {
     use crate::data::dataset::{load_dataset, DatasetOptions};
     use crate::train::stage1::config::Stage1Config;
     use crate::train::stage1::step_reference::step_reference;
-    use crate::train::stage1::trainer::Stage1Trainer;
+    use crate::train::stage1::trainer::{Stage1Trainer, StepVariant};
     let data = load_dataset(
         &a.scene,
         &DatasetOptions {
@@ -104,16 +109,46 @@ fn bench_train(a: TrainArgs) -> Result<()> {
     let (anchors, voxel) = crate::fit::initial_anchors(&cfg, &data, 0, &mut crate::fit::Quiet)?;
     let ctx = crate::gpu::Context::new()?;
     let extent = crate::fit::camera_extent(&data);
+    let mut base = match a.baseline {
+        true => {
+            let mut b = Stage1Trainer::new(
+                crate::gpu::Context::new()?,
+                &cfg,
+                anchors.clone(),
+                &views,
+                voxel,
+                extent,
+                0,
+            )?;
+            b.set_step_variant(StepVariant::Baseline);
+            Some(b)
+        }
+        false => None,
+    };
     let mut t = Stage1Trainer::new(ctx, &cfg, anchors, &views, voxel, extent, 0)?;
+    t.set_step_variant(StepVariant::Fast);
     let start = t.state()?;
     let mut rows: Vec<[f64; 8]> = Vec::new();
+    let mut base_rows: Vec<[f64; 8]> = Vec::new();
+    let mut kept: Vec<usize> = Vec::new();
+    let row_of = |r: &crate::train::stage1::trainer::StepReport| {
+        let mut row = [0.0; 8];
+        row[..7].copy_from_slice(&r.phase_ms);
+        row[7] = r.phase_ms.iter().sum();
+        row
+    };
     for i in 0..a.iters + 5 {
+        // Interleaved step by step, so both paths see the same load on a shared machine.
         let r = t.train_step(&views, t.view_at(i), [0.0; 3])?;
         if i >= 5 {
-            let mut row = [0.0; 8];
-            row[..7].copy_from_slice(&r.phase_ms);
-            row[7] = r.phase_ms.iter().sum();
-            rows.push(row);
+            rows.push(row_of(&r));
+            kept.push(r.kept_anchors);
+        }
+        if let Some(b) = base.as_mut() {
+            let r = b.train_step(&views, b.view_at(i), [0.0; 3])?;
+            if i >= 5 {
+                base_rows.push(row_of(&r));
+            }
         }
     }
     // The twin from the state the GPU started at, on the views of its first steps.
@@ -154,6 +189,20 @@ fn bench_train(a: TrainArgs) -> Result<()> {
         rayon::current_num_threads(),
         twin_rows.len()
     );
+    if !base_rows.is_empty() {
+        println!(
+            "  step path: {:<18} {:>9}    {:>9}    {:>13}",
+            "phase", "baseline", "default", "baseline/new"
+        );
+        for (k, name) in names.iter().enumerate() {
+            let (b, g) = (
+                median(&base_rows, k).unwrap_or(0.0),
+                median(&rows, k).unwrap_or(0.0),
+            );
+            let ratio = if g > 0.0 { b / g } else { f64::NAN };
+            println!("  step path: {name:<18} {b:9.2} ms {g:9.2} ms {ratio:12.2}x");
+        }
+    }
     println!(
         "  {:<18} {:>9}    {:>9}    {:>9}",
         "phase", "GPU", "CPU twin", "twin/GPU"
@@ -166,6 +215,13 @@ fn bench_train(a: TrainArgs) -> Result<()> {
             Some(c) => println!("  {name:<18} {g:9.2} ms {c:9.2} ms"),
             None => println!("  {name:<18} {g:9.2} ms"),
         }
+    }
+    kept.sort_unstable();
+    if let Some(k) = kept.get(kept.len() / 2) {
+        println!(
+            "  frustum culling: median {k} of {} anchors decoded per step",
+            t.anchors()
+        );
     }
     let (live, peak) = t.ctx().memory_used();
     println!(

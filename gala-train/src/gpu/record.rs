@@ -46,6 +46,15 @@ pub struct Recorder<'a> {
     queries: Option<vk::QueryPool>,
     labels: Vec<String>,
     pending: bool,
+    trace: bool,
+}
+
+/// `GALA_GPU_TRACE=1`: every dispatch, copy and fill is followed by a timestamp named after
+/// it and each submission prints its per-command device milliseconds to stderr (profiling;
+/// the timestamps serialise nothing beyond the barriers already there).
+fn trace_enabled() -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ON.get_or_init(|| std::env::var("GALA_GPU_TRACE").is_ok_and(|v| v == "1"))
 }
 
 impl Context {
@@ -92,6 +101,7 @@ impl Context {
                 queries,
                 labels: Vec::new(),
                 pending: false,
+                trace: trace_enabled(),
             };
             d.begin_command_buffer(
                 cb,
@@ -101,6 +111,9 @@ impl Context {
             .map_err(|e| Error::Gpu(format!("begin command buffer: {e}")))?;
             if let Some(q) = rec.queries {
                 d.cmd_reset_query_pool(cb, q, 0, MAX_QUERIES);
+            }
+            if rec.trace {
+                rec.timestamp("begin");
             }
             rec.pending = false;
             Ok(rec)
@@ -223,6 +236,7 @@ impl<'a> Recorder<'a> {
                 .cmd_dispatch(self.cb, groups[0], groups[1], groups[2])
         };
         self.pending = true;
+        self.trace_mark(&kernel.name);
         Ok(())
     }
 
@@ -249,6 +263,7 @@ impl<'a> Recorder<'a> {
             )
         };
         self.pending = true;
+        self.trace_mark(&kernel.name);
         Ok(())
     }
 
@@ -263,6 +278,7 @@ impl<'a> Recorder<'a> {
                 .cmd_fill_buffer(self.cb, buf.handle(), 0, vk::WHOLE_SIZE, word)
         };
         self.pending = true;
+        self.trace_mark("fill");
     }
 
     /// Copies all of `src` into the start of `dst` (`dst` must be at least as long).
@@ -317,6 +333,16 @@ impl<'a> Recorder<'a> {
                 .cmd_copy_buffer(self.cb, src, dst, &region)
         };
         self.pending = true;
+        self.trace_mark("copy");
+    }
+
+    /// A timestamp after a command when tracing: the barrier the next command records
+    /// makes the difference to the previous mark that command's time.
+    fn trace_mark(&mut self, name: &str) {
+        if self.trace {
+            self.barrier_if_needed();
+            self.timestamp(&format!("#{name}"));
+        }
     }
 
     /// Writes a timestamp after all earlier commands complete (no-op without timestamp
@@ -380,6 +406,16 @@ impl<'a> Recorder<'a> {
                 for (l, t) in self.labels.drain(..).zip(ticks) {
                     marks.push((l, t.wrapping_sub(t0) as f64 * period * 1e-6));
                 }
+            }
+            if self.trace {
+                let mut line = String::from("gpu trace:");
+                for w in marks.windows(2) {
+                    if let Some(name) = w[1].0.strip_prefix('#') {
+                        line.push_str(&format!(" {name} {:.2}", w[1].1 - w[0].1));
+                    }
+                }
+                eprintln!("{line}");
+                marks.retain(|m| m.0 != "begin" && !m.0.starts_with('#'));
             }
             Ok(Timings { marks })
         }

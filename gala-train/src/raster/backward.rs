@@ -20,6 +20,10 @@ pub const HAS_FEATURE_GRAD: u32 = 1 << 18;
 pub const HAS_DEPTH_GRAD: u32 = 1 << 19;
 /// `flags` bit: an alpha loss is present.
 pub const HAS_ALPHA_GRAD: u32 = 1 << 20;
+/// `flags` bit (stacked backward kernels): run the whole feature pass even when it adds
+/// only zeros — no feature gradient given, or the blend-weight recursion of detached
+/// features. The step path's baseline variant (issue 9) sets it; the result is the same.
+pub const FULL_FEATURE_PASS: u32 = 1 << 21;
 
 /// Offsets into a Gaussian's gradient record.
 pub mod slot {

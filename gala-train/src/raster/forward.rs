@@ -126,6 +126,11 @@ pub struct RasterParams {
 /// `flags` bit of [`RasterParams`]: the feature loss moves no geometry (backward only).
 pub const DETACH_FEATURE_GEOMETRY: u32 = 1 << 16;
 
+/// `flags` bit of [`RasterParams`] (stacked forward kernels): the feature image is not
+/// composited (left zero) because nothing reads it — a training step without a feature
+/// loss. The per-pixel kernels ignore it and composite features anyway.
+pub const SKIP_FEATURES: u32 = 1 << 22;
+
 impl RasterParams {
     /// Checks the channel counts.
     pub fn validate(&self) -> Result<()> {

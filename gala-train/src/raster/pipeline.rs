@@ -365,6 +365,7 @@ pub struct GpuRasterizer {
     last: Option<LastFrame>,
     bin_variant: BinVariant,
     raster_variants: (RasterVariant, RasterVariant),
+    compose_flags: (u32, u32),
     backward_timings: Timings,
 }
 
@@ -406,6 +407,7 @@ impl GpuRasterizer {
             last: None,
             bin_variant: BinVariant::for_device(ctx.info()),
             raster_variants: RasterVariant::for_device(ctx.info()),
+            compose_flags: (0, 0),
             backward_timings: Timings::default(),
             ctx,
         }
@@ -420,6 +422,19 @@ impl GpuRasterizer {
     /// per device; benches compare them).
     pub fn set_raster_variants(&mut self, forward: RasterVariant, backward: RasterVariant) {
         self.raster_variants = (forward, backward);
+    }
+
+    /// Extra compositing flags for the following forwards and backwards:
+    /// [`forward::SKIP_FEATURES`] (forward) and [`backward::FULL_FEATURE_PASS`] (backward);
+    /// other bits are refused.
+    pub fn set_compose_flags(&mut self, forward_flags: u32, backward_flags: u32) -> Result<()> {
+        if forward_flags & !forward::SKIP_FEATURES != 0
+            || backward_flags & !backward::FULL_FEATURE_PASS != 0
+        {
+            return Err(Error::invalid("unknown compositing flags"));
+        }
+        self.compose_flags = (forward_flags, backward_flags);
+        Ok(())
     }
 
     /// Timestamps of the last backward: `start`, `composited` (the compositing backward),
@@ -673,7 +688,7 @@ impl GpuRasterizer {
             tiles_x: tiles.0,
             channels: 3,
             feature_dim: scene.feature_dim,
-            flags,
+            flags: flags | self.compose_flags.0,
             pad: [0; 2],
             background: [background[0], background[1], background[2], 0.0],
         };
@@ -856,7 +871,7 @@ impl GpuRasterizer {
         let d = scene.feature_dim as usize;
         let k = ((scene.sh_degree + 1) * (scene.sh_degree + 1)) as usize;
         let stride = backward::grad_stride(3, scene.feature_dim) as usize;
-        let mut flags = last.rp.flags;
+        let mut flags = (last.rp.flags & !forward::SKIP_FEATURES) | self.compose_flags.1;
         if detach_feature_geometry {
             flags |= forward::DETACH_FEATURE_GEOMETRY;
         }

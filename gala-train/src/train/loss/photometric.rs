@@ -29,7 +29,14 @@
 //! (the loss of an image with holes is the loss of the image with the holes black in both).
 //! The gradient is `mask · ∂L/∂x'` (zero at masked pixels).
 //!
-//! # Kernels (workgroups of 256, one lane per element, `gpu::groups_for` grids)
+//! # Kernels (workgroups of 256, `gpu::groups_for` grids)
+//! The four blur passes run one lane per run of [`BLUR_RUN`] = 8 pixels along the blurred
+//! direction: the lane loads the 8 + 10 taps its outputs' windows cover once into
+//! registers, then sums each output's 11 taps in the same order as one lane per element
+//! would (an out-of-image tap adds an exact zero): 18 instead of 88 loads per map and run.
+//! Lavapipe's time follows the number of storage loads: `bench loss` at 320×240 under
+//! `GALA_GPU_TRACE=1`, the four passes took 26–40 ms against 49–70 ms one lane per
+//! element (docs/gpu.md). `photometric_sum` and `photometric_reduce` are unchanged.
 //! 1. `photometric_blur5`: horizontal blur of x, y, x², y², xy → a vec4 map (x, y, x², y²)
 //!    and a scalar map (xy). Lavapipe's time follows the number of storage loads: vec4
 //!    maps cut passes 2–4 from 55/33/33 loads per element to 22/11/11.
@@ -128,6 +135,9 @@ pub struct PhotometricLoss {
     capacity: usize,
 }
 
+/// Pixels per lane of the blur passes (`RUN` in `shaders/include/photometric_common.wgsl`).
+const BLUR_RUN: usize = 8;
+
 fn grid(n: usize) -> [u32; 3] {
     gpu::groups_for(n as u32, WG)
 }
@@ -215,7 +225,12 @@ impl PhotometricLoss {
                 self.capacity
             )));
         }
-        let groups = grid(n);
+        // The blur passes run one lane per RUN pixels along the blurred direction
+        // (`RUN` of `shaders/include/photometric_common.wgsl`): per row and channel
+        // (horizontal) or per element column (vertical).
+        let (w, h) = (width as usize, height as usize);
+        let rows_grid = grid(3 * h * w.div_ceil(BLUR_RUN));
+        let cols_grid = grid(3 * w * h.div_ceil(BLUR_RUN));
         let nf = n as f32;
         let p = Params {
             width,
@@ -242,17 +257,17 @@ impl PhotometricLoss {
                 axy.bind(),
             ],
             &p,
-            groups,
+            rows_grid,
         )?;
         let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_SSIM, "main", 4)?;
         rec.dispatch(
             &k,
             &[a4.bind(), axy.bind(), b4.bind(), sm.bind()],
             &p,
-            groups,
+            cols_grid,
         )?;
         let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_BLUR3, "main", 2)?;
-        rec.dispatch(&k, &[b4.bind(), a4.bind()], &p, groups)?;
+        rec.dispatch(&k, &[b4.bind(), a4.bind()], &p, rows_grid)?;
         let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_GRAD, "main", 5)?;
         rec.dispatch(
             &k,
@@ -264,7 +279,7 @@ impl PhotometricLoss {
                 grad_out.bind(),
             ],
             &p,
-            groups,
+            cols_grid,
         )?;
         let k = ctx.kernel::<Params>(gpu::shaders::PHOTOMETRIC_SUM, "main", 5)?;
         rec.dispatch(

@@ -50,7 +50,7 @@ struct AdamParams {
     beta1: f32,
     beta2: f32,
     eps: f32,
-    pad: u32,
+    row_width: u32,
 }
 
 /// Adam's moments `m`, `v` for one flat parameter buffer (same length and layout).
@@ -106,6 +106,53 @@ impl AdamState {
         step: u32,
         cfg: &AdamConfig,
     ) -> Result<()> {
+        self.record(rec, params, grads, offset, len, lr, step, cfg, None)
+    }
+
+    /// [`AdamState::record_step`] on a group of rows of `row_width` floats where only rows
+    /// `r` with `keep[r] != 0` are stepped; the others keep their parameters and moments
+    /// (sparse Adam: 3DGS's `SparseGaussianAdam`, Scaffold-GS's visible-anchor masks).
+    /// `len` must be whole rows and `keep` hold `len / row_width` flags.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_step_masked<'a>(
+        &'a self,
+        rec: &mut Recorder<'a>,
+        params: &'a Buffer<f32>,
+        grads: &'a Buffer<f32>,
+        offset: u32,
+        len: u32,
+        lr: f32,
+        step: u32,
+        cfg: &AdamConfig,
+        keep: &'a Buffer<u32>,
+        row_width: u32,
+    ) -> Result<()> {
+        if row_width == 0
+            || !len.is_multiple_of(row_width)
+            || keep.len() < (len / row_width) as usize
+        {
+            return Err(Error::invalid(format!(
+                "masked Adam: {len} floats in rows of {row_width} need as many flags (have {})",
+                keep.len()
+            )));
+        }
+        let mask = Some((keep, row_width));
+        self.record(rec, params, grads, offset, len, lr, step, cfg, mask)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn record<'a>(
+        &'a self,
+        rec: &mut Recorder<'a>,
+        params: &'a Buffer<f32>,
+        grads: &'a Buffer<f32>,
+        offset: u32,
+        len: u32,
+        lr: f32,
+        step: u32,
+        cfg: &AdamConfig,
+        mask: Option<(&'a Buffer<u32>, u32)>,
+    ) -> Result<()> {
         let end = offset as u64 + len as u64;
         if end > self.len as u64 || end > params.len() as u64 || end > grads.len() as u64 {
             return Err(Error::invalid(format!(
@@ -128,17 +175,18 @@ impl AdamState {
             beta1: cfg.beta1,
             beta2: cfg.beta2,
             eps: cfg.eps,
-            pad: 0,
+            row_width: mask.map_or(0, |m| m.1),
         };
-        let k = rec
-            .ctx()
-            .kernel::<AdamParams>(gpu::shaders::ADAM, "main", 4)?;
-        rec.dispatch(
-            &k,
-            &[params.bind(), grads.bind(), self.m.bind(), self.v.bind()],
-            &p,
-            gpu::groups_for(len, WG),
-        )
+        let ctx = rec.ctx();
+        let mut bind = vec![params.bind(), grads.bind(), self.m.bind(), self.v.bind()];
+        let k = match mask {
+            None => ctx.kernel::<AdamParams>(gpu::shaders::ADAM, "main", 4)?,
+            Some((keep, _)) => {
+                bind.push(keep.bind());
+                ctx.kernel::<AdamParams>(gpu::shaders::ADAM, "masked", 5)?
+            }
+        };
+        rec.dispatch(&k, &bind, &p, gpu::groups_for(len, WG))
     }
 
     /// Resizes the state when rows of a per-row parameter buffer (`[rows][row_width]`,

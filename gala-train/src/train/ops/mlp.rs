@@ -251,7 +251,8 @@ pub fn record_linear_backward<'a>(
         &wk,
         &wbind,
         &p,
-        blocked(p.chunks * layer.outputs, layer.inputs + 1),
+        // Blocks of input columns; the bias column is the last block's (see the shader).
+        blocked(p.chunks * layer.outputs, layer.inputs.max(1)),
     )?;
     rec.dispatch(&rk, &wbind, &p, gpu::groups_for(elems, WG))?;
     if let (Some(dx), true) = (bufs.dx, batch > 0) {

@@ -37,7 +37,10 @@ pub struct DecodeParams {
     /// Slot of the gradient record the densification statistic reads: 0 = ∂L/∂mean2d
     /// (Scaffold-GS), [`ABSGRAD_SLOT`] = Σ|∂L_pixel/∂mean2d| (AbsGS / gsplat's absgrad).
     pub stats_slot: u32,
-    _pad: [u32; 3],
+    /// `scaffold_stats`: 1 = row `a` of the kernel is anchor `rows[a]` (a culled step's
+    /// compacted rows), 0 = identity.
+    use_rows: u32,
+    _pad: [u32; 2],
 }
 
 /// Record slot of the per-pixel absolute mean2d gradient sum (raster::backward's layout).
@@ -64,7 +67,8 @@ impl DecodeParams {
             grad_stride,
             reg_scale,
             stats_slot: 0,
-            _pad: [0; 3],
+            use_rows: 0,
+            _pad: [0; 2],
         }
     }
     /// The same, with the densification statistic read from record slot `slot`.
@@ -336,8 +340,27 @@ pub fn record_stats<'a>(
     record: &'a Buffer<f32>,
     s: &StatsBuffers<'a>,
 ) -> Result<()> {
+    record_stats_rows(rec, p, None, anchors, radii, opacity, record, s)
+}
+
+/// [`record_stats`] for a culled step: the kernel's `p.n` rows (anchors `[n][3]`, radii,
+/// opacities and record of their `n·K` Gaussians) are the kept anchors `rows[0..n]`
+/// (from [`record_cull`]); the statistics stay indexed by anchor (`[N·K]`, `[N]` of the
+/// whole set, `total` anchors), and a culled anchor counts as not seen.
+#[allow(clippy::too_many_arguments)]
+pub fn record_stats_rows<'a>(
+    rec: &mut Recorder<'a>,
+    p: &DecodeParams,
+    rows: Option<(&'a Buffer<u32>, usize)>,
+    anchors: &'a Buffer<f32>,
+    radii: &'a Buffer<[i32; 2]>,
+    opacity: &'a Buffer<f32>,
+    record: &'a Buffer<f32>,
+    s: &StatsBuffers<'a>,
+) -> Result<()> {
     let d = p.dims();
     let m = d.gaussians();
+    let total = rows.map_or(d.n, |r| r.1);
     check(
         "scaffold stats",
         &[
@@ -345,10 +368,11 @@ pub fn record_stats<'a>(
             (radii.len(), m),
             (opacity.len(), m),
             (record.len(), m * p.grad_stride as usize),
-            (s.grad_accum.len(), m),
-            (s.grad_count.len(), m),
-            (s.opacity_accum.len(), d.n),
-            (s.anchor_count.len(), d.n),
+            (s.grad_accum.len(), total * d.k),
+            (s.grad_count.len(), total * d.k),
+            (s.opacity_accum.len(), total),
+            (s.anchor_count.len(), total),
+            (rows.map_or(d.n, |r| r.0.len()), d.n),
         ],
     )?;
     if d.n == 0 {
@@ -356,7 +380,11 @@ pub fn record_stats<'a>(
     }
     let k = rec
         .ctx()
-        .kernel::<DecodeParams>(gpu::shaders::SCAFFOLD_STATS, "main", 8)?;
+        .kernel::<DecodeParams>(gpu::shaders::SCAFFOLD_STATS, "main", 9)?;
+    let p = DecodeParams {
+        use_rows: rows.is_some() as u32,
+        ..*p
+    };
     rec.dispatch(
         &k,
         &[
@@ -368,8 +396,70 @@ pub fn record_stats<'a>(
             s.grad_count.bind(),
             s.opacity_accum.bind(),
             s.anchor_count.bind(),
+            // Unread with use_rows = 0; any buffer fills the binding.
+            rows.map_or(s.anchor_count.bind(), |r| r.0.bind()),
         ],
-        p,
+        &p,
         gpu::groups_for(p.n, 64),
     )
+}
+
+/// Buffers of [`record_cull`]: per anchor `[N]` the keep flag, its row among the kept
+/// (`u32::MAX` when culled), the kept anchors in order `[N]` (first `count` used) and the
+/// count `[1]`.
+#[derive(Clone, Copy)]
+pub struct CullBuffers<'a> {
+    /// 1 kept, 0 culled, `[N]`.
+    pub keep: &'a Buffer<u32>,
+    /// Kept anchors in ascending order, `[N]` (first `count[0]` valid).
+    pub rows: &'a Buffer<u32>,
+    /// Row of each anchor among the kept, `u32::MAX` when culled, `[N]`.
+    pub slot: &'a Buffer<u32>,
+    /// Number kept, `[1]`.
+    pub count: &'a Buffer<u32>,
+}
+
+/// Records the frustum culling of `p.n` anchors for `p`'s camera
+/// (`shaders/scaffold_cull.wgsl`; twin [`super::reference::cull_anchors`]): an anchor is
+/// culled only when none of its K neural Gaussians can pass the projection's culling,
+/// whatever the decoders output (rule in the shader's header and docs/stage1.md).
+pub fn record_cull<'a>(
+    rec: &mut Recorder<'a>,
+    p: &DecodeParams,
+    anchors: &'a Buffer<f32>,
+    offsets: &'a Buffer<f32>,
+    log_scaling: &'a Buffer<f32>,
+    out: &CullBuffers<'a>,
+) -> Result<()> {
+    let d = p.dims();
+    check(
+        "scaffold cull",
+        &[
+            (anchors.len(), d.n * 3),
+            (offsets.len(), d.gaussians() * 3),
+            (log_scaling.len(), d.n * 6),
+            (out.keep.len(), d.n),
+            (out.rows.len(), d.n),
+            (out.slot.len(), d.n),
+            (out.count.len(), 1),
+        ],
+    )?;
+    let ctx = rec.ctx();
+    let bind = [
+        anchors.bind(),
+        offsets.bind(),
+        log_scaling.bind(),
+        out.keep.bind(),
+        out.rows.bind(),
+        out.slot.bind(),
+        out.count.bind(),
+    ];
+    if d.n == 0 {
+        rec.fill(out.count, 0);
+        return Ok(());
+    }
+    let f = ctx.kernel::<DecodeParams>(gpu::shaders::SCAFFOLD_CULL, "flags", 7)?;
+    rec.dispatch(&f, &bind, p, gpu::groups_for(p.n, 64))?;
+    let c = ctx.kernel::<DecodeParams>(gpu::shaders::SCAFFOLD_CULL, "compact", 7)?;
+    rec.dispatch(&c, &bind, p, [1, 1, 1])
 }

@@ -244,3 +244,53 @@ pub fn accumulate_stats(
         anchor_count[a] += 1.0;
     }
 }
+
+/// Frustum culling of anchors (twin of `shaders/scaffold_cull.wgsl`, same operations): the
+/// anchors, in ascending order, of which at least one neural Gaussian could pass the
+/// projection's culling for `cam` whatever the decoders output. Per Gaussian, mean
+/// `m = x + offset ⊙ e^{ls[0..3]}` at camera depth `z` with `NEAR ≤ z ≤ 1e10`, and half
+/// extents `r_x = 3.33·√(s²·(f_x/z)²·(1 + (x_c/z)²) + 0.3)·1.001 + 1` (`s = e^{max ls[3..6]}`,
+/// the largest linear scale any sigmoid allows; 3.33 ≥ √(2·ln 255), the extent factor at
+/// opacity ≤ 1; the projection's clamped Jacobian is never larger), likewise `r_y`: kept
+/// when the box `m2d ± r` overlaps the image. The projection draws a Gaussian only inside
+/// its own (smaller) box, so a culled anchor cannot contribute to any pixel.
+pub fn cull_anchors(
+    dims: &DecodeDims,
+    cam: &crate::Camera,
+    anchors: &[f32],
+    offsets: &[f32],
+    log_scaling: &[f32],
+) -> Vec<u32> {
+    const EXTEND: f32 = 3.33;
+    let m = crate::raster::reference::CameraModel::<f32>::new(cam);
+    let (wf, hf) = (cam.width as f32, cam.height as f32);
+    let mut kept = Vec::new();
+    for a in 0..dims.n {
+        let ls = &log_scaling[a * 6..a * 6 + 6];
+        let s0 = [ls[0].exp(), ls[1].exp(), ls[2].exp()];
+        let smax = ls[3].max(ls[4]).max(ls[5]).exp();
+        let visible = (0..dims.k).any(|k| {
+            let g = a * dims.k + k;
+            let mean: [f32; 3] =
+                std::array::from_fn(|c| anchors[a * 3 + c] + offsets[g * 3 + c] * s0[c]);
+            let c: [f32; 3] = std::array::from_fn(|r| {
+                m.rot[r][0] * mean[0] + m.rot[r][1] * mean[1] + m.rot[r][2] * mean[2] + m.trans[r]
+            });
+            if !(c[2] >= crate::raster::NEAR_PLANE && c[2] <= 1e10) {
+                return false;
+            }
+            let rz = 1.0 / c[2];
+            let (ux, uy) = (c[0] * rz, c[1] * rz);
+            let (jx, jy) = (m.fx * rz, m.fy * rz);
+            let s2 = smax * smax;
+            let rx = EXTEND * (s2 * (jx * jx) * (1.0 + ux * ux) + 0.3).sqrt() * 1.001 + 1.0;
+            let ry = EXTEND * (s2 * (jy * jy) * (1.0 + uy * uy) + 0.3).sqrt() * 1.001 + 1.0;
+            let (mx, my) = (m.fx * ux + m.cx, m.fy * uy + m.cy);
+            mx + rx > 0.0 && mx - rx < wf && my + ry > 0.0 && my - ry < hf
+        });
+        if visible {
+            kept.push(a as u32);
+        }
+    }
+    kept
+}

@@ -1,11 +1,14 @@
 //! CPU twin of one [`Stage1Trainer::train_step`](super::trainer::Stage1Trainer::train_step)
 //! without the instance loss and without densification, composed only of the ops' own
-//! twins: decode ([`super::reference`], [`crate::train::ops::reference`]) → project / bin /
+//! twins: frustum culling of the anchors ([`super::reference::cull_anchors`]) → decode of
+//! the kept ones ([`super::reference`], [`crate::train::ops::reference`]) → project / bin /
 //! rasterize ([`crate::raster::reference`], colours, linear opacities and linear scales
 //! given, as the trainer's `GpuScene::decoded`) → L1 + D-SSIM
 //! ([`crate::train::loss::reference`]) → rasterizer backward → assemble backward + volume
 //! regulariser → the four MLP backwards → inputs backward → Adam with the trainer's groups
-//! and learning rates ([`super::trainer::group_rates`]).
+//! and learning rates ([`super::trainer::group_rates`]), dense (culled anchors' rows have
+//! zero gradient). This is the trainer's default step path
+//! ([`super::trainer::StepVariant::Fast`]).
 //!
 //! The state is the trainer's own [`TrainerState`] (read with
 //! [`Stage1Trainer::state`](super::trainer::Stage1Trainer::state)), so a GPU step and a twin
@@ -38,6 +41,8 @@ pub struct TwinStep {
     pub grads: [Vec<f32>; 5],
     /// Tile–Gaussian intersections of the forward.
     pub intersections: usize,
+    /// Anchors frustum culling kept, ascending ([`r::cull_anchors`]).
+    pub kept: Vec<u32>,
     /// Wall milliseconds in the trainer's phase order: decode, rasterize, photometric
     /// loss, instance loss (always 0 here), rasterizer backward, decoder backward, Adam.
     pub phase_ms: [f64; 7],
@@ -52,18 +57,17 @@ pub fn gradients_reference(
     view: &TrainView<'_>,
     background: [f32; 3],
 ) -> Result<TwinStep> {
-    let a = &state.anchors;
-    let dims = DecodeDims {
-        n: a.len(),
+    let all = &state.anchors;
+    let full = DecodeDims {
+        n: all.len(),
         k: cfg.k,
         feat_dim: cfg.feat_dim,
         ins_dim: cfg.ins_dim,
     };
-    let (n, m, d) = (dims.n, dims.gaussians(), dims.ins_dim);
     if state.decoders.len() != decoders.param_count()
-        || a.k != cfg.k
-        || a.feat_dim != cfg.feat_dim
-        || a.seg_dim != cfg.seg_dim
+        || all.k != cfg.k
+        || all.feat_dim != cfg.feat_dim
+        || all.seg_dim != cfg.seg_dim
     {
         return Err(Error::invalid(
             "step twin: state does not match the configuration (sizes differ)",
@@ -78,6 +82,26 @@ pub fn gradients_reference(
         phase[k] = clock.elapsed().as_secs_f64() * 1e3;
         clock = Instant::now();
     };
+
+    // Frustum culling, then the kept anchors' rows in anchor order (as the trainer's
+    // gathers): everything below runs on those rows only.
+    let mut kept = r::cull_anchors(&full, cam, &all.positions, &all.offsets, &all.log_scaling);
+    if kept.is_empty() {
+        // A view that shows no anchor decodes them all (as the trainer).
+        kept = (0..full.n as u32).collect();
+    }
+    let a = Rows {
+        positions: take_rows(&all.positions, &kept, 3),
+        feats: take_rows(&all.feats, &kept, cfg.feat_dim),
+        seg_feats: take_rows(&all.seg_feats, &kept, cfg.seg_dim),
+        offsets: take_rows(&all.offsets, &kept, cfg.k * 3),
+        log_scaling: take_rows(&all.log_scaling, &kept, 6),
+    };
+    let dims = DecodeDims {
+        n: kept.len(),
+        ..full
+    };
+    let (n, m, d) = (dims.n, dims.gaussians(), dims.ins_dim);
 
     // Decode: inputs → 4 MLPs → assemble.
     let inputs = r::decode_inputs(&dims, &a.positions, &a.feats, model.center);
@@ -157,8 +181,9 @@ pub fn gradients_reference(
     }
     lap(4);
 
-    // Decoder backward: assemble (+ volume regulariser) → MLPs → inputs.
-    let reg = cfg.lambda_scale / m.max(1) as f32;
+    // Decoder backward: assemble (+ volume regulariser) → MLPs → inputs. The regulariser's
+    // weight counts every anchor's Gaussians, culled ones included (as the trainer).
+    let reg = cfg.lambda_scale / full.gaussians().max(1) as f32;
     let ag = r::assemble_backward(
         &dims,
         &a.offsets,
@@ -190,13 +215,50 @@ pub fn gradients_reference(
     let d_seg = d_inputs.pop().unwrap_or_default();
     let geo: Vec<&[f32]> = d_inputs.iter().map(|v| v.as_slice()).collect();
     let d_feats = r::inputs_backward(&dims, &geo);
+    // Back to anchor rows: culled anchors get exactly zero.
+    let put = |g: &[f32], w: usize| put_rows(g, &kept, full.n, w);
+    let grads = [
+        d_mlp,
+        put(&ag.offsets, cfg.k * 3),
+        put(&d_feats, cfg.feat_dim),
+        put(&d_seg, cfg.seg_dim),
+        put(&ag.log_scaling, 6),
+    ];
     lap(5);
     Ok(TwinStep {
         terms,
-        grads: [d_mlp, ag.offsets, d_feats, d_seg, ag.log_scaling],
+        grads,
         intersections: bins.gaussian_ids.len(),
+        kept,
         phase_ms: phase,
     })
+}
+
+/// The per-anchor inputs of the kept rows.
+struct Rows {
+    positions: Vec<f32>,
+    feats: Vec<f32>,
+    seg_feats: Vec<f32>,
+    offsets: Vec<f32>,
+    log_scaling: Vec<f32>,
+}
+
+/// Rows `rows` of `src` (`w` floats each), in that order.
+fn take_rows(src: &[f32], rows: &[u32], w: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(rows.len() * w);
+    for &r in rows {
+        out.extend_from_slice(&src[r as usize * w..(r as usize + 1) * w]);
+    }
+    out
+}
+
+/// `n` rows of `w` floats, row `rows[i]` = row `i` of `src`, every other row zero.
+fn put_rows(src: &[f32], rows: &[u32], n: usize, w: usize) -> Vec<f32> {
+    let mut out = vec![0f32; n * w];
+    for (i, &r) in rows.iter().enumerate() {
+        out[r as usize * w..(r as usize + 1) * w].copy_from_slice(&src[i * w..(i + 1) * w]);
+    }
+    out
 }
 
 /// One whole twin step on view `view`: [`gradients_reference`], then Adam on every group
@@ -247,6 +309,7 @@ pub fn step_reference(
                 adam_step(value, grad, m, v, off, len, lr, t, &adam);
             }
         } else {
+            // Dense, as the trainer: culled anchors' rows have zero gradient.
             adam_step(value, grad, m, v, 0, grad.len(), rates[3 + gi], t, &adam);
         }
     }

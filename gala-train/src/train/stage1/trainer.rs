@@ -20,6 +20,7 @@ use crate::raster::reference::OutputGrads;
 use crate::rng::Rng;
 use crate::train::instance::instance_image_grad;
 use crate::train::loss::{read_terms, PhotometricLoss, TERMS_LEN};
+use crate::train::ops::adam::record_gather_rows;
 use crate::train::ops::{expon_lr, Activation, AdamConfig, AdamState, Mlp, MlpWorkspace};
 use crate::{Camera, Error, Result};
 
@@ -34,6 +35,38 @@ pub struct TrainView<'a> {
     pub valid: Option<&'a [f32]>,
     /// SAM mask ids `[H][W]` (−1 none) for the instance loss, or none.
     pub sam: Option<&'a [i32]>,
+}
+
+/// Which stage-1 step path a trainer runs. Both render the same images and give the same
+/// gradients to every anchor the view can show; the baseline is kept so `bench train
+/// --baseline` measures the speed-up as a ratio in one run. They differ where Scaffold-GS
+/// differs from decoding everything: the default culls anchors outside the view's frustum
+/// (zero gradient for them, volume regulariser included, and no densification
+/// statistics), the baseline decodes all anchors. The CPU twin (`step_reference`) is the
+/// default's.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StepVariant {
+    /// The default: anchors none of whose neural Gaussians can reach the image are culled
+    /// before decoding (`decode::record_cull`), the feature image is composited only when
+    /// the instance loss reads it, and the compositor's backward runs only the feature
+    /// terms that are not zero.
+    Fast,
+    /// The step as issue 9 found it (`GALA_STEP_VARIANT=baseline`): every anchor decoded
+    /// and stepped, features composited and the whole feature backward run every step.
+    Baseline,
+}
+
+impl StepVariant {
+    /// `GALA_STEP_VARIANT` = `fast` (default) or `baseline`.
+    pub fn from_env() -> Result<StepVariant> {
+        match std::env::var("GALA_STEP_VARIANT").as_deref() {
+            Err(_) | Ok("") | Ok("fast") => Ok(StepVariant::Fast),
+            Ok("baseline") => Ok(StepVariant::Baseline),
+            Ok(v) => Err(Error::invalid(format!(
+                "GALA_STEP_VARIANT={v:?}: expected fast or baseline"
+            ))),
+        }
+    }
 }
 
 /// The four decoder MLPs, laid out in one flat parameter buffer.
@@ -135,6 +168,39 @@ struct Work {
     stats: [Buffer<f32>; 4],
     ws: [MlpWorkspace; 4],
     scene: GpuScene,
+    cull: Culled,
+}
+
+/// Frustum culling's buffers (all sized by the anchor count N): the keep flags, kept rows
+/// and slots of `decode::record_cull`, and the kept anchors' parameter rows and gradient
+/// rows, compacted (the first `kept` rows used).
+struct Culled {
+    keep: Buffer<u32>,
+    rows: Buffer<u32>,
+    slot: Buffer<u32>,
+    count: Buffer<u32>,
+    positions: Buffer<f32>,
+    offsets: Buffer<f32>,
+    scaling: Buffer<f32>,
+    feats: Buffer<f32>,
+    seg: Buffer<f32>,
+    g_offsets: Buffer<f32>,
+    g_scaling: Buffer<f32>,
+    g_feats: Buffer<f32>,
+    g_seg: Buffer<f32>,
+    /// Anchors kept by the last decode, `None` when it did not cull.
+    kept: Option<usize>,
+}
+
+impl Culled {
+    fn buffers(&self) -> dec::CullBuffers<'_> {
+        dec::CullBuffers {
+            keep: &self.keep,
+            rows: &self.rows,
+            slot: &self.slot,
+            count: &self.count,
+        }
+    }
 }
 
 /// Loss terms and counts of one step.
@@ -152,7 +218,9 @@ pub struct StepReport {
     pub instance: f32,
     /// Anchors.
     pub anchors: usize,
-    /// Neural Gaussians decoded (N·K).
+    /// Anchors decoded this step: those frustum culling kept (all without culling).
+    pub kept_anchors: usize,
+    /// Neural Gaussians of all anchors (N·K).
     pub gaussians: usize,
     /// Tile–Gaussian intersections.
     pub intersections: u32,
@@ -189,10 +257,12 @@ pub struct Stage1Trainer {
     step: u32,
     seed: u64,
     adam: AdamConfig,
+    variant: StepVariant,
 }
 
 fn work(ctx: &Context, d: &Decoders, dims: &DecodeDims) -> Result<Work> {
     let n = dims.n.max(1);
+    let seg_dim = d.ins.inputs() as usize;
     let m = dims.gaussians().max(1);
     let b = |len: usize| ctx.buffer::<f32>(len.max(1));
     let batch = n as u32;
@@ -214,6 +284,22 @@ fn work(ctx: &Context, d: &Decoders, dims: &DecodeDims) -> Result<Work> {
             MlpWorkspace::new(ctx, &d.ins, batch)?,
         ],
         scene: GpuScene::decoded(ctx, dims.gaussians() as u32, dims.ins_dim as u32)?,
+        cull: Culled {
+            keep: ctx.buffer(n)?,
+            rows: ctx.buffer(n)?,
+            slot: ctx.buffer(n)?,
+            count: ctx.buffer(1)?,
+            positions: b(n * 3)?,
+            offsets: b(m * 3)?,
+            scaling: b(n * 6)?,
+            feats: b(n * dims.feat_dim)?,
+            seg: b(n * seg_dim)?,
+            g_offsets: b(m * 3)?,
+            g_scaling: b(n * 6)?,
+            g_feats: b(n * dims.feat_dim)?,
+            g_seg: b(n * seg_dim)?,
+            kept: None,
+        },
     })
 }
 
@@ -284,8 +370,31 @@ impl Stage1Trainer {
             step: 0,
             seed,
             adam: AdamConfig::default(),
+            variant: StepVariant::from_env()?,
         };
         Ok(t)
+    }
+
+    /// Picks the step path (the default comes from [`StepVariant::from_env`]).
+    pub fn set_step_variant(&mut self, v: StepVariant) {
+        self.variant = v;
+    }
+
+    /// The step path this trainer runs.
+    pub fn step_variant(&self) -> StepVariant {
+        self.variant
+    }
+
+    /// Sets the rasterizer's compositing flags for the next forward + backward:
+    /// `features_read` says whether anything reads the rendered feature image.
+    fn compose_for(&mut self, features_read: bool) -> Result<()> {
+        use crate::raster::{backward, forward};
+        let (f, b) = match self.variant {
+            StepVariant::Baseline => (0, backward::FULL_FEATURE_PASS),
+            StepVariant::Fast if features_read => (0, 0),
+            StepVariant::Fast => (forward::SKIP_FEATURES, 0),
+        };
+        self.raster.set_compose_flags(f, b)
     }
 
     /// The device context.
@@ -340,17 +449,72 @@ impl Stage1Trainer {
         order[step as usize % n]
     }
 
-    /// Records the decoding for `cam` into the scene buffers (and leaves the MLP
-    /// activations for the backward).
-    fn decode(&mut self, cam: &Camera) -> Result<()> {
-        let dims = self.dims();
+    /// Decodes for `cam` into the scene buffers (and leaves the MLP activations for the
+    /// backward); returns the decoded dims. With `cull` on the fast path, anchors that
+    /// cannot be seen from `cam` are culled first (`decode::record_cull`; one word read
+    /// back) and only the kept ones are gathered, decoded and rendered, in anchor order.
+    fn decode(&mut self, cam: &Camera, cull: bool) -> Result<DecodeDims> {
+        let full = self.dims();
+        let mut cull = cull && self.variant == StepVariant::Fast && full.n > 0;
         let ctx = self.raster.ctx();
+        let w = &self.work;
+        let c = &w.cull;
+        let dims = if cull {
+            let p = DecodeParams::new(&full, cam, 0, 0.0);
+            let mut rec = ctx.record()?;
+            dec::record_cull(
+                &mut rec,
+                &p,
+                &self.positions,
+                &self.offsets.value,
+                &self.scaling.value,
+                &c.buffers(),
+            )?;
+            rec.submit_wait()?;
+            let kept = c.count.read(ctx)?[0] as usize;
+            if kept > full.n {
+                return Err(Error::Gpu(format!(
+                    "frustum culling kept {kept} of {} anchors",
+                    full.n
+                )));
+            }
+            // A view that shows no anchor at all decodes them all (as the twin): it renders
+            // nothing either way, and no path has to handle an empty scene.
+            cull = kept > 0;
+            DecodeDims {
+                n: if cull { kept } else { full.n },
+                ..full
+            }
+        } else {
+            full
+        };
         let p = DecodeParams::new(&dims, cam, 0, 0.0);
         let n = dims.n as u32;
-        let w = &self.work;
         let sb = w.scene.buffers();
         let mut rec = ctx.record()?;
-        dec::record_inputs(&mut rec, &p, &self.positions, &self.feats.value, &w.inputs)?;
+        let (positions, feats, seg, offsets, scaling) = if cull {
+            let k = dims.k as u32;
+            let (f, sd) = (dims.feat_dim as u32, self.decoders.ins.inputs());
+            for (src, dst, width) in [
+                (&self.positions, &c.positions, 3),
+                (&self.feats.value, &c.feats, f),
+                (&self.seg.value, &c.seg, sd),
+                (&self.offsets.value, &c.offsets, 3 * k),
+                (&self.scaling.value, &c.scaling, 6),
+            ] {
+                record_gather_rows(&mut rec, src, dst, &c.rows, n, width)?;
+            }
+            (&c.positions, &c.feats, &c.seg, &c.offsets, &c.scaling)
+        } else {
+            (
+                &self.positions,
+                &self.feats.value,
+                &self.seg.value,
+                &self.offsets.value,
+                &self.scaling.value,
+            )
+        };
+        dec::record_inputs(&mut rec, &p, positions, feats, &w.inputs)?;
         let d = &self.decoders;
         d.opacity
             .record_forward(&mut rec, &self.mlp_params, &w.inputs, &w.ws[0], n)?;
@@ -359,7 +523,7 @@ impl Stage1Trainer {
         d.color
             .record_forward(&mut rec, &self.mlp_params, &w.inputs, &w.ws[2], n)?;
         d.ins
-            .record_forward(&mut rec, &self.mlp_params, &self.seg.value, &w.ws[3], n)?;
+            .record_forward(&mut rec, &self.mlp_params, seg, &w.ws[3], n)?;
         let m = dims.gaussians();
         if m > 0 {
             rec.copy_range(w.ws[0].output(), 0, sb.opacities, 0, m)?;
@@ -368,9 +532,9 @@ impl Stage1Trainer {
         dec::record_assemble(
             &mut rec,
             &p,
-            &self.positions,
-            &self.offsets.value,
-            &self.scaling.value,
+            positions,
+            offsets,
+            scaling,
             w.ws[1].output(),
             w.ws[3].output(),
             sb.means,
@@ -379,7 +543,9 @@ impl Stage1Trainer {
             sb.features,
         )?;
         rec.submit_wait()?;
-        Ok(())
+        self.work.scene.n = m as u32;
+        self.work.cull.kept = cull.then_some(dims.n);
+        Ok(dims)
     }
 
     /// Renders `cam` with the current model: colour `[H][W][3]` and instance features
@@ -389,7 +555,8 @@ impl Stage1Trainer {
         cam: &Camera,
         background: [f32; 3],
     ) -> Result<crate::raster::reference::RenderOutput<f32>> {
-        self.decode(cam)?;
+        self.decode(cam, true)?;
+        self.compose_for(true)?;
         self.raster.render(&self.work.scene, cam, background)
     }
 
@@ -413,8 +580,10 @@ impl Stage1Trainer {
             phase[k] = clock.elapsed().as_secs_f64() * 1e3;
             *clock = std::time::Instant::now();
         };
-        self.decode(cam)?;
+        let decoded = self.decode(cam, true)?;
         lap(0, &mut clock);
+        let instance_on = v.sam.is_some() && self.cfg.lambda_ins > 0.0 && self.cfg.ins_dim > 0;
+        self.compose_for(instance_on)?;
         let stats = self.raster.forward(&self.work.scene, cam, background)?;
         lap(1, &mut clock);
         // Photometric loss on the device, its gradient straight into the rasterizer's input.
@@ -458,7 +627,7 @@ impl Stage1Trainer {
         let in_window =
             self.step >= self.schedule.start_stat && self.step < self.schedule.update_until;
         lap(4, &mut clock);
-        self.backward(cam, &dims, in_window)?;
+        self.backward(cam, &decoded, &dims, in_window)?;
         lap(5, &mut clock);
         self.adam_step(&dims)?;
         lap(6, &mut clock);
@@ -470,6 +639,7 @@ impl Stage1Trainer {
             photometric: terms.total,
             instance: ins_loss,
             anchors: dims.n,
+            kept_anchors: decoded.n,
             gaussians: dims.gaussians(),
             intersections: stats.intersections,
             refine: None,
@@ -500,7 +670,8 @@ impl Stage1Trainer {
             .ok_or_else(|| Error::invalid("view index out of range"))?;
         let cam = v.camera;
         let dims = self.dims();
-        self.decode(cam)?;
+        let decoded = self.decode(cam, true)?;
+        self.compose_for(false)?;
         self.raster.forward(&self.work.scene, cam, background)?;
         // Photometric loss on the device, its gradient straight into the rasterizer's input.
         let terms = self.photometric(view, cam)?;
@@ -512,7 +683,7 @@ impl Stage1Trainer {
         };
         self.raster
             .backward_with(&self.work.scene, &og, true, true)?;
-        self.backward(cam, &dims, false)?;
+        self.backward(cam, &decoded, &dims, false)?;
         let ctx = self.raster.ctx();
         let n = dims.n;
         Ok((
@@ -540,7 +711,8 @@ impl Stage1Trainer {
         background: [f32; 3],
     ) -> Result<f32> {
         let cam = views[view].camera;
-        self.decode(cam)?;
+        self.decode(cam, true)?;
+        self.compose_for(false)?;
         self.raster.forward(&self.work.scene, cam, background)?;
         Ok(self.photometric(view, cam)?.total)
     }
@@ -589,10 +761,21 @@ impl Stage1Trainer {
         read_terms(ctx, &self.terms)
     }
 
-    fn backward(&mut self, cam: &Camera, dims: &DecodeDims, stats: bool) -> Result<()> {
+    /// Records the decoder backward of the last decode (`dims`: the decoded rows, `full`:
+    /// all anchors). After a culled decode the anchor gradients are computed on the kept
+    /// rows and gathered back by slot, so culled rows get exactly zero.
+    fn backward(
+        &mut self,
+        cam: &Camera,
+        dims: &DecodeDims,
+        full: &DecodeDims,
+        stats: bool,
+    ) -> Result<()> {
         let ctx = self.raster.ctx();
         let stride = grad_stride(3, dims.ins_dim as u32);
-        let reg = self.cfg.lambda_scale / dims.gaussians().max(1) as f32;
+        // The regulariser's weight per Gaussian counts all anchors, culled ones included, so
+        // it does not change from view to view with the number kept.
+        let reg = self.cfg.lambda_scale / full.gaussians().max(1) as f32;
         let p = DecodeParams::new(dims, cam, stride, reg);
         let n = dims.n as u32;
         let (record, g) = self
@@ -600,15 +783,30 @@ impl Stage1Trainer {
             .device_grads()
             .ok_or_else(|| Error::invalid("no gradients after backward"))?;
         let w = &self.work;
+        let c = &w.cull;
+        let culled = c.kept.is_some();
         let sb = w.scene.buffers();
         let d = &self.decoders;
+        let pick = |compact, whole| pick(culled, compact, whole);
+        let (offsets, scaling, positions, seg) = (
+            pick(&c.offsets, &self.offsets.value),
+            pick(&c.scaling, &self.scaling.value),
+            pick(&c.positions, &self.positions),
+            pick(&c.seg, &self.seg.value),
+        );
+        let (g_offsets, g_scaling, g_feats, g_seg) = (
+            pick(&c.g_offsets, &self.offsets.grad),
+            pick(&c.g_scaling, &self.scaling.grad),
+            pick(&c.g_feats, &self.feats.grad),
+            pick(&c.g_seg, &self.seg.grad),
+        );
         let mut rec = ctx.record()?;
         dec::record_assemble_backward(
             &mut rec,
             &p,
             &dec::AssembleBackwardInputs {
-                offsets: &self.offsets.value,
-                log_scaling: &self.scaling.value,
+                offsets,
+                log_scaling: scaling,
                 cov: w.ws[1].output(),
                 opacity: sb.opacities,
                 g_means: g.means,
@@ -617,8 +815,8 @@ impl Stage1Trainer {
                 record,
             },
             &dec::AssembleBackwardOutputs {
-                offsets: &self.offsets.grad,
-                log_scaling: &self.scaling.grad,
+                offsets: g_offsets,
+                log_scaling: g_scaling,
                 cov: &w.d_cov,
                 color: &w.d_color,
                 ins: &w.d_ins,
@@ -661,9 +859,9 @@ impl Stage1Trainer {
         d.ins.record_backward(
             &mut rec,
             pp,
-            &self.seg.value,
+            seg,
             &w.d_ins,
-            Some(&self.seg.grad),
+            Some(g_seg),
             gr,
             &w.ws[3],
             n,
@@ -673,13 +871,26 @@ impl Stage1Trainer {
             &mut rec,
             &p,
             [&w.d_inputs[0], &w.d_inputs[1], &w.d_inputs[2]],
-            &self.feats.grad,
+            g_feats,
         )?;
+        if culled {
+            // Back to anchor rows: slot[a] = kept row or u32::MAX (a zero row).
+            let rows = full.n as u32;
+            for (src, grp) in [
+                (&c.g_offsets, &self.offsets),
+                (&c.g_feats, &self.feats),
+                (&c.g_seg, &self.seg),
+                (&c.g_scaling, &self.scaling),
+            ] {
+                record_gather_rows(&mut rec, src, &grp.grad, &c.slot, rows, grp.width as u32)?;
+            }
+        }
         if stats {
-            dec::record_stats(
+            dec::record_stats_rows(
                 &mut rec,
                 &p.with_stats_slot(self.cfg.densify.record_slot()),
-                &self.positions,
+                culled.then_some((&c.rows, full.n)),
+                positions,
                 self.raster.radii()?,
                 sb.opacities,
                 record,
@@ -719,6 +930,11 @@ impl Stage1Trainer {
                 &cfg,
             )?;
         }
+        // Dense over every anchor row, culled ones included: their gradient is zero, and
+        // Adam moves them by their momentum as torch's dense Adam does in Scaffold-GS (its
+        // invisible anchors get zero gradients). A sparse step (`record_step_masked`)
+        // measured −0.17 dB training-view PSNR on a fixed-seed 60-step synthetic fit
+        // against the baseline; this one +0.005 dB (docs/gpu.md).
         for (grp, &rate) in [&self.offsets, &self.feats, &self.seg, &self.scaling]
             .into_iter()
             .zip(&rates[4..])
@@ -812,6 +1028,15 @@ pub fn group_rates(cfg: &Stage1Config, step: u32, extent: f32) -> [f32; 8] {
         lr.seg,
         lr.scaling,
     ]
+}
+
+/// `compact` after a culled decode, else `whole`.
+fn pick<'b>(culled: bool, compact: &'b Buffer<f32>, whole: &'b Buffer<f32>) -> &'b Buffer<f32> {
+    if culled {
+        compact
+    } else {
+        whole
+    }
 }
 
 fn dims_of(cfg: &Stage1Config, a: &Anchors) -> DecodeDims {
@@ -947,7 +1172,7 @@ impl Stage1Trainer {
         &mut self,
         cam: &Camera,
     ) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>)> {
-        self.decode(cam)?;
+        self.decode(cam, false)?;
         let m = self.dims().gaussians();
         let d = self.cfg.ins_dim;
         let ctx = self.raster.ctx();
@@ -974,7 +1199,8 @@ impl Stage1Trainer {
     /// content). The colour backward of a unit ∂L/∂red: the compositor's colour slot then
     /// holds exactly Σ_p w(p).
     pub fn blend_weights(&mut self, cam: &Camera) -> Result<Vec<f32>> {
-        self.decode(cam)?;
+        self.decode(cam, false)?;
+        self.compose_for(false)?;
         self.raster.forward(&self.work.scene, cam, [0.0; 3])?;
         let px = cam.width as usize * cam.height as usize;
         let red: Vec<f32> = (0..px * 3)

@@ -32,6 +32,34 @@ pub fn adam_step(
     }
 }
 
+/// [`adam_step`] on rows of `row_width` floats (`len` whole rows from `offset`): only rows
+/// `r` with `keep[r] != 0` are stepped, the others keep their parameters and moments (the
+/// `masked` entry of `shaders/adam.wgsl`).
+///
+/// # Panics
+/// When a slice is too short or `row_width` is 0 (the twin is for tests).
+#[allow(clippy::too_many_arguments)]
+pub fn adam_step_masked(
+    params: &mut [f32],
+    grads: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    offset: usize,
+    len: usize,
+    lr: f32,
+    step: u32,
+    cfg: &AdamConfig,
+    keep: &[u32],
+    row_width: usize,
+) {
+    for (r, &k) in keep.iter().enumerate().take(len / row_width) {
+        if k != 0 {
+            let o = offset + r * row_width;
+            adam_step(params, grads, m, v, o, row_width, lr, step, cfg);
+        }
+    }
+}
+
 /// `dst[r][j] = src[index[r]][j]` for `r < index.len()`, `j < width`; an index at or past
 /// the rows of `src` (`u32::MAX` = a new row) gives a zero row.
 pub fn gather_rows(src: &[f32], index: &[u32], width: usize) -> Vec<f32> {

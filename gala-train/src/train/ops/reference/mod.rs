@@ -5,7 +5,7 @@
 mod adam;
 mod mlp;
 
-pub use adam::{adam_step, gather_rows};
+pub use adam::{adam_step, adam_step_masked, gather_rows};
 pub use mlp::{
     activate, activate_grad, linear_backward, linear_forward, mlp_backward, mlp_forward,
 };
