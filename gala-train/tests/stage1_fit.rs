@@ -100,6 +100,43 @@ impl Observer for StopAt {
     }
 }
 
+/// Copies the run directory when the run has checkpointed step `at` (after its step).
+struct Snapshot {
+    at: u32,
+    step: u32,
+    from: PathBuf,
+    to: PathBuf,
+}
+impl Observer for Snapshot {
+    fn step(&mut self, r: &gala_train::train::stage1::trainer::StepReport, _: u32) {
+        self.step = r.step + 1;
+    }
+    fn should_stop(&mut self) -> bool {
+        if self.step == self.at {
+            copy_dir(&self.from, &self.to);
+        }
+        false
+    }
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let dst = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &dst);
+        } else {
+            std::fs::copy(e.path(), dst).unwrap();
+        }
+    }
+}
+
+/// Worst relative loss difference allowed between a resumed run and the uninterrupted
+/// one from the same state: float-atomic rounding only, measured 4.5e-6, 4.0e-4, 5.8e-4
+/// and 1.4e-3 in four runs; resuming one view off in the order measured 0.25.
+const RESUME_TOL: f64 = 1e-2;
+
 fn losses(run: &Path) -> Vec<(u64, f64)> {
     std::fs::read_to_string(run.join("log.jsonl"))
         .unwrap()
@@ -130,7 +167,9 @@ fn fit_learns_resumes_and_rejects_bad_input() {
         stage1: Stage1Config {
             iterations: 120,
             eval_every: 10,
-            checkpoint_every: 0,
+            checkpoint_every: 50,
+            // Densification from step 6 to 40 (30k-run units × 120 / 30 000).
+            update_until: 10_000,
             ..Default::default()
         },
         stage2: Default::default(),
@@ -144,7 +183,13 @@ fn fit_learns_resumes_and_rejects_bad_input() {
         },
     )
     .unwrap();
-    let m = fit(&base, false, Stages::Stage1Only, ctx, &mut Quiet).unwrap();
+    let mut snap = Snapshot {
+        at: 50,
+        step: 0,
+        from: base.out.clone(),
+        to: dir.join("split"),
+    };
+    let m = fit(&base, false, Stages::Stage1Only, ctx, &mut snap).unwrap();
     let ctx = gpu::test_context().unwrap();
     let views = train_views(&data);
     let voxel = median_nn_distance(&data.points).unwrap();
@@ -202,51 +247,49 @@ fn fit_learns_resumes_and_rejects_bad_input() {
         std::fs::read(base.out.join("metrics.json")).unwrap()
     );
 
-    // Stopped at 50 and resumed: the loss curve follows the uninterrupted run's. The
-    // rasterizer's backward sums with float atomics (order varies) and densification
-    // decisions flip on those sums, so identical runs drift apart: within 2% for the 30
-    // steps after the resume, 8% later (one view's loss per logged step; a run measured
-    // 4.6% at step 120), and the curves' means within 2%. A wrong view order, schedule or
-    // optimizer state moves single steps by far more.
-    let split = FitConfig {
-        out: dir.join("split"),
+    // Resumed from the checkpoint at step 50 (a copy of the run directory taken then),
+    // stopped again at 80 (the Ctrl-C path) and resumed to the end: the loss curve is the
+    // uninterrupted run's. Both continue from the same state; the rasterizer's backward
+    // sums with float atomics in varying order, so they agree to rounding, not bit for bit
+    // (densification ends at step 40 here: a grow/prune decision flipped by such rounding
+    // would fork the runs; the densification state itself is in the checkpoint at 50 and
+    // tested by its round trip). A wrong view order, learning-rate schedule, RNG or
+    // optimizer state moves single steps by percents.
+    let split = dir.join("split");
+    let (a, b) = (losses(&base.out), losses(&split));
+    assert_eq!(b.len(), 5, "the copy holds the log up to step 50");
+    assert_eq!(a[..5], b[..]);
+    let resumed = FitConfig {
+        out: split.clone(),
         ..base.clone()
     };
     let err = fit(
-        &split,
-        false,
+        &resumed,
+        true,
         Stages::Stage1Only,
         gpu::test_context().unwrap(),
-        &mut StopAt(50, 0),
+        &mut StopAt(80, 0),
     )
     .unwrap_err();
-    assert!(err.to_string().contains("stopped at step 50"), "{err}");
+    assert!(err.to_string().contains("stopped at step 80"), "{err}");
     let m2 = fit(
-        &split,
+        &resumed,
         true,
         Stages::Stage1Only,
         gpu::test_context().unwrap(),
         &mut Quiet,
     )
     .unwrap();
-    let (a, b) = (losses(&base.out), losses(&split.out));
+    let b = losses(&split);
     assert_eq!(a.len(), b.len());
+    let mut worst = 0f64;
     for ((sa, la), (sb, lb)) in a.iter().zip(&b) {
         assert_eq!(sa, sb);
-        let tol = if *sa <= 80 { 0.02 } else { 0.08 };
-        assert!(
-            (la - lb).abs() <= tol * la,
-            "step {sa}: {la} vs resumed {lb}"
-        );
+        worst = worst.max((la - lb).abs() / la);
     }
-    let mean = |c: &[(u64, f64)]| c.iter().map(|(_, l)| l).sum::<f64>() / c.len() as f64;
-    assert!(
-        (mean(&a) - mean(&b)).abs() <= 0.02 * mean(&a),
-        "mean loss {} vs resumed {}",
-        mean(&a),
-        mean(&b)
-    );
-    assert!((m.psnr - m2.psnr).abs() < 0.5, "{} vs {}", m.psnr, m2.psnr);
+    eprintln!("resumed loss curve: worst relative difference {worst:e}");
+    assert!(worst <= RESUME_TOL, "loss curves differ by {worst:e}");
+    assert!((m.psnr - m2.psnr).abs() < 0.02, "{} vs {}", m.psnr, m2.psnr);
 
     // A finished run extended with `--resume --stage1-iters 150` continues from its
     // checkpoint at 120 (the log goes on from there, config.json says 150); one shorter
