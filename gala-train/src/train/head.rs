@@ -247,7 +247,7 @@ pub(crate) fn layer_norm_backward<T: Real>(
 }
 
 /// Normalised keys and values shared by every sample of a batch.
-struct Codes<T> {
+pub(crate) struct Codes<T> {
     k: Vec<T>,
     v: Vec<T>,
     k_hat: Vec<T>,
@@ -258,7 +258,7 @@ struct Codes<T> {
     lift_t: Vec<Vec<T>>,
 }
 
-fn codes<T: Real>(l: &HeadLayout, p: &[T]) -> Codes<T> {
+pub(crate) fn codes<T: Real>(l: &HeadLayout, p: &[T]) -> Codes<T> {
     let (d, n) = (l.d, l.n_c);
     let z = T::of(0.0);
     let mut c = Codes {
@@ -305,16 +305,19 @@ fn codes<T: Real>(l: &HeadLayout, p: &[T]) -> Codes<T> {
 }
 
 /// Per-sample activations kept for the backward pass.
-struct Acts<T> {
+pub(crate) struct Acts<T> {
     q_hat: Vec<T>,
     q_inv: T,
     q: Vec<T>,
-    probs: Vec<T>,
-    /// Inputs of each linear layer (post-ReLU), then the final output `h`.
-    layers: Vec<Vec<T>>,
+    pub(crate) probs: Vec<T>,
+    /// Inputs of each linear layer (post-ReLU), then the final output `h`
+    /// ([`attend`] leaves only the first, `a`).
+    pub(crate) layers: Vec<Vec<T>>,
 }
 
-fn forward_one<T: Real>(
+/// The attention of one sample `m [d]`: `q`, `P` and the lifting MLP's input `a`
+/// (`layers[0]`).
+pub(crate) fn attend<T: Real>(
     l: &HeadLayout,
     p: &[T],
     c: &Codes<T>,
@@ -363,21 +366,38 @@ fn forward_one<T: Real>(
         HeadVariant::AttnNoResidual => vec![z; d],
         _ => q.clone(),
     };
-    let attend = variant != HeadVariant::MlpOnly;
+    let uses_values = variant != HeadVariant::MlpOnly;
     for j in 0..n {
         probs[j] = probs[j] / sum;
-        if attend {
+        if uses_values {
             for i in 0..d {
                 a[i] += probs[j] * c.v[j * d + i];
             }
         }
     }
-    let mut layers = vec![a];
+    Acts {
+        q_hat,
+        q_inv,
+        q,
+        probs,
+        layers: vec![a],
+    }
+}
+
+fn forward_one<T: Real>(
+    l: &HeadLayout,
+    p: &[T],
+    c: &Codes<T>,
+    m: &[T],
+    variant: HeadVariant,
+) -> Acts<T> {
+    let z = T::of(0.0);
+    let mut acts = attend(l, p, c, m, variant);
     let last = l.lift.len() - 1;
     for (li, (w, r)) in l.widths.windows(2).zip(&l.lift).enumerate() {
         let (win, wout) = (w[0], w[1]);
         let wt = &c.lift_t[li];
-        let x = layers.last().unwrap();
+        let x = acts.layers.last().unwrap();
         let mut y = p[r[1].clone()].to_vec();
         // y += Σ_i x_i · Wᵀ[i, :]: contiguous rows vectorise, and ReLU zeros are skipped.
         for i in 0..win {
@@ -397,15 +417,9 @@ fn forward_one<T: Real>(
                 }
             }
         }
-        layers.push(y);
+        acts.layers.push(y);
     }
-    Acts {
-        q_hat,
-        q_inv,
-        q,
-        probs,
-        layers,
-    }
+    acts
 }
 
 /// Evaluates the head on one feature vector `m [d]`, returning the unit language
@@ -430,7 +444,7 @@ pub fn head_forward_variant<T: Real>(
     (h.iter().map(|&x| x / norm).collect(), a.probs)
 }
 
-fn norm<T: Real>(h: &[T]) -> T {
+pub(crate) fn norm<T: Real>(h: &[T]) -> T {
     let mut s = T::of(1e-24);
     for &x in h {
         s += x * x;
@@ -438,12 +452,60 @@ fn norm<T: Real>(h: &[T]) -> T {
     s.sqrt()
 }
 
-/// Gradient accumulators of one worker.
-struct Grads<T> {
-    g: Vec<T>,
+/// Gradient accumulators of one worker: the flat gradient, ∂L/∂K and ∂L/∂V of the
+/// normalised codes (`[n_c, d]` each) and the loss.
+pub(crate) struct Grads<T> {
+    pub(crate) g: Vec<T>,
     dk: Vec<T>,
     dv: Vec<T>,
-    loss: f64,
+    pub(crate) loss: f64,
+}
+
+impl<T: Real> Grads<T> {
+    pub(crate) fn new(l: &HeadLayout) -> Self {
+        let z = T::of(0.0);
+        Grads {
+            g: vec![z; l.len],
+            dk: vec![z; l.n_c * l.d],
+            dv: vec![z; l.n_c * l.d],
+            loss: 0.0,
+        }
+    }
+
+    /// Adds another worker's sums.
+    pub(crate) fn add(&mut self, b: &Grads<T>) {
+        for (x, y) in self.g.iter_mut().zip(&b.g) {
+            *x += *y;
+        }
+        for (x, y) in self.dk.iter_mut().zip(&b.dk) {
+            *x += *y;
+        }
+        for (x, y) in self.dv.iter_mut().zip(&b.dv) {
+            *x += *y;
+        }
+        self.loss += b.loss;
+    }
+}
+
+/// Keys and values are LayerNorms of the codebooks: one backward per code row, from
+/// `acc.dk`, `acc.dv` into `acc.g`.
+pub(crate) fn codes_backward<T: Real>(l: &HeadLayout, p: &[T], c: &Codes<T>, acc: &mut Grads<T>) {
+    let d = l.d;
+    let mut dx = vec![T::of(0.0); d];
+    for j in 0..l.n_c {
+        let r = j * d..(j + 1) * d;
+        for (norm, hat, inv, dy, cb) in [
+            (&l.k_norm, &c.k_hat, c.k_inv[j], &acc.dk, &l.codebook_ins),
+            (&l.v_norm, &c.v_hat, c.v_inv[j], &acc.dv, &l.codebook_lang),
+        ] {
+            let gain = p[norm[0].clone()].to_vec();
+            let (dg, db) = split_two(&mut acc.g, &norm[0], &norm[1]);
+            layer_norm_backward(&dy[r.clone()], &hat[r.clone()], inv, &gain, dg, db, &mut dx);
+            for i in 0..d {
+                acc.g[cb.start + j * d + i] += dx[i];
+            }
+        }
+    }
 }
 
 /// Mean stage-2 loss over a batch and its gradient with respect to every parameter.
@@ -479,19 +541,13 @@ pub fn head_loss_grad_variant<T: Real>(
 where
     f64: From<T>,
 {
-    let (d, n, dl) = (l.d, l.n_c, l.d_lang());
+    let (d, dl) = (l.d, l.d_lang());
     let b = ms.len() / d;
     assert_eq!(targets.len(), b * dl, "targets must be [B, d_lang]");
     let c = codes(l, p);
-    let z = T::of(0.0);
     let inv_b = T::of(1.0 / b.max(1) as f64);
     let lam = T::of(variant.lambda_ent(loss.lambda_ent));
-    let new = || Grads {
-        g: vec![z; l.len],
-        dk: vec![z; n * d],
-        dv: vec![z; n * d],
-        loss: 0.0,
-    };
+    let new = || Grads::new(l);
     // Deterministic reduction: a fixed partition of the batch into at most `GROUPS`
     // contiguous runs of blocks (independent of the thread count and of work
     // stealing), one accumulator per run, summed in run order, so that a training run
@@ -522,40 +578,10 @@ where
     let mut parts = parts.into_iter();
     let mut acc = parts.next().unwrap_or_else(new);
     for b in parts {
-        for (x, y) in acc.g.iter_mut().zip(&b.g) {
-            *x += *y;
-        }
-        for (x, y) in acc.dk.iter_mut().zip(&b.dk) {
-            *x += *y;
-        }
-        for (x, y) in acc.dv.iter_mut().zip(&b.dv) {
-            *x += *y;
-        }
-        acc.loss += b.loss;
+        acc.add(&b);
     }
-    let Grads {
-        mut g,
-        dk,
-        dv,
-        loss: total,
-    } = acc;
-    // Keys and values are LayerNorms of the codebooks: one backward per code row.
-    let mut dx = vec![z; d];
-    for j in 0..n {
-        let r = j * d..(j + 1) * d;
-        for (norm, hat, inv, dy, cb) in [
-            (&l.k_norm, &c.k_hat, c.k_inv[j], &dk, &l.codebook_ins),
-            (&l.v_norm, &c.v_hat, c.v_inv[j], &dv, &l.codebook_lang),
-        ] {
-            let gain = p[norm[0].clone()].to_vec();
-            let (dg, db) = split_two(&mut g, &norm[0], &norm[1]);
-            layer_norm_backward(&dy[r.clone()], &hat[r.clone()], inv, &gain, dg, db, &mut dx);
-            for i in 0..d {
-                g[cb.start + j * d + i] += dx[i];
-            }
-        }
-    }
-    (total, g)
+    codes_backward(l, p, &c, &mut acc);
+    (acc.loss, acc.g)
 }
 
 /// Two disjoint mutable sub-slices of `g` (`a` before `b`).
@@ -676,7 +702,7 @@ fn backward_block<T: Real>(
 
 /// Backward of `a = P·V + q` and everything before it, for one sample with ∂L/∂a = `da`.
 #[allow(clippy::too_many_arguments)]
-fn attention_backward<T: Real>(
+pub(crate) fn attention_backward<T: Real>(
     l: &HeadLayout,
     p: &[T],
     c: &Codes<T>,

@@ -2,6 +2,7 @@
 //! field, `stage1`), stage 2's attention head (`head`, `stage2`) and the instance loss.
 
 pub mod head;
+pub mod head_batched;
 pub mod instance;
 pub mod loss;
 pub mod ops;

@@ -53,13 +53,14 @@ impl HeadVariant {
 )]
 #[serde(rename_all = "kebab-case")]
 pub enum Stage2Backend {
-    /// The GPU on a GPU; on a CPU Vulkan device (lavapipe) the twin, which measured 3×
-    /// faster there (`bench stage2`).
+    /// The GPU on a GPU; on a CPU Vulkan device (lavapipe) the CPU backend, which measured
+    /// 32× faster there (`bench stage2`).
     #[default]
     Auto,
     /// Vulkan compute (lavapipe without a GPU).
     Gpu,
-    /// The plain-Rust twin (`train::head`), multithreaded.
+    /// The CPU: `train::head_batched` (the lifting MLP as GEMMs, all rayon threads;
+    /// `train::head` is its twin).
     Cpu,
 }
 

@@ -932,6 +932,9 @@ pub struct Stage2Timing {
     pub gpu_device_ms: f64,
     /// Twin `head_loss_grad_variant` + `Adam::step` (f32, all rayon threads), median.
     pub cpu_ms: f64,
+    /// `head_loss_grad_batched` + `Adam::step` (the CPU backend: GEMMs, all rayon
+    /// threads), median.
+    pub cpu_batched_ms: f64,
     /// Device memory after the GPU steps: live and peak bytes.
     pub memory: (u64, u64),
 }
@@ -942,6 +945,7 @@ pub struct Stage2Timing {
 /// prints one line per batch.
 pub fn bench_stage2(ctx: &Context, batches: &[u32], iters: u32) -> Result<Vec<Stage2Timing>> {
     use crate::train::head::{head_loss_grad_variant, Adam, HeadLoss};
+    use crate::train::head_batched::head_loss_grad_batched;
     use std::time::Instant;
     let l = HeadLayout::new(16, 64, &[16, 128, 256, 512])?;
     let (d, dl, pixels, rows) = (16usize, 512usize, 50_000usize, 500usize);
@@ -967,9 +971,10 @@ pub fn bench_stage2(ctx: &Context, batches: &[u32], iters: u32) -> Result<Vec<St
         ctx.reset_memory_peak();
         let mut head = GpuHead::new(ctx, &l, &p0, opts)?;
         head.set_data(ctx, &pool, &pixel_row, &table)?;
-        let mut cpu = p0.clone();
-        let mut adam = Adam::new(l.len, opts.lr);
-        let (mut g_ms, mut g_dev, mut c_ms) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut cpu, mut fast) = (p0.clone(), p0.clone());
+        let (mut adam, mut adam_fast) = (Adam::new(l.len, opts.lr), Adam::new(l.len, opts.lr));
+        let (mut g_ms, mut g_dev, mut c_ms, mut f_ms) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for it in 0..=iters.max(1) {
             let idx: Vec<u32> = (0..b).map(|_| rng.below(pixels) as u32).collect();
             let t0 = Instant::now();
@@ -987,10 +992,15 @@ pub fn bench_stage2(ctx: &Context, batches: &[u32], iters: u32) -> Result<Vec<St
             let (_, g) = head_loss_grad_variant(&l, &cpu, &ms, &ts, loss, opts.variant);
             adam.step(&mut cpu, &g);
             let cpu_ms = t0.elapsed().as_secs_f64() * 1e3;
+            let t0 = Instant::now();
+            let (_, g) = head_loss_grad_batched(&l, &fast, &ms, &ts, loss, opts.variant);
+            adam_fast.step(&mut fast, &g);
+            let fast_ms = t0.elapsed().as_secs_f64() * 1e3;
             if it > 0 {
                 g_ms.push(gpu_ms);
                 g_dev.push(head.last_device_ms().unwrap_or(f64::NAN));
                 c_ms.push(cpu_ms);
+                f_ms.push(fast_ms);
             }
         }
         let t = Stage2Timing {
@@ -998,17 +1008,21 @@ pub fn bench_stage2(ctx: &Context, batches: &[u32], iters: u32) -> Result<Vec<St
             gpu_ms: median(&mut g_ms),
             gpu_device_ms: median(&mut g_dev),
             cpu_ms: median(&mut c_ms),
+            cpu_batched_ms: median(&mut f_ms),
             memory: ctx.memory_used(),
         };
         eprintln!(
             "stage-2 step, head 16→128→256→512 / 64 codes, B={b}: GPU {:.1} ms (device {:.1}), \
-             CPU twin {:.1} ms ({} threads), CPU/GPU {:.2}; device memory {:.1} MiB live, \
+             CPU twin {:.1} ms, CPU batched (the CPU backend) {:.1} ms ({} threads), \
+             twin/batched {:.2}, batched/GPU {:.2}; device memory {:.1} MiB live, \
              {:.1} MiB peak",
             t.gpu_ms,
             t.gpu_device_ms,
             t.cpu_ms,
+            t.cpu_batched_ms,
             rayon::current_num_threads(),
-            t.cpu_ms / t.gpu_ms,
+            t.cpu_ms / t.cpu_batched_ms,
+            t.cpu_batched_ms / t.gpu_ms,
             t.memory.0 as f64 / 1048576.0,
             t.memory.1 as f64 / 1048576.0
         );

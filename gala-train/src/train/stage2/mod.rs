@@ -15,7 +15,8 @@ pub mod gpu;
 pub use codebook::{code_table, CodebookInit, UsageWindow};
 pub use config::{HeadVariant, Stage2Backend, Stage2Config};
 
-use super::head::{head_loss_grad_variant, Adam, HeadLayout, HeadLoss};
+use super::head::{Adam, HeadLayout, HeadLoss};
+use super::head_batched::head_loss_grad_batched;
 use crate::gpu::Context;
 use crate::rng::Rng;
 use crate::{Error, Result};
@@ -277,7 +278,7 @@ pub fn train_stage2_on(
                 let stats = head.loss_grad_pool(ctx, &picked)?;
                 (stats.loss, head.grads(ctx)?)
             }
-            None => head_loss_grad_variant(&layout, &params, &ms, &ts, loss, cfg.head),
+            None => head_loss_grad_batched(&layout, &params, &ms, &ts, loss, cfg.head),
         };
         let cancel = if cfg.entropy_on_queries {
             0.0
