@@ -547,41 +547,51 @@ where
     let c = codes(l, p);
     let inv_b = T::of(1.0 / b.max(1) as f64);
     let lam = T::of(variant.lambda_ent(loss.lambda_ent));
-    let new = || Grads::new(l);
-    // Deterministic reduction: a fixed partition of the batch into at most `GROUPS`
-    // contiguous runs of blocks (independent of the thread count and of work
-    // stealing), one accumulator per run, summed in run order, so that a training run
-    // is bit-reproducible.
-    let blocks = b.div_ceil(BLOCK);
+    let mut acc = reduce_blocks(l, b, BLOCK, |r, acc| {
+        backward_block(
+            l,
+            p,
+            &c,
+            &ms[r.start * d..r.end * d],
+            &targets[r.start * dl..r.end * dl],
+            inv_b,
+            lam,
+            variant,
+            acc,
+        )
+    });
+    codes_backward(l, p, &c, &mut acc);
+    (acc.loss, acc.g)
+}
+
+/// Runs `f(samples, acc)` over the blocks of `block` samples of a batch of `b` and sums the
+/// accumulators. Deterministic: a fixed partition into at most `GROUPS` contiguous runs of
+/// blocks (independent of the thread count and of work stealing), one accumulator per
+/// run, summed in run order, so that a training run is bit-reproducible.
+pub(crate) fn reduce_blocks<T: Real>(
+    l: &HeadLayout,
+    b: usize,
+    block: usize,
+    f: impl Fn(Range<usize>, &mut Grads<T>) + Sync,
+) -> Grads<T> {
+    let blocks = b.div_ceil(block);
     let per = blocks.div_ceil(GROUPS).max(1);
     let parts: Vec<Grads<T>> = (0..blocks.div_ceil(per))
         .into_par_iter()
         .map(|gi| {
-            let mut acc = new();
+            let mut acc = Grads::new(l);
             for k in gi * per..((gi + 1) * per).min(blocks) {
-                let r = k * BLOCK..((k + 1) * BLOCK).min(b);
-                backward_block(
-                    l,
-                    p,
-                    &c,
-                    &ms[r.start * d..r.end * d],
-                    &targets[r.start * dl..r.end * dl],
-                    inv_b,
-                    lam,
-                    variant,
-                    &mut acc,
-                );
+                f(k * block..((k + 1) * block).min(b), &mut acc);
             }
             acc
         })
         .collect();
     let mut parts = parts.into_iter();
-    let mut acc = parts.next().unwrap_or_else(new);
-    for b in parts {
-        acc.add(&b);
+    let mut acc = parts.next().unwrap_or_else(|| Grads::new(l));
+    for g in parts {
+        acc.add(&g);
     }
-    codes_backward(l, p, &c, &mut acc);
-    (acc.loss, acc.g)
+    acc
 }
 
 /// Two disjoint mutable sub-slices of `g` (`a` before `b`).

@@ -10,17 +10,14 @@
 //! gradient is the flat parameter vector's `[layout.len]`.
 
 use super::head::{
-    attend, attention_backward, codes, codes_backward, norm, Codes, Grads, HeadLayout, HeadLoss,
+    attend, attention_backward, codes, codes_backward, norm, reduce_blocks, Codes, Grads,
+    HeadLayout, HeadLoss,
 };
 use super::stage2::config::HeadVariant;
-use rayon::prelude::*;
 
 /// Samples per chunk: each chunk's activations (≈ 3.6 KB per sample for the default
 /// 16→128→256→512 MLP) stay in L2, and its GEMMs are tall enough for the micro-kernels.
 const CHUNK: usize = 256;
-
-/// Most gradient accumulators (each a whole parameter vector), as the twin.
-const GROUPS: usize = 16;
 
 /// `C[m×n] = α·A[m×k]·B[k×n] + β·C` with row strides (column stride 1 unless given).
 #[allow(clippy::too_many_arguments)]
@@ -88,34 +85,19 @@ pub fn head_loss_grad_batched(
     let c = codes(l, p);
     let inv_b = 1.0 / b.max(1) as f32;
     let lam = variant.lambda_ent(loss.lambda_ent) as f32;
-    let chunks = b.div_ceil(CHUNK);
-    let per = chunks.div_ceil(GROUPS).max(1);
-    let parts: Vec<Grads<f32>> = (0..chunks.div_ceil(per))
-        .into_par_iter()
-        .map(|gi| {
-            let mut acc = Grads::new(l);
-            for k in gi * per..((gi + 1) * per).min(chunks) {
-                let r = k * CHUNK..((k + 1) * CHUNK).min(b);
-                chunk_backward(
-                    l,
-                    p,
-                    &c,
-                    &ms[r.start * d..r.end * d],
-                    &targets[r.start * dl..r.end * dl],
-                    inv_b,
-                    lam,
-                    variant,
-                    &mut acc,
-                );
-            }
-            acc
-        })
-        .collect();
-    let mut parts = parts.into_iter();
-    let mut acc = parts.next().unwrap_or_else(|| Grads::new(l));
-    for g in parts {
-        acc.add(&g);
-    }
+    let mut acc = reduce_blocks(l, b, CHUNK, |r, acc| {
+        chunk_backward(
+            l,
+            p,
+            &c,
+            &ms[r.start * d..r.end * d],
+            &targets[r.start * dl..r.end * dl],
+            inv_b,
+            lam,
+            variant,
+            acc,
+        )
+    });
     codes_backward(l, p, &c, &mut acc);
     (acc.loss, acc.g)
 }
