@@ -541,14 +541,35 @@ pub fn head_loss_grad_variant<T: Real>(
 where
     f64: From<T>,
 {
+    batch_loss_grad(l, p, ms, targets, loss, variant, BLOCK, backward_block)
+}
+
+/// Forward, loss and backward of one block of samples into the accumulator:
+/// `(layout, params, codes, ms, targets, 1/B, λ_ent, variant, acc)`.
+pub(crate) type BlockFn<T> =
+    fn(&HeadLayout, &[T], &Codes<T>, &[T], &[T], T, T, HeadVariant, &mut Grads<T>);
+
+/// The batch loss and gradient with `block_fn` over blocks of `block` samples (the twin's
+/// per-sample blocks or `head_batched`'s GEMM chunks), then the codes' LayerNorm backward.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn batch_loss_grad<T: Real>(
+    l: &HeadLayout,
+    p: &[T],
+    ms: &[T],
+    targets: &[T],
+    loss: HeadLoss,
+    variant: HeadVariant,
+    block: usize,
+    block_fn: BlockFn<T>,
+) -> (f64, Vec<T>) {
     let (d, dl) = (l.d, l.d_lang());
     let b = ms.len() / d;
     assert_eq!(targets.len(), b * dl, "targets must be [B, d_lang]");
     let c = codes(l, p);
     let inv_b = T::of(1.0 / b.max(1) as f64);
     let lam = T::of(variant.lambda_ent(loss.lambda_ent));
-    let mut acc = reduce_blocks(l, b, BLOCK, |r, acc| {
-        backward_block(
+    let mut acc = reduce_blocks(l, b, block, |r, acc| {
+        block_fn(
             l,
             p,
             &c,

@@ -10,8 +10,7 @@
 //! gradient is the flat parameter vector's `[layout.len]`.
 
 use super::head::{
-    attend, attention_backward, codes, codes_backward, norm, reduce_blocks, Codes, Grads,
-    HeadLayout, HeadLoss,
+    attend, attention_backward, batch_loss_grad, norm, Codes, Grads, HeadLayout, HeadLoss,
 };
 use super::stage2::config::HeadVariant;
 
@@ -79,27 +78,7 @@ pub fn head_loss_grad_batched(
     loss: HeadLoss,
     variant: HeadVariant,
 ) -> (f64, Vec<f32>) {
-    let (d, dl) = (l.d, l.d_lang());
-    let b = ms.len() / d;
-    assert_eq!(targets.len(), b * dl, "targets must be [B, d_lang]");
-    let c = codes(l, p);
-    let inv_b = 1.0 / b.max(1) as f32;
-    let lam = variant.lambda_ent(loss.lambda_ent) as f32;
-    let mut acc = reduce_blocks(l, b, CHUNK, |r, acc| {
-        chunk_backward(
-            l,
-            p,
-            &c,
-            &ms[r.start * d..r.end * d],
-            &targets[r.start * dl..r.end * dl],
-            inv_b,
-            lam,
-            variant,
-            acc,
-        )
-    });
-    codes_backward(l, p, &c, &mut acc);
-    (acc.loss, acc.g)
+    batch_loss_grad(l, p, ms, targets, loss, variant, CHUNK, chunk_backward)
 }
 
 /// Forward, loss and backward of one chunk of `bs` samples into `acc`.
