@@ -32,6 +32,19 @@ impl Camera {
         self.world_to_camera.inverse().w_axis.truncate()
     }
 
+    /// Pixel coordinates `(u, v)` of the camera-space point `q` (no depth test: callers
+    /// check `q.z > 0` first).
+    pub fn to_pixel(&self, q: Vec3) -> (f32, f32) {
+        (self.fx * q.x / q.z + self.cx, self.fy * q.y / q.z + self.cy)
+    }
+
+    /// The camera-space point of world point `p` and its pixel coordinates `(u, v)`.
+    pub fn project(&self, p: Vec3) -> (Vec3, f32, f32) {
+        let q = self.world_to_camera.transform_point3(p);
+        let (u, v) = self.to_pixel(q);
+        (q, u, v)
+    }
+
     /// Rotation part of world→camera.
     pub fn rotation(&self) -> Mat3 {
         Mat3::from_mat4(self.world_to_camera)

@@ -40,18 +40,11 @@ impl<'a> MaskView<'a> {
         MaskView { cam, alpha, sat }
     }
 
-    /// Camera-space point and pixel coordinates of world point `p`.
-    fn project(&self, p: Vec3) -> (Vec3, f32, f32) {
-        let c = self.cam;
-        let q = c.world_to_camera.transform_point3(p);
-        (q, c.fx * q.x / q.z + c.cx, c.fy * q.y / q.z + c.cy)
-    }
-
     /// What this view says of the sphere (`centre`, `radius`), conservatively: `Carved`
     /// when it is wholly in front of the camera, its image footprint wholly inside the image
     /// with no covered pixel in it; `Unseen` when the footprint misses the image.
     fn sphere(&self, centre: Vec3, radius: f32) -> Seen {
-        let (q, u, v) = self.project(centre);
+        let (q, u, v) = self.cam.project(centre);
         if q.z <= radius * 1.01 {
             return Seen::Yes;
         }
@@ -81,7 +74,7 @@ impl<'a> MaskView<'a> {
 
     /// What this view says of point `p`: `Carved` on a transparent pixel.
     fn point(&self, p: Vec3) -> Seen {
-        let (q, u, v) = self.project(p);
+        let (q, u, v) = self.cam.project(p);
         let c = self.cam;
         if q.z <= 0.0 || !(u >= 0.0 && v >= 0.0 && u < c.width as f32 && v < c.height as f32) {
             Seen::No

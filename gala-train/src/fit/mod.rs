@@ -409,7 +409,7 @@ fn pixel_footprint(cams: &[crate::Camera], points: &[[f32; 3]]) -> f32 {
     for c in cams.iter().step_by(cam_step) {
         for p in points.iter().step_by(pt_step) {
             let q = c.world_to_camera.transform_point3(glam::Vec3::from(*p));
-            let (u, v) = (c.fx * q.x / q.z + c.cx, c.fy * q.y / q.z + c.cy);
+            let (u, v) = c.to_pixel(q);
             let inside = u >= 0.0 && v >= 0.0 && u < c.width as f32 && v < c.height as f32;
             if q.z > 0.0 && inside && c.fx > 0.0 {
                 sizes.push(q.z / c.fx);

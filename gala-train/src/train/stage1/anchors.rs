@@ -289,7 +289,7 @@ pub fn background_points(
                 if !(q.z > 0.0 && q.is_finite()) {
                     continue;
                 }
-                let (u, v) = (c.fx * q.x / q.z + c.cx, c.fy * q.y / q.z + c.cy);
+                let (u, v) = c.to_pixel(q);
                 if u >= 0.0 && u < w && v >= 0.0 && v < h {
                     let (i, j) = ((u / w * g as f32) as usize, (v / h * g as f32) as usize);
                     hit[j.min(g - 1) * g + i.min(g - 1)] = true;
@@ -401,7 +401,7 @@ mod tests {
                 .iter()
                 .map(|p| c.world_to_camera.transform_point3(Vec3::from(*p)))
                 .filter(|q| {
-                    let (u, v) = (c.fx * q.x / q.z + c.cx, c.fy * q.y / q.z + c.cy);
+                    let (u, v) = c.to_pixel(*q);
                     q.z > 0.0 && (0.0..64.0).contains(&u) && (0.0..48.0).contains(&v)
                 })
                 .map(|q| q.z)
@@ -414,7 +414,7 @@ mod tests {
         for p in &bg {
             let ok = cams.iter().zip([da, db]).any(|(c, d)| {
                 let q = c.world_to_camera.transform_point3(Vec3::from(*p));
-                let (u, v) = (c.fx * q.x / q.z + c.cx, c.fy * q.y / q.z + c.cy);
+                let (u, v) = c.to_pixel(q);
                 (d * 0.999..=4.0 * d * 1.001).contains(&q.z)
                     && (0.0..64.0).contains(&u)
                     && (0.0..48.0).contains(&v)
@@ -489,7 +489,7 @@ mod tests {
             on_sphere += on as usize;
             let seen = cams.iter().any(|c| {
                 let q = c.world_to_camera.transform_point3(p);
-                let (u, v) = (c.fx * q.x / q.z + c.cx, c.fy * q.y / q.z + c.cy);
+                let (u, v) = c.to_pixel(q);
                 q.z >= 1.9 && (0.0..64.0).contains(&u) && (0.0..48.0).contains(&v)
             });
             assert!(
