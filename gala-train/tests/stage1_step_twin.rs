@@ -263,6 +263,9 @@ fn gpu_step_matches_cpu_twin() {
     // is Σ_p of the rendered alpha (compositing's partition of each pixel's coverage).
     let cam = views[view].camera;
     let w = t.blend_weights(cam).unwrap();
+    // The bake reads the decode the weights' render left (no second decode): the same
+    // Gaussians as decoding again.
+    assert!(t.read_decoded().unwrap() == t.decoded(cam).unwrap());
     let alpha: f64 = t
         .render(cam, [0.0; 3])
         .unwrap()

@@ -28,7 +28,8 @@ pub fn bake(t: &mut Stage1Trainer, views: &[TrainView<'_>]) -> Result<Gaussians>
     let mut shown: Vec<f32> = Vec::new();
     for (vi, v) in views.iter().enumerate() {
         let w = t.blend_weights(v.camera)?;
-        let (mu, sc, q, op, col, f) = t.decoded(v.camera)?;
+        // The weights' render left this view's decode on the device: read it, not again.
+        let (mu, sc, q, op, col, f) = t.read_decoded()?;
         let m = op.len();
         if vi == 0 {
             shown = vec![0.0; m];

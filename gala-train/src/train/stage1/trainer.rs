@@ -232,6 +232,10 @@ pub struct StepReport {
     pub phase_ms: [f64; 7],
 }
 
+/// Neural Gaussians read back from the device: `(means [M][3], linear scales [M][3], raw
+/// quaternions [M][4], opacities (tanh) [M], colours [M][3], instance features [M][D])`.
+pub type Decoded = (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>);
+
 /// The stage-1 trainer: model and optimiser state on the device.
 pub struct Stage1Trainer {
     cfg: Stage1Config,
@@ -1164,15 +1168,16 @@ impl Stage1Trainer {
         Ok(t)
     }
 
-    /// Decodes for `cam` and reads the neural Gaussians back: `(means [M][3], linear scales
-    /// [M][3], raw quaternions [M][4], opacities (tanh) [M], colours [M][3], instance
-    /// features [M][D])`.
-    #[allow(clippy::type_complexity)]
-    pub fn decoded(
-        &mut self,
-        cam: &Camera,
-    ) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>)> {
+    /// Decodes for `cam` and reads the neural Gaussians back ([`Decoded`]).
+    pub fn decoded(&mut self, cam: &Camera) -> Result<Decoded> {
         self.decode(cam, false)?;
+        self.read_decoded()
+    }
+
+    /// What [`Stage1Trainer::decoded`] returns, for the decode already on the device (the
+    /// last `decoded` or [`Stage1Trainer::blend_weights`]: rendering leaves the decoded
+    /// Gaussians as they are).
+    pub fn read_decoded(&mut self) -> Result<Decoded> {
         let m = self.dims().gaussians();
         let d = self.cfg.ins_dim;
         let ctx = self.raster.ctx();
