@@ -139,6 +139,7 @@ fn main() -> Result<()> {
         "restart_every": cfg.restart_every,
         "entropy_warmup": cfg.entropy_warmup,
         "mask_balance": cfg.mask_balance,
+        "codebook_mask_balance": cfg.codebook_mask_balance,
         "lambda_ent": cfg.lambda_ent,
         "head": format!("{:?}", cfg.head),
         "seed": a.seed,

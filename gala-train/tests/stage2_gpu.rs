@@ -437,7 +437,8 @@ fn trainer_on_the_device_follows_the_twin() {
             let mut features = Vec::new();
             let mut mask_ids = Vec::new();
             for p in 0..n {
-                let k = p % 6;
+                // Half the pixels in mask 0, so mask-balanced draws differ from uniform.
+                let k = if p % 10 < 5 { 0 } else { p % 6 };
                 let c = &centers[k.min(4)];
                 features.extend(c.iter().map(|x| x + 0.1 * rng.range(-1.0, 1.0)));
                 mask_ids.push(if k == 5 { -1 } else { k as i32 });
@@ -450,12 +451,18 @@ fn trainer_on_the_device_follows_the_twin() {
             }
         })
         .collect();
-    for variant in [
-        HeadVariant::Full,
-        HeadVariant::MlpOnly,
-        HeadVariant::AttnNoResidual,
+    // (variant, language-batch α, codebook α): the default splits the batches (α 0 / 1),
+    // equal exponents share one batch.
+    for (variant, alpha, cb_alpha) in [
+        (HeadVariant::Full, 0.0, 1.0),
+        (HeadVariant::Full, 0.0, 0.0),
+        (HeadVariant::Full, 1.0, 1.0),
+        (HeadVariant::MlpOnly, 0.0, 1.0),
+        (HeadVariant::AttnNoResidual, 0.0, 1.0),
     ] {
         let cfg = |backend| Stage2Config {
+            mask_balance: alpha,
+            codebook_mask_balance: cb_alpha,
             steps: 40,
             batch: 128,
             lr: 5e-3,
@@ -470,10 +477,28 @@ fn trainer_on_the_device_follows_the_twin() {
         let run =
             |b| train_stage2_on(&views, &table, dl, &cfg(b), 5, Some(&ctx), |_, _| true).unwrap();
         let (g, c) = (run(Stage2Backend::Gpu), run(Stage2Backend::Cpu));
+        // Until the first restart the two curves agree to f32 rounding (measured worst
+        // 1e-5). `LN_k`'s bias has an exact gradient of zero (softmax shift invariance),
+        // so Adam walks it by ±lr on rounding noise, differently on each backend, without
+        // changing the loss (measured after 29 steps: k_norm.bias differs by 5e-2, every
+        // other tensor by ≤ 2.4e-7). A restart puts a key *at* a pixel's query, which
+        // breaks that invariance (same codes, pixels and donors on both backends;
+        // measured worst after a restart 1.3e-3 with the split batches).
+        let first_restart = g
+            .usage
+            .iter()
+            .find(|w| w.restarted > 0)
+            .map_or(g.losses.len(), |w| w.end as usize);
+        assert_eq!(
+            g.usage.iter().map(|w| w.restarted).collect::<Vec<_>>(),
+            c.usage.iter().map(|w| w.restarted).collect::<Vec<_>>(),
+            "{variant:?} α {alpha}/{cb_alpha}: restarts"
+        );
         for (s, (a, b)) in g.losses.iter().zip(&c.losses).enumerate() {
+            let tol = if s < first_restart { 1e-4 } else { 3e-3 };
             assert!(
-                (a - b).abs() <= 1e-3 * (1.0 + b.abs()),
-                "{variant:?} step {s}: GPU {a} vs twin {b}"
+                (a - b).abs() <= tol * (1.0 + b.abs()),
+                "{variant:?} α {alpha}/{cb_alpha} step {s}: GPU {a} vs twin {b}"
             );
         }
         assert!(g.losses[39] < g.losses[0], "{variant:?} learns");

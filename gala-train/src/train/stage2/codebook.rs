@@ -795,6 +795,7 @@ mod tests {
             restart_every: 0,
             balance: 0.0,
             mask_balance: 0.0,
+            codebook_mask_balance: 0.0,
             ..toy_cfg()
         };
         let (used, agree) = usage_and_agreement(&cfg);

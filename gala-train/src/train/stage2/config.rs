@@ -132,10 +132,18 @@ pub struct Stage2Config {
     /// onto one code, so it stays an experiment (docs/stage2-codebook.md).
     #[arg(long = "entropy-on-queries", default_value_t = true, action = clap::ArgAction::Set)]
     pub entropy_on_queries: bool,
-    /// Sampling weight of a masked pixel ∝ (pixels of its mask)^(−α): 0 = uniform over
-    /// pixels (the paper), 1 = uniform over masks (`stage2::PoolSampler`).
+    /// Sampling weight of a masked pixel in the language-loss batch ∝ (pixels of its
+    /// mask)^(−α): 0 = uniform over pixels (the paper), 1 = uniform over masks
+    /// (`stage2::PoolSampler`).
     #[arg(long = "stage2-mask-balance", default_value_t = 0.0)]
     pub mask_balance: f64,
+    /// The same exponent for the pixels the codebook machinery sees: the usage term's
+    /// batch, the k-means sample, the restart sample and the dead-code counts. When it
+    /// differs from `--stage2-mask-balance` each step draws a second batch of the same
+    /// size for the usage term, so codes are handed out per mask (1) while the language
+    /// loss keeps its own sampler (docs/stage2-codebook.md).
+    #[arg(long = "codebook-mask-balance", default_value_t = 1.0)]
+    pub codebook_mask_balance: f64,
     /// Steps over which λ_ent ramps linearly from 0 to its value (0 = from the start).
     #[arg(long = "entropy-warmup", default_value_t = 0)]
     pub entropy_warmup: u32,
@@ -163,6 +171,7 @@ impl Default for Stage2Config {
             entropy_on_queries: true,
             entropy_warmup: 0,
             mask_balance: 0.0,
+            codebook_mask_balance: 1.0,
         }
     }
 }
@@ -198,6 +207,14 @@ impl Stage2Config {
             return bad(format!(
                 "--stage2-mask-balance {} must be in [0, 2]",
                 self.mask_balance
+            ));
+        }
+        if !(self.codebook_mask_balance.is_finite()
+            && (0.0..=2.0).contains(&self.codebook_mask_balance))
+        {
+            return bad(format!(
+                "--codebook-mask-balance {} must be in [0, 2]",
+                self.codebook_mask_balance
             ));
         }
         if !(self.restart_until.is_finite() && (0.0..=1.0).contains(&self.restart_until)) {

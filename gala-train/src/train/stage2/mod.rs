@@ -2,10 +2,11 @@
 //!
 //! Input per view: the rendered instance map M̂ `[H, W, d]` and LangSplat's level-3 mask
 //! ids `[H, W]` (−1 = no mask) into one shared table of mask CLIP features `[N, d_lang]`.
-//! Each step samples `batch` masked pixels uniformly over all views and takes one Adam
-//! step on `1 − cos(L̂, L) + λ_ent · entropy(P)` (DESIGN §1). The codebooks start from
-//! the data and dead codes are restarted (`codebook`), so that codebook mode keeps
-//! instances apart.
+//! Each step samples `batch` masked pixels over all views (uniformly by default) and
+//! takes one Adam step on `1 − cos(L̂, L) + λ_ent · entropy(P)` (DESIGN §1). The
+//! codebooks start from the data, a usage term keeps them spread and dead codes are
+//! restarted (`codebook`), all on pixels drawn mask-balanced by default (every mask
+//! equally often), so that codebook mode keeps small instances apart.
 
 pub mod codebook;
 pub mod config;
@@ -168,13 +169,24 @@ pub fn train_stage2_on(
     if pool.is_empty() {
         return Err(Error::invalid("stage 2: no pixel has a mask"));
     }
-    let sampler = PoolSampler::new(
-        &pool
-            .iter()
-            .map(|&(vi, pi)| views[vi as usize].mask_ids[pi as usize] as u32)
-            .collect::<Vec<_>>(),
-        cfg.mask_balance,
-    );
+    let pool_rows: Vec<u32> = pool
+        .iter()
+        .map(|&(vi, pi)| views[vi as usize].mask_ids[pi as usize] as u32)
+        .collect();
+    let sampler = PoolSampler::new(&pool_rows, cfg.mask_balance);
+    // The MLP-only variant never reads the codebooks: leave them as they are.
+    let uses_codes = cfg.head != HeadVariant::MlpOnly;
+    // Codes are handed out by the pixels the codebook terms see (equal attention mass
+    // per code), the language targets weighted by the pixels the loss sees; with a
+    // second sampler the two are decoupled: e.g. every mask equally often for the usage
+    // term, k-means and restarts, while the language loss keeps the uniform-over-pixels
+    // expectation that large surfaces (most Gaussians, hence most of 3D mIoU) need.
+    let split = uses_codes && cfg.codebook_mask_balance != cfg.mask_balance;
+    let cb_sampler = if split {
+        PoolSampler::new(&pool_rows, cfg.codebook_mask_balance)
+    } else {
+        sampler.clone()
+    };
     let mut widths = vec![d];
     widths.extend(cfg.hidden.iter().map(|&w| w as usize));
     widths.push(d_lang);
@@ -184,31 +196,34 @@ pub fn train_stage2_on(
     let lambda_ent = cfg.head.lambda_ent(cfg.lambda_ent);
     let mut rng = Rng::fork(seed, 2);
     // Draws `n` masked pixels: features `[n, d]` and unit targets `[n, d_lang]`.
-    let draw =
-        |rng: &mut Rng, n: usize, ms: &mut Vec<f32>, ts: &mut Vec<f32>, picked: &mut Vec<u32>| {
-            ms.clear();
-            ts.clear();
-            picked.clear();
-            for _ in 0..n {
-                let k = sampler.draw(rng);
-                picked.push(k as u32);
-                let (vi, pi) = pool[k];
-                let v = &views[vi as usize];
-                let pi = pi as usize;
-                ms.extend_from_slice(&v.features[pi * d..(pi + 1) * d]);
-                let row = v.mask_ids[pi] as usize;
-                let t = &table[row * d_lang..(row + 1) * d_lang];
-                let n = t.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
-                ts.extend(t.iter().map(|x| x / n));
-            }
-        };
-    // The MLP-only variant never reads the codebooks: leave them as they are.
-    let uses_codes = cfg.head != HeadVariant::MlpOnly;
+    let draw = |sampler: &PoolSampler,
+                rng: &mut Rng,
+                n: usize,
+                ms: &mut Vec<f32>,
+                ts: &mut Vec<f32>,
+                picked: &mut Vec<u32>| {
+        ms.clear();
+        ts.clear();
+        picked.clear();
+        for _ in 0..n {
+            let k = sampler.draw(rng);
+            picked.push(k as u32);
+            let (vi, pi) = pool[k];
+            let v = &views[vi as usize];
+            let pi = pi as usize;
+            ms.extend_from_slice(&v.features[pi * d..(pi + 1) * d]);
+            let row = v.mask_ids[pi] as usize;
+            let t = &table[row * d_lang..(row + 1) * d_lang];
+            let n = t.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+            ts.extend(t.iter().map(|x| x / n));
+        }
+    };
     let mut crng = Rng::fork(seed, 3);
     let (mut cms, mut cts, mut cpicked) = (Vec::new(), Vec::new(), Vec::new());
     let mut picked = Vec::new();
     if uses_codes && cfg.codebook_init == CodebookInit::Kmeans {
         draw(
+            &cb_sampler,
             &mut crng,
             cfg.codebook_pixels.max(1) as usize,
             &mut cms,
@@ -257,8 +272,23 @@ pub fn train_stage2_on(
         Vec::with_capacity(batch * d_lang),
     );
     let mut losses = Vec::with_capacity(cfg.steps as usize);
+    // The usage term's own batch when split (its own stream, so the language batches
+    // are the same sequence as without it).
+    let mut brng = Rng::fork(seed, 4);
+    let (mut bms, mut bts, mut bpicked) = (Vec::new(), Vec::new(), Vec::new());
     for step in 0..cfg.steps {
-        draw(&mut rng, batch, &mut ms, &mut ts, &mut picked);
+        draw(&sampler, &mut rng, batch, &mut ms, &mut ts, &mut picked);
+        if split {
+            draw(
+                &cb_sampler,
+                &mut brng,
+                batch,
+                &mut bms,
+                &mut bts,
+                &mut bpicked,
+            );
+        }
+        let (cb_ms, cb_ts) = if split { (&bms, &bts) } else { (&ms, &ts) };
         // λ_ent ramp: sharpening P before the keys have found the data freezes whatever
         // assignment the first steps give (see `codebook`).
         let ramp = if cfg.entropy_warmup > 0 {
@@ -269,7 +299,7 @@ pub fn train_stage2_on(
         let loss = HeadLoss {
             lambda_ent: lambda_ent * ramp,
         };
-        usage.add(&codebook::assign(&layout, &params, &ms), &ts);
+        usage.add(&codebook::assign(&layout, &params, cb_ms), cb_ts);
         let (l, mut g) = match &mut device {
             Some((ctx, head)) => {
                 head.set_params(ctx, &params)?;
@@ -286,7 +316,14 @@ pub fn train_stage2_on(
         };
         if uses_codes && (cfg.balance > 0.0 || cancel > 0.0) {
             let w = (cfg.balance * loss.lambda_ent) as f32;
-            codebook::balance_grad(&layout, &params, &ms, w, cfg.balance_kind, cancel, &mut g);
+            let kind = cfg.balance_kind;
+            if split {
+                // The cancellation undoes the head's entropy term: on the loss's batch.
+                codebook::balance_grad(&layout, &params, cb_ms, w, kind, 0.0, &mut g);
+                codebook::balance_grad(&layout, &params, &ms, 0.0, kind, cancel, &mut g);
+            } else {
+                codebook::balance_grad(&layout, &params, &ms, w, kind, cancel, &mut g);
+            }
         }
         if !l.is_finite() {
             return Err(Error::invalid(format!(
@@ -311,6 +348,7 @@ pub fn train_stage2_on(
             };
             if uses_codes && cfg.restart_every > 0 && step + 1 < restart_end {
                 draw(
+                    &cb_sampler,
                     &mut crng,
                     cfg.codebook_pixels.max(1) as usize,
                     &mut cms,
