@@ -226,3 +226,28 @@ impl Stage2Config {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Both sampler exponents are range-checked with a message naming the flag.
+    #[test]
+    fn validate_checks_both_mask_balances() {
+        assert!(Stage2Config::default().validate().is_ok());
+        for (lang, cb, flag) in [
+            (-0.5, 1.0, "--stage2-mask-balance"),
+            (f64::NAN, 1.0, "--stage2-mask-balance"),
+            (0.0, 2.5, "--codebook-mask-balance"),
+            (0.0, f64::INFINITY, "--codebook-mask-balance"),
+        ] {
+            let cfg = Stage2Config {
+                mask_balance: lang,
+                codebook_mask_balance: cb,
+                ..Default::default()
+            };
+            let e = cfg.validate().unwrap_err().to_string();
+            assert!(e.contains(flag), "{lang}/{cb}: {e}");
+        }
+    }
+}
