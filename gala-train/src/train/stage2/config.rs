@@ -133,10 +133,18 @@ pub struct Stage2Config {
     /// onto one code, so it stays an experiment (docs/stage2-codebook.md).
     #[arg(long = "entropy-on-queries", default_value_t = true, action = clap::ArgAction::Set)]
     pub entropy_on_queries: bool,
-    /// Sampling weight of a masked pixel ∝ (pixels of its mask)^(−α): 0 = uniform over
-    /// pixels (the paper), 1 = uniform over masks (`stage2::PoolSampler`).
+    /// Sampling weight of a masked pixel in the language-loss batch ∝ (pixels of its
+    /// mask)^(−α): 0 = uniform over pixels (the paper), 1 = uniform over masks
+    /// (`stage2::PoolSampler`).
     #[arg(long = "stage2-mask-balance", default_value_t = 0.0)]
     pub mask_balance: f64,
+    /// The same exponent for the pixels the codebook machinery sees: the usage term's
+    /// batch, the k-means sample, the restart sample and the dead-code counts. When it
+    /// differs from `--stage2-mask-balance` each step draws a second batch of the same
+    /// size for the usage term, so codes are handed out per mask (1) while the language
+    /// loss keeps its own sampler (docs/stage2-codebook.md).
+    #[arg(long = "codebook-mask-balance", default_value_t = 1.0)]
+    pub codebook_mask_balance: f64,
     /// Steps over which λ_ent ramps linearly from 0 to its value (0 = from the start).
     #[arg(long = "entropy-warmup", default_value_t = 0)]
     pub entropy_warmup: u32,
@@ -164,6 +172,7 @@ impl Default for Stage2Config {
             entropy_on_queries: true,
             entropy_warmup: 0,
             mask_balance: 0.0,
+            codebook_mask_balance: 1.0,
         }
     }
 }
@@ -201,6 +210,14 @@ impl Stage2Config {
                 self.mask_balance
             ));
         }
+        if !(self.codebook_mask_balance.is_finite()
+            && (0.0..=2.0).contains(&self.codebook_mask_balance))
+        {
+            return bad(format!(
+                "--codebook-mask-balance {} must be in [0, 2]",
+                self.codebook_mask_balance
+            ));
+        }
         if !(self.restart_until.is_finite() && (0.0..=1.0).contains(&self.restart_until)) {
             return bad(format!(
                 "--codebook-restart-until {} must be in [0, 1]",
@@ -208,5 +225,30 @@ impl Stage2Config {
             ));
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Both sampler exponents are range-checked with a message naming the flag.
+    #[test]
+    fn validate_checks_both_mask_balances() {
+        assert!(Stage2Config::default().validate().is_ok());
+        for (lang, cb, flag) in [
+            (-0.5, 1.0, "--stage2-mask-balance"),
+            (f64::NAN, 1.0, "--stage2-mask-balance"),
+            (0.0, 2.5, "--codebook-mask-balance"),
+            (0.0, f64::INFINITY, "--codebook-mask-balance"),
+        ] {
+            let cfg = Stage2Config {
+                mask_balance: lang,
+                codebook_mask_balance: cb,
+                ..Default::default()
+            };
+            let e = cfg.validate().unwrap_err().to_string();
+            assert!(e.contains(flag), "{lang}/{cb}: {e}");
+        }
     }
 }
