@@ -24,8 +24,8 @@ fn demo_pipeline_learns_and_quantizes() {
     };
     let r = run_demo(&opts, ctx).expect("demo runs");
     // The contrast loss falls by at least a third; stage 2's by a fifth (its total is
-    // mostly λ_ent·mean H(P), which the codebook-usage term keeps from collapsing to 0:
-    // measured 32.5 → 21.3 at this budget).
+    // mostly λ_ent·mean H(P); measured 32.4 → 20.5 at this budget while the usage term
+    // shared the language loss's batch, 32.4 → 7.7 since it draws its own mask-balanced one).
     assert!(
         r.instance_loss.1 < 0.67 * r.instance_loss.0,
         "instance loss {:?}",
