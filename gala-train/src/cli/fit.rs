@@ -101,14 +101,7 @@ pub fn run(args: Args) -> Result<()> {
     if args.stage2_only {
         // The run's configuration, with the stage-2 flags given now.
         let saved = crate::fit::read_run_config(&cfg.out)?;
-        let stage2: Vec<String> = given
-            .iter()
-            .filter(|id| arg_ids::<crate::train::stage2::Stage2Config>().contains(id))
-            .cloned()
-            .collect();
-        let mut merged = overlay(&saved, &cfg, &stage2)?;
-        merged.out = cfg.out.clone();
-        cfg = merged;
+        cfg = stage2_only_overlay(&saved, &cfg, &given)?;
     } else if args.resume {
         let saved = crate::fit::read_run_config(&cfg.out)?;
         cfg = resume_overlay(&saved, &cfg, &given)?;
@@ -252,6 +245,42 @@ const RESUME_STAGE1: [&str; 3] = ["iterations", "eval_every", "checkpoint_every"
 /// 1). Any other flag given with a value different from the run's is an error: silently
 /// ignoring it would train something other than what was asked for.
 pub fn resume_overlay(saved: &FitConfig, cli: &FitConfig, given: &[String]) -> Result<FitConfig> {
+    let run = cli.out.display();
+    checked_overlay(saved, cli, given, &RESUME_STAGE1, |changed| {
+        format!(
+            "--resume continues {run} with its saved configuration and {changed} would change \
+             it; resume takes --stage1-iters, --eval-every, --checkpoint-every and stage-2 \
+             flags (start a new run with --config {run}/config.json to change the rest)"
+        )
+    })
+}
+
+/// The saved configuration of a run whose head `--stage2-only` retrains, with the stage-2
+/// flags given now; any other flag given with a value different from the run's (`--seed`
+/// included: stage 1 was trained with the saved one) is an error, as for `--resume`.
+pub fn stage2_only_overlay(
+    saved: &FitConfig,
+    cli: &FitConfig,
+    given: &[String],
+) -> Result<FitConfig> {
+    let run = cli.out.display();
+    checked_overlay(saved, cli, given, &[], |changed| {
+        format!(
+            "--stage2-only retrains the head of {run} with its saved configuration and \
+             {changed} would change it; it takes stage-2 flags only"
+        )
+    })
+}
+
+/// `saved` with the flags in `given` that are stage-2 flags or in `stage1` taken from
+/// `cli`; any other given flag whose value differs from the run's → `refuse(flags)`.
+fn checked_overlay(
+    saved: &FitConfig,
+    cli: &FitConfig,
+    given: &[String],
+    stage1: &[&str],
+    refuse: impl Fn(&str) -> String,
+) -> Result<FitConfig> {
     use crate::train::stage2::Stage2Config;
     let s2 = arg_ids::<Stage2Config>();
     let mut saved = saved.clone();
@@ -260,7 +289,7 @@ pub fn resume_overlay(saved: &FitConfig, cli: &FitConfig, given: &[String]) -> R
         .iter()
         .filter(|id| id.as_str() != "out")
         .cloned()
-        .partition(|id| s2.contains(id) || RESUME_STAGE1.contains(&id.as_str()));
+        .partition(|id| s2.contains(id) || stage1.contains(&id.as_str()));
     let merged = overlay(&saved, cli, &allowed)?;
     let (have, want) = (to_json(&merged)?, to_json(cli)?);
     let same_path = |a: &std::path::Path, b: &std::path::Path| {
@@ -276,14 +305,7 @@ pub fn resume_overlay(saved: &FitConfig, cli: &FitConfig, given: &[String]) -> R
         .map(|id| flag_name(id))
         .collect();
     if !changed.is_empty() {
-        return Err(crate::Error::invalid(format!(
-            "--resume continues {} with its saved configuration and {} would change it; \
-             resume takes --stage1-iters, --eval-every, --checkpoint-every and stage-2 flags \
-             (start a new run with --config {}/config.json to change the rest)",
-            cli.out.display(),
-            changed.join(", "),
-            cli.out.display()
-        )));
+        return Err(crate::Error::invalid(refuse(&changed.join(", "))));
     }
     Ok(merged)
 }
@@ -411,6 +433,40 @@ mod tests {
         let cli = parse(&["--scene", "elsewhere", "--out", "o"]);
         let e = resume_overlay(&saved, &cli, &ids(&["scene"])).unwrap_err();
         assert!(e.to_string().contains("--scene"), "{e}");
+    }
+
+    /// `--stage2-only` takes stage-2 flags and refuses the rest when they would change the
+    /// run (`--seed` was silently ignored before).
+    #[test]
+    fn stage2_only_takes_stage2_flags_and_refuses_others() {
+        let saved = parse(&["--scene", "s", "--out", "o", "--seed", "4"]);
+        let ids = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        let cli = parse(&[
+            "--scene",
+            "s",
+            "--out",
+            "o2",
+            "--stage2-iters",
+            "33",
+            "--seed",
+            "4",
+        ]);
+        let m =
+            stage2_only_overlay(&saved, &cli, &ids(&["scene", "out", "steps", "seed"])).unwrap();
+        assert_eq!((m.stage2.steps, m.seed), (33, 4));
+        assert_eq!(m.out, std::path::PathBuf::from("o2"));
+        for (flag, value, id) in [
+            ("--seed", "9", "seed"),
+            ("--stage1-iters", "7", "iterations"),
+        ] {
+            let cli = parse(&["--scene", "s", "--out", "o", flag, value]);
+            let e = stage2_only_overlay(&saved, &cli, &ids(&[id])).unwrap_err();
+            let e = e.to_string();
+            assert!(
+                e.contains(flag) && e.contains("--stage2-only") && !e.contains('\n'),
+                "{e}"
+            );
+        }
     }
 
     /// A flag of a nested section (`densify`) given over a `--config` file is taken.
