@@ -417,7 +417,8 @@ fn rejects_bad_input() {
 
 /// The stage-2 trainer (`train_stage2_on`: k-means init, usage term, restarts, host Adam)
 /// follows the same loss curve with the GPU computing each step's loss and gradient as
-/// with the twin, same seed and batches: |ΔL| ≤ 1e-3·(1+|L|) over 40 steps (f32 sums
+/// with the CPU backend (`head_batched`, itself checked against the twin), same seed and
+/// batches: |ΔL| ≤ 1e-3·(1+|L|) over 40 steps (f32 sums
 /// in another order, fed back through Adam), every variant.
 #[test]
 fn trainer_on_the_device_follows_the_twin() {

@@ -92,7 +92,7 @@ impl codebook::MomentReset for RowAdam {
     }
 }
 
-/// Trains the head on the CPU twin (see [`train_stage2_on`]).
+/// Trains the head on the CPU (`head_batched`; see [`train_stage2_on`]).
 pub fn train_stage2(
     views: &[Stage2View],
     table: &[f32],
@@ -108,8 +108,8 @@ pub fn train_stage2(
 }
 
 /// Whether `backend` runs on the device of `ctx` (`Auto`: on a GPU, not on a CPU
-/// device such as lavapipe, where the multithreaded twin measured 3× faster: `bench
-/// stage2`, docs/stage2.md).
+/// device such as lavapipe, where the CPU backend (`head_batched`) measured 32× faster:
+/// `bench stage2`, docs/stage2.md).
 pub fn uses_device(backend: Stage2Backend, ctx: Option<&Context>) -> Result<bool> {
     match (backend, ctx) {
         (Stage2Backend::Cpu, _) | (Stage2Backend::Auto, None) => Ok(false),
@@ -123,7 +123,8 @@ pub fn uses_device(backend: Stage2Backend, ctx: Option<&Context>) -> Result<bool
 
 /// Trains the head. `table [N, d_lang]` holds unit (or any non-zero) CLIP features.
 /// The loss and gradient of each step come from the GPU (`gpu::GpuHead`, the pixel pool
-/// uploaded once, B indices per step) when [`uses_device`] says so, else from the twin;
+/// uploaded once, B indices per step) when [`uses_device`] says so, else from the CPU
+/// backend (`head_batched`, which the twin `train::head` tests);
 /// the codebook terms, restarts and Adam run on the host over the same flat vector
 /// either way (0.7 MB up and down per step on the GPU path).
 /// `progress(step, loss)` is called after every step; returning `false` stops training
