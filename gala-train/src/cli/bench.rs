@@ -293,6 +293,10 @@ pub struct RasterArgs {
     /// Skip the CPU twin.
     #[arg(long)]
     pub skip_cpu: bool,
+    /// Backward with the features detached from the geometry (as stage 1's instance
+    /// pass): their ∂L/∂α term is skipped.
+    #[arg(long)]
+    pub detach_features: bool,
     /// CPU FMA peak, GFLOP/s, for the FLOP-bound column (DESIGN §7 measured ~94 here).
     #[arg(long, default_value_t = 94.0)]
     pub peak_gflops: f64,
@@ -395,6 +399,7 @@ pub fn run(cmd: Command) -> Result<()> {
                 iters: a.iters,
                 backward: !a.no_backward,
                 skip_cpu: a.skip_cpu,
+                detach_features: a.detach_features,
                 peak_gflops: a.peak_gflops,
             };
             if cfg.feature_dim as usize > crate::raster::MAX_FEATURE_DIM {

@@ -73,7 +73,10 @@ pub fn record_backward<'a>(
     grads: &'a Buffer<f32>,
 ) -> Result<()> {
     let info = rec.ctx().info();
-    let (cas, v) = (!info.float_atomic_add, RasterVariant::for_device(info).1);
+    let (cas, v) = (
+        !info.float_atomic_add,
+        RasterVariant::backward_for(info, p.flags),
+    );
     record_backward_variant(rec, p, splats, inp, fwd, grads_in, grads, cas, v)
 }
 

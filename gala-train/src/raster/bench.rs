@@ -27,6 +27,9 @@ pub struct BenchConfig {
     pub backward: bool,
     /// Skip the CPU twin (no ratios).
     pub skip_cpu: bool,
+    /// Backward with the features detached from the geometry (stage 1's instance pass:
+    /// no ∂L/∂α term from the features).
+    pub detach_features: bool,
     /// The CPU's FMA peak in GFLOP/s for the roofline column (DESIGN §7: ~94 here).
     pub peak_gflops: f64,
 }
@@ -216,7 +219,12 @@ pub fn run_bench(gpu: Option<&mut GpuRasterizer>, cfg: &BenchConfig) -> Result<V
                         let t = Instant::now();
                         let f = reference::render(&params, &cm, bg);
                         std::hint::black_box(reference::render_backward(
-                            &params, &cm, bg, &f, &og, false,
+                            &params,
+                            &cm,
+                            bg,
+                            &f,
+                            &og,
+                            cfg.detach_features,
                         ));
                         ts.push(t.elapsed().as_secs_f64() * 1e3);
                     }
@@ -268,12 +276,12 @@ pub fn run_bench(gpu: Option<&mut GpuRasterizer>, cfg: &BenchConfig) -> Result<V
                         alpha: &[],
                     };
                     r.forward(&scene, &cam, bg)?;
-                    r.backward(&scene, &og, false)?; // warm-up
+                    r.backward(&scene, &og, cfg.detach_features)?; // warm-up
                     let mut ts = vec![];
                     for _ in 0..iters {
                         let t = Instant::now();
                         r.forward(&scene, &cam, bg)?;
-                        std::hint::black_box(r.backward(&scene, &og, false)?);
+                        std::hint::black_box(r.backward(&scene, &og, cfg.detach_features)?);
                         ts.push(t.elapsed().as_secs_f64() * 1e3);
                     }
                     row.gpu_fwd_bwd_ms = Some(median(ts.clone()));
@@ -281,17 +289,18 @@ pub fn run_bench(gpu: Option<&mut GpuRasterizer>, cfg: &BenchConfig) -> Result<V
                     // The baseline binning in the same run.
                     r.set_bin_variant(BinVariant::RadixAll);
                     r.forward(&scene, &cam, bg)?;
-                    r.backward(&scene, &og, false)?;
+                    r.backward(&scene, &og, cfg.detach_features)?;
                     let mut best = f64::INFINITY;
                     for _ in 0..iters {
                         let t = Instant::now();
                         r.forward(&scene, &cam, bg)?;
-                        std::hint::black_box(r.backward(&scene, &og, false)?);
+                        std::hint::black_box(r.backward(&scene, &og, cfg.detach_features)?);
                         best = best.min(t.elapsed().as_secs_f64() * 1e3);
                     }
                     row.gpu_fwd_bwd_baseline_best_ms = best;
                     r.set_bin_variant(BinVariant::for_device(r.ctx().info()));
-                    row.raster_variants = compare_raster_variants(r, &scene, &cam, &og, iters)?;
+                    row.raster_variants =
+                        compare_raster_variants(r, &scene, &cam, &og, iters, cfg.detach_features)?;
                 }
                 row.gpu_peak_bytes = r.ctx().memory_used().1;
                 let bin_sort = |st: &super::pipeline::FrameStats| {
@@ -349,13 +358,23 @@ fn compare_raster_variants(
     cam: &Camera,
     og: &OutputGrads<'_, f32>,
     iters: usize,
+    detach: bool,
 ) -> Result<Vec<VariantTiming>> {
     let mut variants: Vec<(RasterVariant, RasterVariant)> =
         std::iter::once(RasterVariant::PerPixel)
             .chain(STACKED_PIXELS.map(RasterVariant::Stacked))
             .map(|v| (v, v))
             .collect();
-    let default = RasterVariant::for_device(r.ctx().info());
+    let info = r.ctx().info();
+    let flags = if og.features.is_empty() {
+        0
+    } else {
+        super::backward::HAS_FEATURE_GRAD
+    };
+    let default = (
+        RasterVariant::for_device(info).0,
+        RasterVariant::backward_for(info, flags),
+    );
     if !variants.contains(&default) {
         variants.push(default);
     }
@@ -367,7 +386,7 @@ fn compare_raster_variants(
             r.set_raster_variants(v.0, v.1);
             let (t, cpu) = (Instant::now(), process_cpu_ms());
             let st = r.forward(scene, cam, bg)?;
-            std::hint::black_box(r.backward(scene, og, false)?);
+            std::hint::black_box(r.backward(scene, og, detach)?);
             let wall = t.elapsed().as_secs_f64() * 1e3;
             let cpu = process_cpu_ms() - cpu;
             if round == 0 {
@@ -385,7 +404,7 @@ fn compare_raster_variants(
             out[4].push(cpu);
         }
     }
-    r.set_raster_variants(default.0, default.1);
+    r.reset_raster_variants();
     Ok(variants
         .iter()
         .zip(samples)

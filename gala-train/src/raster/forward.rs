@@ -16,7 +16,8 @@ pub const STACKED_PIXELS: [u32; 3] = [2, 4, 8];
 
 /// How a compositing kernel (forward or backward) maps pixels to lanes; every variant gives
 /// the same images (bit for bit: the per-pixel arithmetic is the same, in the same order)
-/// and gradients (up to the order of the atomics).
+/// and gradients up to rounding (the order of the atomics; the stacked backward also sums
+/// the colour and feature terms of ∂L/∂α as one dot product per splat).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum RasterVariant {
     /// Baseline: one lane per pixel, 256-lane workgroups (`rasterize_forward`,
@@ -49,22 +50,32 @@ impl RasterVariant {
         }
     }
 
-    /// The variant of each kernel for a device, `(forward, backward)`: lavapipe measured
-    /// fastest with 8 pixels per lane in the forward and 2 in the backward
+    /// The variant of each kernel for a device, `(forward, backward)`, the backward the one
+    /// for passes without a feature gradient ([`RasterVariant::backward_for`] picks per
+    /// pass): lavapipe measured fastest with 8 pixels per lane in the forward
     /// (docs/rasterizer.md), used everywhere until another device measures otherwise.
     /// `GALA_RASTER_VARIANT=pixel` selects the baseline for both, `GALA_RASTER_FWD` /
     /// `GALA_RASTER_BWD` = `pixel|px2|px4|px8` each one.
-    pub fn for_device(_info: &gpu::DeviceInfo) -> (RasterVariant, RasterVariant) {
+    pub fn for_device(info: &gpu::DeviceInfo) -> (RasterVariant, RasterVariant) {
         let env = |k: &str| std::env::var(k).ok().and_then(|v| RasterVariant::parse(&v));
-        let base = env("GALA_RASTER_VARIANT");
         (
             env("GALA_RASTER_FWD")
-                .or(base)
+                .or(env("GALA_RASTER_VARIANT"))
                 .unwrap_or(RasterVariant::Stacked(8)),
-            env("GALA_RASTER_BWD")
-                .or(base)
-                .unwrap_or(RasterVariant::Stacked(2)),
+            RasterVariant::backward_for(info, 0),
         )
+    }
+
+    /// The backward variant for a pass with these `flags` (`backward::HAS_*`): on lavapipe
+    /// 2 pixels per lane without a feature gradient, 8 with one (the feature sums per splat
+    /// then dominate, and 8 pixels share them: docs/rasterizer.md). `GALA_RASTER_BWD` (or
+    /// `GALA_RASTER_VARIANT`) overrides both.
+    pub fn backward_for(_info: &gpu::DeviceInfo, flags: u32) -> RasterVariant {
+        let env = |k: &str| std::env::var(k).ok().and_then(|v| RasterVariant::parse(&v));
+        let features = flags & super::backward::HAS_FEATURE_GRAD != 0;
+        env("GALA_RASTER_BWD")
+            .or(env("GALA_RASTER_VARIANT"))
+            .unwrap_or(RasterVariant::Stacked(if features { 8 } else { 2 }))
     }
 
     /// The embedded module `rasterize_{kind}{flavour}{_px n}{_d D}`, `flavour` `""` or

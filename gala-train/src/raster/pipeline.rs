@@ -364,7 +364,8 @@ pub struct GpuRasterizer {
     ws: Workspace,
     last: Option<LastFrame>,
     bin_variant: BinVariant,
-    raster_variants: (RasterVariant, RasterVariant),
+    /// Forward variant and the backward's (`None`: per pass, [`RasterVariant::backward_for`]).
+    raster_variants: (RasterVariant, Option<RasterVariant>),
     compose_flags: (u32, u32),
     backward_timings: Timings,
 }
@@ -406,7 +407,7 @@ impl GpuRasterizer {
             },
             last: None,
             bin_variant: BinVariant::for_device(ctx.info()),
-            raster_variants: RasterVariant::for_device(ctx.info()),
+            raster_variants: (RasterVariant::for_device(ctx.info()).0, None),
             compose_flags: (0, 0),
             backward_timings: Timings::default(),
             ctx,
@@ -421,7 +422,12 @@ impl GpuRasterizer {
     /// How the compositing kernels, forward and backward, map pixels to lanes (chosen
     /// per device; benches compare them).
     pub fn set_raster_variants(&mut self, forward: RasterVariant, backward: RasterVariant) {
-        self.raster_variants = (forward, backward);
+        self.raster_variants = (forward, Some(backward));
+    }
+
+    /// Back to the device's variants (the backward's chosen per pass by its flags).
+    pub fn reset_raster_variants(&mut self) {
+        self.raster_variants = (RasterVariant::for_device(self.ctx.info()).0, None);
     }
 
     /// Extra compositing flags for the following forwards and backwards:
@@ -983,7 +989,9 @@ impl GpuRasterizer {
                 &gin,
                 rg,
                 cas,
-                self.raster_variants.1,
+                self.raster_variants
+                    .1
+                    .unwrap_or_else(|| RasterVariant::backward_for(ctx.info(), rp.flags)),
             )?;
         }
         rec.timestamp("composited");

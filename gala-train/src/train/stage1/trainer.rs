@@ -350,7 +350,7 @@ impl Stage1Trainer {
         let dims = dims_of(cfg, &anchors);
         let work = work(&ctx, &decoders, &dims)?;
         let group = |data: &[f32], w: usize| Group::new(&ctx, data, w);
-        let t = Stage1Trainer {
+        let mut t = Stage1Trainer {
             schedule: cfg.schedule(),
             positions: ctx.upload(&pad1(&anchors.positions))?,
             offsets: group(&anchors.offsets, cfg.k * 3)?,
@@ -374,14 +374,31 @@ impl Stage1Trainer {
             step: 0,
             seed,
             adam: AdamConfig::default(),
-            variant: StepVariant::from_env()?,
+            variant: StepVariant::Fast,
         };
+        t.set_step_variant(StepVariant::from_env()?);
         Ok(t)
     }
 
-    /// Picks the step path (the default comes from [`StepVariant::from_env`]).
+    /// Picks the step path (the default comes from [`StepVariant::from_env`]). The baseline
+    /// also takes the rasterizer's kernels as issue 9 found them: per-pixel compositing
+    /// forward and backward and the radix sort of all intersections; the default takes the
+    /// device's (`RasterVariant::for_device` / `backward_for`, `BinVariant::for_device`).
     pub fn set_step_variant(&mut self, v: StepVariant) {
+        use crate::raster::{depth_bin::BinVariant, forward::RasterVariant};
         self.variant = v;
+        let info = self.raster.ctx().info().clone();
+        match v {
+            StepVariant::Fast => {
+                self.raster.reset_raster_variants();
+                self.raster.set_bin_variant(BinVariant::for_device(&info));
+            }
+            StepVariant::Baseline => {
+                let p = RasterVariant::PerPixel;
+                self.raster.set_raster_variants(p, p);
+                self.raster.set_bin_variant(BinVariant::RadixAll);
+            }
+        }
     }
 
     /// The step path this trainer runs.
