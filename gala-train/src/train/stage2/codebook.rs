@@ -473,47 +473,14 @@ pub fn balance_grad(
     entropy_on_queries: f32,
     grad: &mut [f32],
 ) -> (f64, f64) {
-    let (d, n) = (l.d, l.n_c);
-    let b = ms.len() / d;
+    let n = l.n_c;
+    let b = ms.len() / l.d;
     if b == 0 || (weight == 0.0 && entropy_on_queries == 0.0) {
         return (0.0, 0.0);
     }
-    let scale = 1.0 / (d as f32).sqrt();
-    let (kg, kb) = (&p[l.k_norm[0].clone()], &p[l.k_norm[1].clone()]);
-    let (mut k_hat, mut k) = (vec![0f32; n * d], vec![0f32; n * d]);
-    let mut k_inv = vec![0f32; n];
-    let ci = &p[l.codebook_ins.clone()];
-    for j in 0..n {
-        let r = j * d..(j + 1) * d;
-        k_inv[j] = head::layer_norm(&ci[r.clone()], kg, kb, &mut k_hat[r.clone()], &mut k[r]);
-    }
-    let (wq, bq) = (&p[l.w_q.clone()], &p[l.b_q.clone()]);
-    let (qg, qb) = (&p[l.q_norm[0].clone()], &p[l.q_norm[1].clone()]);
-    let (mut q_hat, mut q) = (vec![0f32; b * d], vec![0f32; b * d]);
-    let mut q_inv = vec![0f32; b];
-    let mut probs = vec![0f32; b * n];
-    let mut z = vec![0f32; d];
-    for s in 0..b {
-        let m = &ms[s * d..(s + 1) * d];
-        for o in 0..d {
-            z[o] = bq[o] + (0..d).map(|i| wq[o * d + i] * m[i]).sum::<f32>();
-        }
-        let r = s * d..(s + 1) * d;
-        q_inv[s] = head::layer_norm(&z, qg, qb, &mut q_hat[r.clone()], &mut q[r.clone()]);
-        let pr = &mut probs[s * n..(s + 1) * n];
-        for j in 0..n {
-            pr[j] = scale * (0..d).map(|i| q[r.start + i] * k[j * d + i]).sum::<f32>();
-        }
-        let mx = pr.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
-        let mut sum = 0f32;
-        for x in pr.iter_mut() {
-            *x = (*x - mx).exp();
-            sum += *x;
-        }
-        pr.iter_mut().for_each(|x| *x /= sum);
-    }
+    let att = Attention::forward(l, p, ms);
     let mut mean = vec![0f64; n];
-    for pr in probs.chunks_exact(n) {
+    for pr in att.probs.chunks_exact(n) {
         for j in 0..n {
             mean[j] += pr[j] as f64 / b as f64;
         }
@@ -541,83 +508,295 @@ pub fn balance_grad(
             )
         }
     };
-    // Key gradients of the usage term (through LN_k) and of the entropy cancellation
-    // (to C_ins only: LN_k keeps the entropy's pull as the temperature).
-    let mut dk = vec![0f32; n * d];
-    let mut dke = vec![0f32; n * d];
-    let mut mean_h = 0f64;
-    // d(+c·mean_i H(P_i))/dP_ij = −c · (ln P_ij + 1) / B.
+    // d(+c·mean_i H(P_i))/dP_ij = −c · (ln P_ij + 1) / B, to the query and code
+    // parameters only (LN_k keeps the entropy's pull as the temperature).
     let ce = entropy_on_queries / b as f32;
-    let mut de = vec![0f32; n];
-    for s in 0..b {
-        let pr = &probs[s * n..(s + 1) * n];
-        let pdp: f32 = pr.iter().zip(&dpbar).map(|(a, b)| a * b).sum();
-        for j in 0..n {
-            de[j] = if pr[j] > 0.0 {
-                -ce * (pr[j].ln() + 1.0)
+    let mut mean_h = 0f64;
+    let mut dpu = Vec::with_capacity(b * n);
+    let mut dpe = Vec::with_capacity(b * n);
+    for pr in att.probs.chunks_exact(n) {
+        dpu.extend_from_slice(&dpbar);
+        for &x in pr {
+            if x > 0.0 {
+                mean_h -= (x * x.ln()) as f64 / b as f64;
+                dpe.push(-ce * (x.ln() + 1.0));
             } else {
-                0.0
-            };
-            if pr[j] > 0.0 {
-                mean_h -= (pr[j] * pr[j].ln()) as f64 / b as f64;
-            }
-        }
-        let pde: f32 = pr.iter().zip(&de).map(|(a, b)| a * b).sum();
-        let mut dq = vec![0f32; d];
-        let qs = &q[s * d..(s + 1) * d];
-        for j in 0..n {
-            let ds = pr[j] * (dpbar[j] - pdp) * scale;
-            let dse = pr[j] * (de[j] - pde) * scale;
-            for i in 0..d {
-                dq[i] += (ds + dse) * k[j * d + i];
-                dk[j * d + i] += ds * qs[i];
-                dke[j * d + i] += dse * qs[i];
-            }
-        }
-        let dz = layer_norm_back(
-            &dq,
-            &q_hat[s * d..(s + 1) * d],
-            q_inv[s],
-            qg,
-            grad,
-            l.q_norm[0].start,
-            l.q_norm[1].start,
-        );
-        let m = &ms[s * d..(s + 1) * d];
-        for o in 0..d {
-            grad[l.b_q.start + o] += dz[o];
-            for i in 0..d {
-                grad[l.w_q.start + o * d + i] += dz[o] * m[i];
+                dpe.push(0.0);
             }
         }
     }
-    for j in 0..n {
-        let r = j * d..(j + 1) * d;
-        let dc = layer_norm_back(
-            &dk[r.clone()],
-            &k_hat[r],
-            k_inv[j],
-            kg,
-            grad,
-            l.k_norm[0].start,
-            l.k_norm[1].start,
-        );
-        // The same LayerNorm backward for the entropy part, its LN_k share discarded.
-        let mut scratch = vec![0f32; 2 * d];
-        let dce = layer_norm_back(
-            &dke[j * d..(j + 1) * d],
-            &k_hat[j * d..(j + 1) * d],
-            k_inv[j],
-            kg,
-            &mut scratch,
-            0,
-            d,
-        );
-        for i in 0..d {
-            grad[l.codebook_ins.start + j * d + i] += dc[i] + dce[i];
-        }
-    }
+    att.backward(l, p, ms, &dpu, Some(&dpe), grad);
     (h, mean_h)
+}
+
+/// The attention `P = softmax(q·Kᵀ/√d)` of a batch with what its backward needs (the host
+/// twin of the head's first half, for the terms that touch only the attention).
+struct Attention {
+    k_hat: Vec<f32>,
+    k: Vec<f32>,
+    k_inv: Vec<f32>,
+    q_hat: Vec<f32>,
+    q: Vec<f32>,
+    q_inv: Vec<f32>,
+    /// `[B, N_c]`.
+    probs: Vec<f32>,
+}
+
+impl Attention {
+    fn forward(l: &HeadLayout, p: &[f32], ms: &[f32]) -> Attention {
+        let (d, n) = (l.d, l.n_c);
+        let b = ms.len() / d;
+        let scale = 1.0 / (d as f32).sqrt();
+        let (kg, kb) = (&p[l.k_norm[0].clone()], &p[l.k_norm[1].clone()]);
+        let (mut k_hat, mut k) = (vec![0f32; n * d], vec![0f32; n * d]);
+        let mut k_inv = vec![0f32; n];
+        let ci = &p[l.codebook_ins.clone()];
+        for j in 0..n {
+            let r = j * d..(j + 1) * d;
+            k_inv[j] = head::layer_norm(&ci[r.clone()], kg, kb, &mut k_hat[r.clone()], &mut k[r]);
+        }
+        let (wq, bq) = (&p[l.w_q.clone()], &p[l.b_q.clone()]);
+        let (qg, qb) = (&p[l.q_norm[0].clone()], &p[l.q_norm[1].clone()]);
+        let (mut q_hat, mut q) = (vec![0f32; b * d], vec![0f32; b * d]);
+        let mut q_inv = vec![0f32; b];
+        let mut probs = vec![0f32; b * n];
+        let mut z = vec![0f32; d];
+        for s in 0..b {
+            let m = &ms[s * d..(s + 1) * d];
+            for o in 0..d {
+                z[o] = bq[o] + (0..d).map(|i| wq[o * d + i] * m[i]).sum::<f32>();
+            }
+            let r = s * d..(s + 1) * d;
+            q_inv[s] = head::layer_norm(&z, qg, qb, &mut q_hat[r.clone()], &mut q[r.clone()]);
+            let pr = &mut probs[s * n..(s + 1) * n];
+            for j in 0..n {
+                pr[j] = scale * (0..d).map(|i| q[r.start + i] * k[j * d + i]).sum::<f32>();
+            }
+            let mx = pr.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+            let mut sum = 0f32;
+            for x in pr.iter_mut() {
+                *x = (*x - mx).exp();
+                sum += *x;
+            }
+            pr.iter_mut().for_each(|x| *x /= sum);
+        }
+        Attention {
+            k_hat,
+            k,
+            k_inv,
+            q_hat,
+            q,
+            q_inv,
+            probs,
+        }
+    }
+
+    /// Adds into `grad` the parameter gradient of a loss whose gradient on `P` is `dpu`
+    /// (`[B, N_c]`, through every attention parameter) plus `dpe` (through the query and
+    /// code parameters only, not `LN_k`).
+    fn backward(
+        &self,
+        l: &HeadLayout,
+        p: &[f32],
+        ms: &[f32],
+        dpu: &[f32],
+        dpe: Option<&[f32]>,
+        grad: &mut [f32],
+    ) {
+        let (d, n) = (l.d, l.n_c);
+        let b = ms.len() / d;
+        let scale = 1.0 / (d as f32).sqrt();
+        let kg = &p[l.k_norm[0].clone()];
+        let qg = &p[l.q_norm[0].clone()];
+        let (k, q) = (&self.k, &self.q);
+        let mut dk = vec![0f32; n * d];
+        let mut dke = vec![0f32; n * d];
+        let zero = vec![0f32; n];
+        for s in 0..b {
+            let pr = &self.probs[s * n..(s + 1) * n];
+            let du = &dpu[s * n..(s + 1) * n];
+            let de = dpe.map_or(&zero[..], |e| &e[s * n..(s + 1) * n]);
+            let pdu: f32 = pr.iter().zip(du).map(|(a, b)| a * b).sum();
+            let pde: f32 = pr.iter().zip(de).map(|(a, b)| a * b).sum();
+            let mut dq = vec![0f32; d];
+            let qs = &q[s * d..(s + 1) * d];
+            for j in 0..n {
+                let ds = pr[j] * (du[j] - pdu) * scale;
+                let dse = pr[j] * (de[j] - pde) * scale;
+                for i in 0..d {
+                    dq[i] += (ds + dse) * k[j * d + i];
+                    dk[j * d + i] += ds * qs[i];
+                    dke[j * d + i] += dse * qs[i];
+                }
+            }
+            let dz = layer_norm_back(
+                &dq,
+                &self.q_hat[s * d..(s + 1) * d],
+                self.q_inv[s],
+                qg,
+                grad,
+                l.q_norm[0].start,
+                l.q_norm[1].start,
+            );
+            let m = &ms[s * d..(s + 1) * d];
+            for o in 0..d {
+                grad[l.b_q.start + o] += dz[o];
+                for i in 0..d {
+                    grad[l.w_q.start + o * d + i] += dz[o] * m[i];
+                }
+            }
+        }
+        for j in 0..n {
+            let r = j * d..(j + 1) * d;
+            let dc = layer_norm_back(
+                &dk[r.clone()],
+                &self.k_hat[r.clone()],
+                self.k_inv[j],
+                kg,
+                grad,
+                l.k_norm[0].start,
+                l.k_norm[1].start,
+            );
+            // The same LayerNorm backward for the `dpe` part, its LN_k share discarded.
+            let mut scratch = vec![0f32; 2 * d];
+            let dce = layer_norm_back(
+                &dke[r.clone()],
+                &self.k_hat[r],
+                self.k_inv[j],
+                kg,
+                &mut scratch,
+                0,
+                d,
+            );
+            for i in 0..d {
+                grad[l.codebook_ins.start + j * d + i] += dc[i] + dce[i];
+            }
+        }
+    }
+}
+
+/// Per-code language targets of the assignment term ([`table_grad`]): each code's
+/// normalised running mean (`decay` per update) of the language targets of the sampled
+/// pixels whose argmax it is; a code no pixel has picked yet has none (zero row).
+#[derive(Clone, Debug)]
+pub struct CodeTargets {
+    /// `[N_c, d_lang]`, unit rows or zero.
+    pub rows: Vec<f32>,
+    d_lang: usize,
+    decay: f32,
+}
+
+impl CodeTargets {
+    /// Empty targets for `n_c` codes of `d_lang`-wide language vectors.
+    pub fn new(n_c: usize, d_lang: usize, decay: f32) -> Self {
+        CodeTargets {
+            rows: vec![0.0; n_c * d_lang],
+            d_lang,
+            decay,
+        }
+    }
+
+    /// Folds in a batch: `codes[i]` the argmax code of pixel `i`, `ts [B, d_lang]` the
+    /// targets.
+    pub fn update(&mut self, codes: &[u32], ts: &[f32]) {
+        let dl = self.d_lang;
+        let n = self.rows.len() / dl;
+        let mut sum = vec![0f32; n * dl];
+        let mut cnt = vec![0u32; n];
+        for (i, &c) in codes.iter().enumerate() {
+            let c = c as usize;
+            cnt[c] += 1;
+            for (a, t) in sum[c * dl..(c + 1) * dl]
+                .iter_mut()
+                .zip(&ts[i * dl..(i + 1) * dl])
+            {
+                *a += t;
+            }
+        }
+        for c in 0..n {
+            if cnt[c] == 0 {
+                continue;
+            }
+            let row = &mut self.rows[c * dl..(c + 1) * dl];
+            let fresh = row.iter().all(|&x| x == 0.0);
+            let mean = &sum[c * dl..(c + 1) * dl];
+            let mn = mean.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+            for (r, m) in row.iter_mut().zip(mean) {
+                *r = if fresh {
+                    m / mn
+                } else {
+                    self.decay * *r + (1.0 - self.decay) * m / mn
+                };
+            }
+            let rn = row.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+            row.iter_mut().for_each(|x| *x /= rn);
+        }
+    }
+
+    /// Forgets code `c`'s target (after a restart moved it).
+    pub fn clear(&mut self, c: usize) {
+        self.rows[c * self.d_lang..(c + 1) * self.d_lang].fill(0.0);
+    }
+}
+
+/// The assignment term and its gradient, added into `grad`: `weight · mean_i (1 −
+/// cos(Σ_k P_ik·T_k, t_i))` over features `ms [B, d]` with language targets `ts
+/// [B, d_lang]` and per-code targets `T` ([`CodeTargets`]). Returns the mean `1 − cos`.
+///
+/// Why: codebook mode answers with one row per code, so it is right only where the code
+/// a pixel's attention picks stands for that pixel's language target; exact mode also
+/// reads the residual `q`, which lets the head serve two instances from one code (the
+/// merges that cost codebook mode its mIoU, docs/stage2-codebook.md). The term touches
+/// only the attention: it moves each pixel's mass towards the codes whose targets match
+/// its own, so a code's pixels are pure in what the language loss asks of them.
+pub fn table_grad(
+    l: &HeadLayout,
+    p: &[f32],
+    ms: &[f32],
+    ts: &[f32],
+    table: &CodeTargets,
+    weight: f32,
+    grad: &mut [f32],
+) -> f64 {
+    let (d, n, dl) = (l.d, l.n_c, table.d_lang);
+    let b = ms.len() / d;
+    if b == 0 || weight == 0.0 {
+        return 0.0;
+    }
+    let att = Attention::forward(l, p, ms);
+    let rows = &table.rows;
+    let mut dpu = vec![0f32; b * n];
+    let mut loss = 0f64;
+    let mut u = vec![0f32; dl];
+    for s in 0..b {
+        let pr = &att.probs[s * n..(s + 1) * n];
+        u.fill(0.0);
+        for (j, &pj) in pr.iter().enumerate() {
+            if pj > 1e-6 {
+                for (a, r) in u.iter_mut().zip(&rows[j * dl..(j + 1) * dl]) {
+                    *a += pj * r;
+                }
+            }
+        }
+        let t = &ts[s * dl..(s + 1) * dl];
+        let un = u.iter().map(|x| x * x).sum::<f32>().sqrt();
+        let tn = t.iter().map(|x| x * x).sum::<f32>().sqrt();
+        if un < 1e-12 || tn < 1e-12 {
+            continue;
+        }
+        let c = u.iter().zip(t).map(|(a, b)| a * b).sum::<f32>() / (un * tn);
+        loss += (1.0 - c) as f64 / b as f64;
+        // ∂(1 − cos)/∂u = −(t/(|u||t|) − cos·u/|u|²); ∂/∂P_j = that · T_j.
+        let w = weight / b as f32;
+        for j in 0..n {
+            let r = &rows[j * dl..(j + 1) * dl];
+            let tr = r.iter().zip(t).map(|(a, b)| a * b).sum::<f32>() / (un * tn);
+            let ur = r.iter().zip(&u).map(|(a, b)| a * b).sum::<f32>() / (un * un);
+            dpu[s * n + j] = -w * (tr - c * ur);
+        }
+    }
+    att.backward(l, p, ms, &dpu, None, grad);
+    loss
 }
 
 /// The per-code language table of codebook mode, from data: for each code, the
@@ -802,14 +981,34 @@ mod tests {
         assert!(used < 10 || agree < 0.9, "used {used}, agreement {agree}");
     }
 
+    /// A 4-d, 5-code head with parameters moved off their initialisation by a smooth
+    /// pattern of frequency `f` (so LayerNorm gains and biases are not all 1 and 0).
+    fn small_head(seed: u64, f: f32) -> (HeadLayout, Vec<f32>) {
+        let l = HeadLayout::new(4, 5, &[4, 3]).unwrap();
+        let mut p = l.init(seed);
+        for (i, x) in p.iter_mut().enumerate() {
+            *x += 0.1 * ((i as f32) * f).sin();
+        }
+        (l, p)
+    }
+
+    /// The parameter ranges of the attention (what the host-side terms move).
+    fn attention_ranges(l: &HeadLayout) -> [Range<usize>; 7] {
+        [
+            l.w_q.clone(),
+            l.b_q.clone(),
+            l.q_norm[0].clone(),
+            l.q_norm[1].clone(),
+            l.k_norm[0].clone(),
+            l.k_norm[1].clone(),
+            l.codebook_ins.clone(),
+        ]
+    }
+
     /// The balance term's gradient matches finite differences of `−w·H(p̄)`.
     #[test]
     fn balance_gradient_matches_finite_differences() {
-        let l = HeadLayout::new(4, 5, &[4, 3]).unwrap();
-        let mut p = l.init(7);
-        for (i, x) in p.iter_mut().enumerate() {
-            *x += 0.1 * ((i as f32) * 0.7).sin();
-        }
+        let (l, p) = small_head(7, 0.7);
         let mut rng = Rng::new(2);
         let ms: Vec<f32> = (0..6 * 4).map(|_| rng.normal()).collect();
         // −0.7·H(p̄) everywhere, +0.4·mean H(P_i) through the query and code parameters.
@@ -824,16 +1023,7 @@ mod tests {
             let own = |i: usize| {
                 (l.w_q.start..l.q_norm[1].end).contains(&i) || l.codebook_ins.contains(&i)
             };
-            let ranges = [
-                l.w_q.clone(),
-                l.b_q.clone(),
-                l.q_norm[0].clone(),
-                l.q_norm[1].clone(),
-                l.k_norm[0].clone(),
-                l.k_norm[1].clone(),
-                l.codebook_ins.clone(),
-            ];
-            for r in ranges {
+            for r in attention_ranges(&l) {
                 for i in r {
                     let e = 1e-2f32;
                     let (mut a, mut b) = (p.clone(), p.clone());
@@ -850,6 +1040,57 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The assignment term's gradient matches central differences of its value, in f64
+    /// through every attention parameter; the running targets follow their batches.
+    #[test]
+    fn assignment_gradient_matches_finite_differences() {
+        let (l, p) = small_head(9, 0.3);
+        let mut rng = Rng::new(4);
+        let (b, dl) = (7, 6);
+        let ms: Vec<f32> = (0..b * 4).map(|_| rng.normal()).collect();
+        let ts: Vec<f32> = (0..b * dl).map(|_| rng.normal()).collect();
+        let mut table = CodeTargets::new(5, dl, 0.5);
+        // Two batches: every code gets a target (one fresh, then a running mean).
+        table.update(&[0, 1, 2, 3, 4, 0, 1], &ts);
+        table.update(&[4, 3, 2, 1, 0, 2, 2], &ts);
+        for row in table.rows.chunks_exact(dl) {
+            let n = row.iter().map(|x| x * x).sum::<f32>().sqrt();
+            assert!((n - 1.0).abs() < 1e-5, "target rows are unit: {n}");
+        }
+        let f = |p: &[f32]| {
+            let mut g = vec![0f32; l.len];
+            0.8 * table_grad(&l, p, &ms, &ts, &table, 0.8, &mut g)
+        };
+        let mut g = vec![0f32; l.len];
+        let v = table_grad(&l, &p, &ms, &ts, &table, 0.8, &mut g);
+        assert!(v > 0.0 && v < 2.0, "value {v}");
+        let mut checked = 0;
+        for r in attention_ranges(&l) {
+            for i in r {
+                let e = 1e-2f32;
+                let (mut a, mut c) = (p.clone(), p.clone());
+                a[i] += e;
+                c[i] -= e;
+                let fd = (f(&a) - f(&c)) / (2.0 * e as f64);
+                assert!(
+                    (fd - g[i] as f64).abs() < 1e-4 + 0.03 * fd.abs(),
+                    "param {i}: fd {fd} vs {}",
+                    g[i]
+                );
+                checked += (fd.abs() > 1e-4) as usize;
+            }
+        }
+        assert!(checked > 20, "only {checked} non-zero gradients");
+        // Nothing outside the attention moves.
+        for (i, &x) in g.iter().enumerate() {
+            if !attention_ranges(&l).iter().any(|r| r.contains(&i)) {
+                assert_eq!(x, 0.0, "param {i} outside the attention");
+            }
+        }
+        table.clear(3);
+        assert!(table.rows[3 * dl..4 * dl].iter().all(|&x| x == 0.0));
     }
 
     #[test]

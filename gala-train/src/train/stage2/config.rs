@@ -122,6 +122,12 @@ pub struct Stage2Config {
     /// (`stage2::codebook::balance_grad`); 0 = the paper's term alone.
     #[arg(long = "codebook-balance", default_value_t = 1.0)]
     pub balance: f64,
+    /// Weight of the assignment term `mean (1 − cos(Σ_k P_k·T_k, t))` on the codebook
+    /// batch, `T_k` the running mean target of the pixels code k wins: it moves pixels to
+    /// codes that stand for their own language target, so codes are pure in what codebook
+    /// mode answers (`stage2::codebook::table_grad`); 0 = off.
+    #[arg(long = "codebook-assign", default_value_t = 0.0)]
+    pub assign: f64,
     /// The entropy of the mean attention the usage term rewards (`shannon`: mutual
     /// information; `renyi2`: penalises over-used codes without pushing small ones to grow).
     #[arg(long = "codebook-balance-kind", value_enum, default_value_t = UsageEntropy::Shannon)]
@@ -169,6 +175,7 @@ impl Default for Stage2Config {
             restart_until: 0.8,
             balance: 1.0,
             balance_kind: UsageEntropy::Shannon,
+            assign: 0.0,
             entropy_on_queries: true,
             entropy_warmup: 0,
             mask_balance: 0.0,
@@ -203,6 +210,9 @@ impl Stage2Config {
         }
         if !(self.balance.is_finite() && self.balance >= 0.0) {
             return bad(format!("--codebook-balance {} must be ≥ 0", self.balance));
+        }
+        if !(self.assign.is_finite() && self.assign >= 0.0) {
+            return bad(format!("--codebook-assign {} must be ≥ 0", self.assign));
         }
         if !(self.mask_balance.is_finite() && (0.0..=2.0).contains(&self.mask_balance)) {
             return bad(format!(

@@ -277,6 +277,8 @@ pub fn train_stage2_on(
     // The usage term's own batch when split (its own stream, so the language batches
     // are the same sequence as without it).
     let mut brng = Rng::fork(seed, 4);
+    let assign_on = uses_codes && cfg.assign > 0.0;
+    let mut targets = codebook::CodeTargets::new(layout.n_c, d_lang, 0.9);
     let (mut bms, mut bts, mut bpicked) = (Vec::new(), Vec::new(), Vec::new());
     for step in 0..cfg.steps {
         draw(&sampler, &mut rng, batch, &mut ms, &mut ts, &mut picked);
@@ -301,7 +303,11 @@ pub fn train_stage2_on(
         let loss = HeadLoss {
             lambda_ent: lambda_ent * ramp,
         };
-        usage.add(&codebook::assign(&layout, &params, cb_ms), cb_ts);
+        let codes = codebook::assign(&layout, &params, cb_ms);
+        if assign_on {
+            targets.update(&codes, cb_ts);
+        }
+        usage.add(&codes, cb_ts);
         let (l, mut g) = match &mut device {
             Some((ctx, head)) => {
                 head.set_params(ctx, &params)?;
@@ -326,6 +332,10 @@ pub fn train_stage2_on(
             } else {
                 codebook::balance_grad(&layout, &params, &ms, w, kind, cancel, &mut g);
             }
+        }
+        if assign_on {
+            let w = cfg.assign as f32;
+            codebook::table_grad(&layout, &params, cb_ms, cb_ts, &targets, w, &mut g);
         }
         if !l.is_finite() {
             return Err(Error::invalid(format!(
@@ -357,7 +367,7 @@ pub fn train_stage2_on(
                     &mut cts,
                     &mut cpicked,
                 );
-                w.restarted = codebook::restart_dead_codes(
+                let restarted = codebook::restart_dead_codes(
                     &layout,
                     &mut params,
                     &usage,
@@ -365,8 +375,11 @@ pub fn train_stage2_on(
                     &cts,
                     &mut opt,
                     &mut crng,
-                )
-                .len();
+                );
+                for &j in &restarted {
+                    targets.clear(j);
+                }
+                w.restarted = restarted.len();
             }
             windows.push(w);
             usage.clear();
