@@ -960,6 +960,25 @@ mod tests {
     /// exact mode does. With the paper's settings (random keys, no usage term, no restarts,
     /// uniform pixels) a few codes take every pixel: `paper_settings_collapse` records the
     /// failure this test guards against.
+    /// `--codebook-assign` is read (the trained attention changes) and keeps the toy's
+    /// instances on codes of their own.
+    #[test]
+    fn assignment_term_changes_training_and_keeps_codes() {
+        let (views, table, _) = toy(10, 40, 24, 5);
+        let train =
+            |cfg: &Stage2Config| train_stage2(&views, &table, 24, cfg, 3, |_, _| {}).unwrap();
+        let cfg = Stage2Config {
+            assign: 1.0,
+            ..toy_cfg()
+        };
+        let (a, b) = (train(&toy_cfg()), train(&cfg));
+        let l = &a.layout;
+        assert_ne!(a.params[l.w_q.clone()], b.params[l.w_q.clone()]);
+        let (used, agree) = usage_and_agreement(&cfg);
+        assert!(used >= 10, "codes used {used}");
+        assert!(agree >= 0.9, "codebook/exact agreement {agree}");
+    }
+
     #[test]
     fn codebook_separates_instances() {
         let (used, agree) = usage_and_agreement(&toy_cfg());
