@@ -46,15 +46,22 @@ fn backward_matches_cpu_twin() {
     };
     let mut rng = Rng(57);
     let native = ctx.info().float_atomic_add;
-    for &(w, h, n, d, deg, detach, f16f, cas) in &[
-        (97u32, 71u32, 500usize, 16usize, 3u32, false, false, !native),
-        (64, 48, 2500, 5, 1, true, false, !native),
-        (40, 33, 300, 8, 0, false, true, !native),
-        (50, 40, 400, 3, 2, false, false, true),
-        (45, 37, 400, 16, 1, true, false, true),
-        (61, 35, 500, 0, 3, false, false, !native),
+    // `sparse`: the feature gradient is non-zero on ~3 % of the pixels only (as the
+    // instance loss's sampled pixels), so most subgroups skip the feature pass.
+    for &(w, h, n, d, deg, detach, f16f, cas, sparse) in &[
+        (
+            97u32, 71u32, 500usize, 16usize, 3u32, false, false, !native, false,
+        ),
+        (64, 48, 2500, 5, 1, true, false, !native, true),
+        (40, 33, 300, 8, 0, false, true, !native, false),
+        (50, 40, 400, 3, 2, false, false, true, false),
+        (45, 37, 400, 16, 1, true, false, true, false),
+        (61, 35, 500, 0, 3, false, false, !native, false),
+        (80, 64, 600, 16, 1, false, false, !native, true),
     ] {
-        let what = format!("{w}x{h} N={n} D={d} deg={deg} detach={detach} f16={f16f} cas={cas}");
+        let what = format!(
+            "{w}x{h} N={n} D={d} deg={deg} detach={detach} f16={f16f} cas={cas} sparse={sparse}"
+        );
         let cam = camera(w, h, Vec3::new(-0.3, 0.2, 2.5));
         let mut g = scene(&mut rng, n, deg, d);
         if f16f {
@@ -68,7 +75,14 @@ fn backward_matches_cpu_twin() {
         let fwd = r::render(&p, &cm, bg);
         let np = (w * h) as usize;
         let gc: Vec<f32> = (0..np * 3).map(|_| rng.range(-1.0, 1.0)).collect();
-        let gf: Vec<f32> = (0..np * d).map(|_| rng.range(-1.0, 1.0)).collect();
+        let mut gf: Vec<f32> = (0..np * d).map(|_| rng.range(-1.0, 1.0)).collect();
+        if sparse && d > 0 {
+            for px in gf.chunks_exact_mut(d) {
+                if rng.range(0.0, 1.0) > 0.03 {
+                    px.fill(0.0);
+                }
+            }
+        }
         let gd: Vec<f32> = (0..np).map(|_| rng.range(-1.0, 1.0)).collect();
         let ga: Vec<f32> = (0..np).map(|_| rng.range(-1.0, 1.0)).collect();
         let og = r::OutputGrads {
