@@ -317,6 +317,11 @@ mod tests {
     use crate::train::stage2::Stage2Config;
     use clap::Parser;
 
+    /// Flag ids as `given` lists them.
+    fn ids(v: &[&str]) -> Vec<String> {
+        v.iter().map(|s| s.to_string()).collect()
+    }
+
     fn parse(args: &[&str]) -> FitConfig {
         #[derive(clap::Parser)]
         struct P {
@@ -389,7 +394,6 @@ mod tests {
             "--seed",
             "4",
         ]);
-        let ids = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
         let cli = parse(&[
             "--scene",
             "s",
@@ -440,7 +444,6 @@ mod tests {
     #[test]
     fn stage2_only_takes_stage2_flags_and_refuses_others() {
         let saved = parse(&["--scene", "s", "--out", "o", "--seed", "4"]);
-        let ids = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
         let cli = parse(&[
             "--scene",
             "s",

@@ -14,6 +14,12 @@ pub const FIXED_FEATURE_DIMS: [u32; 2] = [0, 16];
 /// list in step).
 pub const STACKED_PIXELS: [u32; 3] = [2, 4, 8];
 
+/// The variant named by environment variable `key`, else by `GALA_RASTER_VARIANT`.
+fn from_env(key: &str) -> Option<RasterVariant> {
+    let get = |k: &str| std::env::var(k).ok().and_then(|v| RasterVariant::parse(&v));
+    get(key).or_else(|| get("GALA_RASTER_VARIANT"))
+}
+
 /// How a compositing kernel (forward or backward) maps pixels to lanes; every variant gives
 /// the same images (bit for bit: the per-pixel arithmetic is the same, in the same order)
 /// and gradients up to rounding (the order of the atomics; the stacked backward also sums
@@ -57,11 +63,8 @@ impl RasterVariant {
     /// `GALA_RASTER_VARIANT=pixel` selects the baseline for both, `GALA_RASTER_FWD` /
     /// `GALA_RASTER_BWD` = `pixel|px2|px4|px8` each one.
     pub fn for_device(info: &gpu::DeviceInfo) -> (RasterVariant, RasterVariant) {
-        let env = |k: &str| std::env::var(k).ok().and_then(|v| RasterVariant::parse(&v));
         (
-            env("GALA_RASTER_FWD")
-                .or(env("GALA_RASTER_VARIANT"))
-                .unwrap_or(RasterVariant::Stacked(8)),
+            from_env("GALA_RASTER_FWD").unwrap_or(RasterVariant::Stacked(8)),
             RasterVariant::backward_for(info, 0),
         )
     }
@@ -71,11 +74,8 @@ impl RasterVariant {
     /// then dominate, and 8 pixels share them: docs/rasterizer.md). `GALA_RASTER_BWD` (or
     /// `GALA_RASTER_VARIANT`) overrides both.
     pub fn backward_for(_info: &gpu::DeviceInfo, flags: u32) -> RasterVariant {
-        let env = |k: &str| std::env::var(k).ok().and_then(|v| RasterVariant::parse(&v));
         let features = flags & super::backward::HAS_FEATURE_GRAD != 0;
-        env("GALA_RASTER_BWD")
-            .or(env("GALA_RASTER_VARIANT"))
-            .unwrap_or(RasterVariant::Stacked(if features { 8 } else { 2 }))
+        from_env("GALA_RASTER_BWD").unwrap_or(RasterVariant::Stacked(if features { 8 } else { 2 }))
     }
 
     /// The embedded module `rasterize_{kind}{flavour}{_px n}{_d D}`, `flavour` `""` or

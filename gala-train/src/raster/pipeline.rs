@@ -358,14 +358,24 @@ pub struct FrameStats {
     pub project_ms: f64,
 }
 
+/// The device's compositing variants: forward, and backward without / with a feature
+/// gradient.
+fn device_variants(info: &crate::gpu::DeviceInfo) -> (RasterVariant, [RasterVariant; 2]) {
+    (
+        RasterVariant::for_device(info).0,
+        [0, backward::HAS_FEATURE_GRAD].map(|f| RasterVariant::backward_for(info, f)),
+    )
+}
+
 /// The GPU rasterizer: a context and reusable per-frame buffers.
 pub struct GpuRasterizer {
     ctx: Context,
     ws: Workspace,
     last: Option<LastFrame>,
     bin_variant: BinVariant,
-    /// Forward variant and the backward's (`None`: per pass, [`RasterVariant::backward_for`]).
-    raster_variants: (RasterVariant, Option<RasterVariant>),
+    /// Forward variant and the backward's for passes `[without, with]` a feature gradient
+    /// (chosen once: [`RasterVariant::backward_for`]).
+    raster_variants: (RasterVariant, [RasterVariant; 2]),
     compose_flags: (u32, u32),
     backward_timings: Timings,
 }
@@ -407,7 +417,7 @@ impl GpuRasterizer {
             },
             last: None,
             bin_variant: BinVariant::for_device(ctx.info()),
-            raster_variants: (RasterVariant::for_device(ctx.info()).0, None),
+            raster_variants: device_variants(ctx.info()),
             compose_flags: (0, 0),
             backward_timings: Timings::default(),
             ctx,
@@ -422,12 +432,12 @@ impl GpuRasterizer {
     /// How the compositing kernels, forward and backward, map pixels to lanes (chosen
     /// per device; benches compare them).
     pub fn set_raster_variants(&mut self, forward: RasterVariant, backward: RasterVariant) {
-        self.raster_variants = (forward, Some(backward));
+        self.raster_variants = (forward, [backward; 2]);
     }
 
     /// Back to the device's variants (the backward's chosen per pass by its flags).
     pub fn reset_raster_variants(&mut self) {
-        self.raster_variants = (RasterVariant::for_device(self.ctx.info()).0, None);
+        self.raster_variants = device_variants(self.ctx.info());
     }
 
     /// Extra compositing flags for the following forwards and backwards:
@@ -989,9 +999,7 @@ impl GpuRasterizer {
                 &gin,
                 rg,
                 cas,
-                self.raster_variants
-                    .1
-                    .unwrap_or_else(|| RasterVariant::backward_for(ctx.info(), rp.flags)),
+                self.raster_variants.1[(rp.flags & backward::HAS_FEATURE_GRAD != 0) as usize],
             )?;
         }
         rec.timestamp("composited");
