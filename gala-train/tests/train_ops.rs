@@ -12,8 +12,8 @@
 
 use gala_train::gpu::{self, Buffer, Context};
 use gala_train::train::ops::mlp::{
-    record_linear_backward, record_linear_forward, Activation, Linear, LinearBackward, Mlp,
-    MlpWorkspace,
+    record_linear_backward, record_linear_forward, Activation, Linear, LinearBackward,
+    LinearKernels, Mlp, MlpWorkspace,
 };
 use gala_train::train::ops::{record_gather_rows, reference as r, AdamConfig, AdamState};
 
@@ -67,6 +67,9 @@ fn read(ctx: &Context, b: &Buffer<f32>, n: usize) -> Vec<f32> {
     b.read_range(ctx, 0, n).unwrap()
 }
 
+/// Both kernel families of a layer; each is compared with the twin and with the other.
+const KERNELS: [LinearKernels; 2] = [LinearKernels::Uniform, LinearKernels::Shuffle];
+
 #[test]
 fn linear_layer_matches_twin() {
     let Some(ctx) = gpu::test_context() else {
@@ -85,96 +88,131 @@ fn linear_layer_matches_twin() {
         (70001, 16, 3),
     ] {
         for act in ACTS {
-            let what = format!("B={batch} {inputs}→{outputs} {act:?}");
             let (b, i, o) = (batch as usize, inputs as usize, outputs as usize);
-            // Weights at odd offsets inside a larger flat buffer.
-            let layer = Linear {
-                inputs,
-                outputs,
-                act,
-                w_off: 5,
-                b_off: 5 + inputs * outputs + 3,
-            };
-            let plen = layer.b_off as usize + o + 7;
+            let b_off = 5 + inputs * outputs + 3;
+            let plen = b_off as usize + o + 7;
             let bound = 1.0 / (inputs as f32).sqrt();
             let params = rand_vec(&mut rng, plen, -bound, bound);
             let x = rand_vec(&mut rng, b * i, -2.0, 2.0);
             let dy = rand_vec(&mut rng, b * o, -1.0, 1.0);
-            let pbuf = ctx.upload(&params).unwrap();
-            let xbuf = ctx.upload(&x).unwrap();
-            // Buffers longer than the batch.
-            let ybuf = ctx.buffer::<f32>(b * o + 9).unwrap();
-            let dybuf = ctx.upload(&dy).unwrap();
-            let dxbuf = ctx.buffer::<f32>(b * i + 4).unwrap();
-            let sentinel = vec![123.0f32; plen];
-            let gbuf = ctx.upload(&sentinel).unwrap();
-            let scratch = ctx.buffer::<f32>(layer.scratch_len(batch)).unwrap();
-
-            let mut rec = ctx.record().unwrap();
-            record_linear_forward(&mut rec, &layer, &pbuf, &xbuf, &ybuf, batch).unwrap();
-            let bufs = LinearBackward {
-                params: &pbuf,
-                x: &xbuf,
-                y: &ybuf,
-                dy: &dybuf,
-                dx: Some(&dxbuf),
-                grads: &gbuf,
-                scratch: &scratch,
-            };
-            record_linear_backward(&mut rec, &layer, &bufs, batch, false).unwrap();
-            rec.submit_wait().unwrap();
-
-            let w = &params[layer.w_off as usize..layer.w_off as usize + o * i];
-            let bias = &params[layer.b_off as usize..layer.b_off as usize + o];
-            let mut y = vec![0f32; b * o];
-            r::linear_forward(&x, w, bias, b, i, o, act, &mut y);
-            let gy = read(&ctx, &ybuf, b * o);
-            wy = wy.max(assert_close(&format!("{what} y"), &gy, &y, 1e-5));
-            // The twin's backward from the GPU's saved output, so act'(y) agrees exactly.
-            let (mut dx, mut dw, mut db) = (vec![0f32; b * i], vec![0f32; o * i], vec![0f32; o]);
-            r::linear_backward(
-                &x,
-                w,
-                &gy,
-                &dy,
-                b,
-                i,
-                o,
-                act,
-                Some(&mut dx),
-                &mut dw,
-                &mut db,
-            );
-            let gdx = read(&ctx, &dxbuf, b * i);
-            wdx = wdx.max(assert_close(&format!("{what} dx"), &gdx, &dx, 1e-5));
-            let g = gbuf.read(&ctx).unwrap();
-            let gw = &g[layer.w_off as usize..layer.w_off as usize + o * i];
-            let gb = &g[layer.b_off as usize..layer.b_off as usize + o];
-            wdw = wdw.max(assert_grads_close(&format!("{what} dW"), gw, &dw));
-            wdw = wdw.max(assert_grads_close(&format!("{what} db"), gb, &db));
-            // Everything outside the layer's ranges is untouched.
-            for (k, &v) in g.iter().enumerate() {
-                let inside = (layer.w_off as usize..layer.w_off as usize + o * i).contains(&k)
-                    || (layer.b_off as usize..layer.b_off as usize + o).contains(&k);
-                assert!(inside || v == 123.0, "{what}: grads[{k}] written");
-            }
-
-            // accumulate = true adds a second copy (dx and the weight gradients).
-            let mut rec = ctx.record().unwrap();
-            record_linear_backward(&mut rec, &layer, &bufs, batch, true).unwrap();
-            rec.submit_wait().unwrap();
-            let g2 = gbuf.read(&ctx).unwrap();
-            let dx2 = read(&ctx, &dxbuf, b * i);
-            for k in 0..plen {
-                let want = if g[k] == 123.0 { 123.0 } else { 2.0 * g[k] };
-                assert!(
-                    (g2[k] - want).abs() <= 1e-6 * (1.0 + want.abs()),
-                    "{what}: accumulate grads[{k}] {} vs {want}",
-                    g2[k]
+            // (y, dx, grads) of the first kernels, which every other must equal exactly.
+            let mut first: Option<(Vec<f32>, Vec<f32>, Vec<f32>)> = None;
+            for kernels in KERNELS {
+                let what = format!("B={batch} {inputs}→{outputs} {act:?} {kernels:?}");
+                // Weights at odd offsets inside a larger flat buffer.
+                let layer = Linear {
+                    inputs,
+                    outputs,
+                    act,
+                    w_off: 5,
+                    b_off,
+                    kernels,
+                };
+                if ctx.info().subgroup_size_range.0 < 8 && kernels == LinearKernels::Shuffle {
+                    eprintln!("{what}: subgroups under 8 lanes, shuffle kernels not run");
+                    continue;
+                }
+                assert_eq!(
+                    layer.kernels.resolve(ctx.info()),
+                    kernels,
+                    "{what}: other kernels"
                 );
-            }
-            for k in 0..b * i {
-                assert!((dx2[k] - 2.0 * gdx[k]).abs() <= 1e-6 * (1.0 + gdx[k].abs()));
+                let pbuf = ctx.upload(&params).unwrap();
+                let xbuf = ctx.upload(&x).unwrap();
+                // Buffers longer than the batch.
+                let ybuf = ctx.buffer::<f32>(b * o + 9).unwrap();
+                let dybuf = ctx.upload(&dy).unwrap();
+                let dxbuf = ctx.buffer::<f32>(b * i + 4).unwrap();
+                let sentinel = vec![123.0f32; plen];
+                let gbuf = ctx.upload(&sentinel).unwrap();
+                let scratch = ctx.buffer::<f32>(layer.scratch_len(batch)).unwrap();
+
+                let mut rec = ctx.record().unwrap();
+                record_linear_forward(&mut rec, &layer, &pbuf, &xbuf, &ybuf, batch).unwrap();
+                let bufs = LinearBackward {
+                    params: &pbuf,
+                    x: &xbuf,
+                    y: &ybuf,
+                    dy: &dybuf,
+                    dx: Some(&dxbuf),
+                    grads: &gbuf,
+                    scratch: &scratch,
+                };
+                record_linear_backward(&mut rec, &layer, &bufs, batch, false).unwrap();
+                rec.submit_wait().unwrap();
+
+                let w = &params[layer.w_off as usize..layer.w_off as usize + o * i];
+                let bias = &params[layer.b_off as usize..layer.b_off as usize + o];
+                let mut y = vec![0f32; b * o];
+                r::linear_forward(&x, w, bias, b, i, o, act, &mut y);
+                let gy = read(&ctx, &ybuf, b * o);
+                wy = wy.max(assert_close(&format!("{what} y"), &gy, &y, 1e-5));
+                // The twin's backward from the GPU's saved output, so act'(y) agrees exactly.
+                let (mut dx, mut dw, mut db) =
+                    (vec![0f32; b * i], vec![0f32; o * i], vec![0f32; o]);
+                r::linear_backward(
+                    &x,
+                    w,
+                    &gy,
+                    &dy,
+                    b,
+                    i,
+                    o,
+                    act,
+                    Some(&mut dx),
+                    &mut dw,
+                    &mut db,
+                );
+                let gdx = read(&ctx, &dxbuf, b * i);
+                wdx = wdx.max(assert_close(&format!("{what} dx"), &gdx, &dx, 1e-5));
+                let g = gbuf.read(&ctx).unwrap();
+                let gw = &g[layer.w_off as usize..layer.w_off as usize + o * i];
+                let gb = &g[layer.b_off as usize..layer.b_off as usize + o];
+                wdw = wdw.max(assert_grads_close(&format!("{what} dW"), gw, &dw));
+                wdw = wdw.max(assert_grads_close(&format!("{what} db"), gb, &db));
+                // Everything outside the layer's ranges is untouched.
+                for (k, &v) in g.iter().enumerate() {
+                    let inside = (layer.w_off as usize..layer.w_off as usize + o * i).contains(&k)
+                        || (layer.b_off as usize..layer.b_off as usize + o).contains(&k);
+                    assert!(inside || v == 123.0, "{what}: grads[{k}] written");
+                }
+
+                // accumulate = true adds a second copy (dx and the weight gradients).
+                let mut rec = ctx.record().unwrap();
+                record_linear_backward(&mut rec, &layer, &bufs, batch, true).unwrap();
+                rec.submit_wait().unwrap();
+                let g2 = gbuf.read(&ctx).unwrap();
+                let dx2 = read(&ctx, &dxbuf, b * i);
+                for k in 0..plen {
+                    let want = if g[k] == 123.0 { 123.0 } else { 2.0 * g[k] };
+                    assert!(
+                        (g2[k] - want).abs() <= 1e-6 * (1.0 + want.abs()),
+                        "{what}: accumulate grads[{k}] {} vs {want}",
+                        g2[k]
+                    );
+                }
+                for k in 0..b * i {
+                    assert!((dx2[k] - 2.0 * gdx[k]).abs() <= 1e-6 * (1.0 + gdx[k].abs()));
+                }
+                // Same sums in the same order per element: equal to the last bit (±0 aside).
+                let mine = (gy, gdx, g);
+                if let Some(f) = &first {
+                    for (name, a, z) in [
+                        ("y", &mine.0, &f.0),
+                        ("dx", &mine.1, &f.1),
+                        ("grads", &mine.2, &f.2),
+                    ] {
+                        for (k, (u, v)) in a.iter().zip(z.iter()).enumerate() {
+                            assert!(
+                                u == v,
+                                "{what}: {name}[{k}] {u:e} vs {v:e} of {:?}",
+                                KERNELS[0]
+                            );
+                        }
+                    }
+                } else {
+                    first = Some(mine);
+                }
             }
         }
     }
@@ -193,6 +231,7 @@ fn empty_batch_and_bad_sizes() {
         act: Activation::Relu,
         w_off: 0,
         b_off: 12,
+        kernels: LinearKernels::Auto,
     };
     let p = ctx.upload(&[0.5f32; 15]).unwrap();
     let g = ctx.upload(&[7.0f32; 15]).unwrap();

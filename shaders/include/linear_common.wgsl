@@ -49,3 +49,8 @@ fn activate_grad(y: f32, act: u32) -> f32 {
 // block index is workgroup_id.z, so the weight loads are the same for the whole
 // workgroup (scalar/broadcast loads) and each row element loaded is used BLK times.
 const BLK: u32 = 16u;
+
+// Outputs, inputs or gradient rows of one block in the shuffle kernels (`*_shuffle.wgsl`):
+// lane l % SB loads the block's l-th value and the block reads all SB by subgroupShuffle,
+// so those kernels need a subgroup of at least SB lanes.
+const SB: u32 = 8u;

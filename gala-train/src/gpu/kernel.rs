@@ -161,7 +161,8 @@ impl Context {
                 push_size,
                 name: super::shaders::ALL
                     .iter()
-                    .find(|(_, w)| w.as_ptr() == spirv.as_ptr())
+                    // By content: a `const` slice need not keep one address across uses.
+                    .find(|(_, w)| *w == spirv)
                     .map(|(stem, _)| format!("{stem}::{entry}"))
                     .unwrap_or_else(|| entry.to_string()),
             })

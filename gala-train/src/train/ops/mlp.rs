@@ -14,10 +14,10 @@ const WG: u32 = 64;
 /// Values one invocation computes (`BLK` in `shaders/include/linear_common.wgsl`).
 const BLK: u32 = 16;
 
-/// Workgroups for `n` invocations (2-D grid in x/y) times ⌈`width`/BLK⌉ blocks in z.
-fn blocked(n: u32, width: u32) -> [u32; 3] {
+/// Workgroups for `n` invocations (2-D grid in x/y) times ⌈`width`/`block`⌉ blocks in z.
+fn blocked(n: u32, width: u32, block: u32) -> [u32; 3] {
     let mut g = gpu::groups_for(n, WG);
-    g[2] = width.div_ceil(BLK);
+    g[2] = width.div_ceil(block);
     g
 }
 
@@ -45,6 +45,40 @@ impl Activation {
     }
 }
 
+/// Which kernels run a layer. Both compute the same sums in the same order per element
+/// (bit-identical results; `tests/train_ops.rs` checks each against the twin).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum LinearKernels {
+    /// [`LinearKernels::Shuffle`] on CPU devices whose subgroups have at least 8 lanes,
+    /// [`LinearKernels::Uniform`] elsewhere.
+    #[default]
+    Auto,
+    /// One invocation per row (or per chunk and output for `dW`) loading every weight at a
+    /// workgroup-uniform address (`linear_forward.wgsl`, `linear_backward_*.wgsl`): the
+    /// kernels as issue 9 found them, fast where uniform loads are scalar loads (GPUs).
+    Uniform,
+    /// Lane `l` loads the `l`-th of a block of 8 weights (or `dz`) and the block is read by
+    /// `subgroupShuffle` from uniform lanes (`*_shuffle.wgsl`): on lavapipe a uniform load
+    /// costs about a per-lane load, so this does ~8× fewer loads. Needs subgroups of ≥ 8.
+    Shuffle,
+}
+
+impl LinearKernels {
+    /// The concrete kernels for `info` (resolves [`LinearKernels::Auto`]; a `Shuffle`
+    /// request on a device with smaller subgroups falls back to `Uniform`).
+    pub fn resolve(self, info: &gpu::DeviceInfo) -> LinearKernels {
+        let shuffle_ok = info.subgroup_size_range.0 >= SHUFFLE_BLOCK;
+        match self {
+            LinearKernels::Auto if info.is_cpu() && shuffle_ok => LinearKernels::Shuffle,
+            LinearKernels::Shuffle if shuffle_ok => LinearKernels::Shuffle,
+            _ => LinearKernels::Uniform,
+        }
+    }
+}
+
+/// Values one shuffle block holds (`SB` in `shaders/include/linear_common.wgsl`).
+const SHUFFLE_BLOCK: u32 = 8;
+
 /// One fused layer `y = act(x·Wᵀ + b)`, its weights in a flat parameter buffer:
 /// `W [outputs][inputs]` at float offset `w_off`, `b [outputs]` at `b_off`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -59,6 +93,8 @@ pub struct Linear {
     pub w_off: u32,
     /// Offset of `b` in the flat parameter/gradient buffers, floats.
     pub b_off: u32,
+    /// Which kernels record it.
+    pub kernels: LinearKernels,
 }
 
 /// Push constants of the linear kernels (`Params` in `shaders/include/linear_common.wgsl`).
@@ -167,14 +203,16 @@ pub fn record_linear_forward<'a>(
     if batch == 0 {
         return Ok(());
     }
-    let k = rec
-        .ctx()
-        .kernel::<LinearParams>(gpu::shaders::LINEAR_FORWARD, "main", 3)?;
+    let (spirv, block) = match layer.kernels.resolve(rec.ctx().info()) {
+        LinearKernels::Shuffle => (gpu::shaders::LINEAR_FORWARD_SHUFFLE, SHUFFLE_BLOCK),
+        _ => (gpu::shaders::LINEAR_FORWARD, BLK),
+    };
+    let k = rec.ctx().kernel::<LinearParams>(spirv, "main", 3)?;
     rec.dispatch(
         &k,
         &[params.bind(), x.bind(), y.bind()],
         &p,
-        blocked(batch, layer.outputs),
+        blocked(batch, layer.outputs, block),
     )
 }
 
@@ -236,7 +274,7 @@ pub fn record_linear_backward<'a>(
         return Ok(());
     }
     let ctx = rec.ctx();
-    let wk = ctx.kernel::<LinearParams>(gpu::shaders::LINEAR_BACKWARD_WEIGHT, "partials", 5)?;
+    let kernels = layer.kernels.resolve(ctx.info());
     let rk = ctx.kernel::<LinearParams>(gpu::shaders::LINEAR_BACKWARD_WEIGHT, "reduce", 5)?;
     let wbind = [
         bufs.x.bind(),
@@ -247,22 +285,33 @@ pub fn record_linear_backward<'a>(
     ];
     let elems = layer.param_count() as u32;
     // chunks·elems ≤ scratch.len() (checked) fits u32 on any bindable buffer.
-    rec.dispatch(
-        &wk,
-        &wbind,
-        &p,
-        // Blocks of input columns; the bias column is the last block's (see the shader).
-        blocked(p.chunks * layer.outputs, layer.inputs.max(1)),
-    )?;
-    rec.dispatch(&rk, &wbind, &p, gpu::groups_for(elems, WG))?;
-    if let (Some(dx), true) = (bufs.dx, batch > 0) {
-        let ik = ctx.kernel::<LinearParams>(gpu::shaders::LINEAR_BACKWARD_INPUT, "main", 4)?;
-        rec.dispatch(
-            &ik,
-            &[bufs.params.bind(), bufs.y.bind(), bufs.dy.bind(), dx.bind()],
-            &p,
-            blocked(batch, layer.inputs),
+    if kernels == LinearKernels::Shuffle {
+        let wk = ctx.kernel::<LinearParams>(
+            gpu::shaders::LINEAR_BACKWARD_WEIGHT_SHUFFLE,
+            "partials",
+            4,
         )?;
+        // x: groups of SHUFFLE_BLOCK lanes per chunk; y: column blocks (bias included);
+        // z: output blocks.
+        let groups = [
+            (p.chunks * SHUFFLE_BLOCK).div_ceil(WG),
+            (layer.inputs + 1).div_ceil(SHUFFLE_BLOCK),
+            layer.outputs.div_ceil(SHUFFLE_BLOCK),
+        ];
+        rec.dispatch(&wk, &wbind[..4], &p, groups)?;
+    } else {
+        let wk = ctx.kernel::<LinearParams>(gpu::shaders::LINEAR_BACKWARD_WEIGHT, "partials", 5)?;
+        rec.dispatch(
+            &wk,
+            &wbind,
+            &p,
+            // Blocks of input columns; the bias column is the last block's (see the shader).
+            blocked(p.chunks * layer.outputs, layer.inputs.max(1), BLK),
+        )?;
+    }
+    rec.dispatch(&rk, &wbind, &p, gpu::groups_for(elems, WG))?;
+    if batch > 0 {
+        record_linear_backward_input(rec, layer, bufs, batch, accumulate)?;
     }
     Ok(())
 }
@@ -309,6 +358,7 @@ impl Mlp {
                 act,
                 w_off: w_off as u32,
                 b_off: b_off as u32,
+                kernels: LinearKernels::Auto,
             });
         }
         Ok(Mlp { layers, offset })
@@ -317,6 +367,13 @@ impl Mlp {
     /// The layers, first to last.
     pub fn layers(&self) -> &[Linear] {
         &self.layers
+    }
+
+    /// Records every layer with `kernels` (default [`LinearKernels::Auto`]).
+    pub fn set_kernels(&mut self, kernels: LinearKernels) {
+        for l in &mut self.layers {
+            l.kernels = kernels;
+        }
     }
 
     /// First float of this MLP's parameters in the flat buffer.
@@ -463,14 +520,16 @@ fn record_linear_backward_input<'a>(
     if batch == 0 {
         return Ok(());
     }
-    let k = rec
-        .ctx()
-        .kernel::<LinearParams>(gpu::shaders::LINEAR_BACKWARD_INPUT, "main", 4)?;
+    let (spirv, block) = match layer.kernels.resolve(rec.ctx().info()) {
+        LinearKernels::Shuffle => (gpu::shaders::LINEAR_BACKWARD_INPUT_SHUFFLE, SHUFFLE_BLOCK),
+        _ => (gpu::shaders::LINEAR_BACKWARD_INPUT, BLK),
+    };
+    let k = rec.ctx().kernel::<LinearParams>(spirv, "main", 4)?;
     rec.dispatch(
         &k,
         &[bufs.params.bind(), bufs.y.bind(), bufs.dy.bind(), dx.bind()],
         &p,
-        blocked(batch, layer.inputs),
+        blocked(batch, layer.inputs, block),
     )
 }
 

@@ -50,7 +50,7 @@ pub mod schedule;
 
 pub use adam::{record_gather_rows, AdamConfig, AdamState};
 pub use mlp::{
-    record_linear_backward, record_linear_forward, Activation, Linear, LinearBackward, Mlp,
-    MlpWorkspace,
+    record_linear_backward, record_linear_forward, Activation, Linear, LinearBackward,
+    LinearKernels, Mlp, MlpWorkspace,
 };
 pub use schedule::expon_lr;

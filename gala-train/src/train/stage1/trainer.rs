@@ -21,7 +21,9 @@ use crate::rng::Rng;
 use crate::train::instance::instance_image_grad;
 use crate::train::loss::{read_terms, PhotometricLoss, TERMS_LEN};
 use crate::train::ops::adam::record_gather_rows;
-use crate::train::ops::{expon_lr, Activation, AdamConfig, AdamState, Mlp, MlpWorkspace};
+use crate::train::ops::{
+    expon_lr, Activation, AdamConfig, AdamState, LinearKernels, Mlp, MlpWorkspace,
+};
 use crate::{Camera, Error, Result};
 
 /// One training view as the trainer reads it.
@@ -101,6 +103,17 @@ impl Decoders {
             color,
             ins,
         })
+    }
+    /// Records all four with `kernels`.
+    pub fn set_kernels(&mut self, kernels: LinearKernels) {
+        for m in [
+            &mut self.opacity,
+            &mut self.cov,
+            &mut self.color,
+            &mut self.ins,
+        ] {
+            m.set_kernels(kernels);
+        }
     }
     /// Floats of all four.
     pub fn param_count(&self) -> usize {
@@ -381,9 +394,10 @@ impl Stage1Trainer {
     }
 
     /// Picks the step path (the default comes from [`StepVariant::from_env`]). The baseline
-    /// also takes the rasterizer's kernels as issue 9 found them: per-pixel compositing
-    /// forward and backward and the radix sort of all intersections; the default takes the
-    /// device's (`RasterVariant::for_device` / `backward_for`, `BinVariant::for_device`).
+    /// also takes the kernels as issue 9 found them: per-pixel compositing forward and
+    /// backward, the radix sort of all intersections and the decoders' uniform-load linear
+    /// kernels; the default takes the device's (`RasterVariant::for_device` /
+    /// `backward_for`, `BinVariant::for_device`, `LinearKernels::Auto`).
     pub fn set_step_variant(&mut self, v: StepVariant) {
         use crate::raster::{depth_bin::BinVariant, forward::RasterVariant};
         self.variant = v;
@@ -392,11 +406,13 @@ impl Stage1Trainer {
             StepVariant::Fast => {
                 self.raster.reset_raster_variants();
                 self.raster.set_bin_variant(BinVariant::for_device(&info));
+                self.decoders.set_kernels(LinearKernels::Auto);
             }
             StepVariant::Baseline => {
                 let p = RasterVariant::PerPixel;
                 self.raster.set_raster_variants(p, p);
                 self.raster.set_bin_variant(BinVariant::RadixAll);
+                self.decoders.set_kernels(LinearKernels::Uniform);
             }
         }
     }

@@ -43,8 +43,8 @@ use super::Stage2View;
 use crate::gpu::{self, Buffer, Context, Recorder};
 use crate::train::head::HeadLayout;
 use crate::train::ops::{
-    record_linear_backward, Activation, AdamConfig, AdamState, Linear, LinearBackward, Mlp,
-    MlpWorkspace,
+    record_linear_backward, Activation, AdamConfig, AdamState, Linear, LinearBackward,
+    LinearKernels, Mlp, MlpWorkspace,
 };
 use crate::{Error, Result};
 
@@ -217,6 +217,7 @@ fn q_linear(l: &HeadLayout) -> Linear {
         act: Activation::Identity,
         w_off: l.w_q.start as u32,
         b_off: l.b_q.start as u32,
+        kernels: LinearKernels::Auto,
     }
 }
 
@@ -232,6 +233,7 @@ fn code_linear(l: &HeadLayout, t: u32) -> Linear {
         act: Activation::Identity,
         w_off: at,
         b_off: at + n * d,
+        kernels: LinearKernels::Auto,
     }
 }
 
