@@ -378,12 +378,21 @@ fn compare_raster_variants(
     if !variants.contains(&default) {
         variants.push(default);
     }
+    // The default once more without the reach skip (WALK_ALL_SPLATS), last in the list.
+    let n_plain = variants.len();
+    variants.push(default);
     let bg = [0.0f32; 3];
     // Per variant: forward, backward, projection backward, wall samples.
     let mut samples = vec![[vec![], vec![], vec![], vec![], vec![]]; variants.len()];
     for round in 0..=iters {
-        for (v, out) in variants.iter().zip(samples.iter_mut()) {
+        for (k, (v, out)) in variants.iter().zip(samples.iter_mut()).enumerate() {
             r.set_raster_variants(v.0, v.1);
+            let all = if k == n_plain {
+                super::forward::WALK_ALL_SPLATS
+            } else {
+                0
+            };
+            r.set_compose_flags(all, all)?;
             let (t, cpu) = (Instant::now(), process_cpu_ms());
             let st = r.forward(scene, cam, bg)?;
             std::hint::black_box(r.backward(scene, og, detach)?);
@@ -405,11 +414,18 @@ fn compare_raster_variants(
         }
     }
     r.reset_raster_variants();
+    r.set_compose_flags(0, 0)?;
     Ok(variants
         .iter()
         .zip(samples)
-        .map(|(v, [f, b, p, w, c])| VariantTiming {
-            variant: format!("{}/{}", v.0.name(), v.1.name()),
+        .enumerate()
+        .map(|(k, (v, [f, b, p, w, c]))| VariantTiming {
+            variant: format!(
+                "{}/{}{}",
+                v.0.name(),
+                v.1.name(),
+                if k == n_plain { " walk-all" } else { "" }
+            ),
             forward_ms: median(f),
             backward_ms: median(b),
             project_backward_ms: median(p),
@@ -460,7 +476,7 @@ fn print_row(r: &BenchRow) {
     for v in &r.raster_variants {
         let b = base.unwrap_or(v);
         println!(
-            "  compositing {:>11}: fwd {:>7.1} ms ({:.2}x) bwd {:>7.1} ms ({:.2}x) \
+            "  compositing {:>20}: fwd {:>7.1} ms ({:.2}x) bwd {:>7.1} ms ({:.2}x) \
              proj-bwd {:>5.1} ms | fwd+bwd wall {:>7.1} ms ({:.2}x) cpu {:>7.1} ms ({:.2}x) | \
              medians, interleaved",
             v.variant,

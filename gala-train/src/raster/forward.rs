@@ -142,6 +142,12 @@ pub const DETACH_FEATURE_GEOMETRY: u32 = 1 << 16;
 /// loss. The per-pixel kernels ignore it and composite features anyway.
 pub const SKIP_FEATURES: u32 = 1 << 22;
 
+/// `flags` bit of [`RasterParams`] (stacked kernels, forward and backward): evaluate every
+/// splat of a tile at every pixel instead of skipping those whose reach misses the
+/// subgroup's block (`shaders/include/splat_reach.wgsl`). Same result; the benchmark's
+/// reference for what the skip saves.
+pub const WALK_ALL_SPLATS: u32 = 1 << 23;
+
 impl RasterParams {
     /// Checks the channel counts.
     pub fn validate(&self) -> Result<()> {

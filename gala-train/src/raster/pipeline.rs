@@ -444,8 +444,9 @@ impl GpuRasterizer {
     /// [`forward::SKIP_FEATURES`] (forward) and [`backward::FULL_FEATURE_PASS`] (backward);
     /// other bits are refused.
     pub fn set_compose_flags(&mut self, forward_flags: u32, backward_flags: u32) -> Result<()> {
-        if forward_flags & !forward::SKIP_FEATURES != 0
-            || backward_flags & !backward::FULL_FEATURE_PASS != 0
+        let all = forward::WALK_ALL_SPLATS;
+        if forward_flags & !(forward::SKIP_FEATURES | all) != 0
+            || backward_flags & !(backward::FULL_FEATURE_PASS | all) != 0
         {
             return Err(Error::invalid("unknown compositing flags"));
         }
