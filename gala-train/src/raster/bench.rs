@@ -75,9 +75,10 @@ pub struct BenchRow {
     /// Best forward + backward with the baseline binning ([`BinVariant::RadixAll`]) in
     /// the same run, ms.
     pub gpu_fwd_bwd_baseline_best_ms: f64,
-    /// Per pair of compositing-kernel variants (the baseline [`RasterVariant::PerPixel`]
-    /// first, the device's default last), measured interleaved in the same run (empty
-    /// unless the backward is measured).
+    /// Per pair of compositing-kernel variants (the baseline first: [`RasterVariant::PerPixel`]
+    /// with [`BinVariant::RadixAll`], the rasterizer as issue 9 found it; then the stacked
+    /// variants and the device's default, and last the default without the reach skip),
+    /// measured interleaved in the same run (empty unless the backward is measured).
     pub raster_variants: Vec<VariantTiming>,
 }
 
@@ -92,7 +93,8 @@ pub struct VariantTiming {
     pub backward_ms: f64,
     /// Projection backward, ms (timestamps; the same kernel for every variant).
     pub project_backward_ms: f64,
-    /// Forward + backward wall time (with uploads and readback), ms.
+    /// Forward + backward wall time (gradient upload included, gradients left on the
+    /// device as a trainer keeps them), ms.
     pub fwd_bwd_ms: f64,
     /// Forward + backward process CPU time (all threads, lavapipe's included), ms: on a
     /// CPU device the work itself, steadier than wall time when other jobs share the cores.
@@ -393,9 +395,18 @@ fn compare_raster_variants(
                 0
             };
             r.set_compose_flags(all, all)?;
+            // The first row is the rasterizer as issue 9 found it: per-pixel compositing
+            // and the radix sort of all intersections.
+            r.set_bin_variant(if k == 0 {
+                BinVariant::RadixAll
+            } else {
+                BinVariant::for_device(r.ctx().info())
+            });
             let (t, cpu) = (Instant::now(), process_cpu_ms());
+            // Gradients stay on the device, as a trainer keeps them (the main row's
+            // fwd+bwd reads them back for the comparison with the twin).
             let st = r.forward(scene, cam, bg)?;
-            std::hint::black_box(r.backward(scene, og, detach)?);
+            r.backward_on_device(scene, og, detach)?;
             let wall = t.elapsed().as_secs_f64() * 1e3;
             let cpu = process_cpu_ms() - cpu;
             if round == 0 {
@@ -415,17 +426,17 @@ fn compare_raster_variants(
     }
     r.reset_raster_variants();
     r.set_compose_flags(0, 0)?;
+    r.set_bin_variant(BinVariant::for_device(r.ctx().info()));
     Ok(variants
         .iter()
         .zip(samples)
         .enumerate()
         .map(|(k, (v, [f, b, p, w, c]))| VariantTiming {
-            variant: format!(
-                "{}/{}{}",
-                v.0.name(),
-                v.1.name(),
-                if k == n_plain { " walk-all" } else { "" }
-            ),
+            variant: match k {
+                0 => format!("{}/{} radix-all", v.0.name(), v.1.name()),
+                k if k == n_plain => format!("{}/{} walk-all", v.0.name(), v.1.name()),
+                _ => format!("{}/{}", v.0.name(), v.1.name()),
+            },
             forward_ms: median(f),
             backward_ms: median(b),
             project_backward_ms: median(p),
@@ -476,7 +487,7 @@ fn print_row(r: &BenchRow) {
     for v in &r.raster_variants {
         let b = base.unwrap_or(v);
         println!(
-            "  compositing {:>20}: fwd {:>7.1} ms ({:.2}x) bwd {:>7.1} ms ({:.2}x) \
+            "  compositing {:>22}: fwd {:>7.1} ms ({:.2}x) bwd {:>7.1} ms ({:.2}x) \
              proj-bwd {:>5.1} ms | fwd+bwd wall {:>7.1} ms ({:.2}x) cpu {:>7.1} ms ({:.2}x) | \
              medians, interleaved",
             v.variant,
