@@ -222,7 +222,7 @@ fn depth_first_binning_matches_sorted_twin() {
     let (w, h) = (333u32, 250u32);
     let tiles = (w.div_ceil(16), h.div_ceil(16));
     let mut r = Rng(23);
-    for n in [1usize, 77, 5_001] {
+    for n in [1usize, 77, 5_001, 40_000] {
         let mut means = vec![];
         let mut radii = vec![];
         let mut depths = vec![];
@@ -240,16 +240,23 @@ fn depth_first_binning_matches_sorted_twin() {
             means.push([x, y]);
             radii.push(rad);
             // Few distinct depths: many ties, which must keep Gaussian order.
-            depths.push(0.1 + (r.next_u32() % 300) as f32 * 0.01);
+            // and every fifth spread over 1e-3..1e3, so every digit of the key varies.
+            depths.push(if i % 5 == 2 {
+                1e-3 * 10f32.powf((r.next_u32() % 6000) as f32 * 1e-3)
+            } else {
+                0.1 + (r.next_u32() % 300) as f32 * 0.01
+            });
         }
         let (_, hi, lo, ids) = sort::bin_cpu(&means, &radii, &depths, tiles);
         let (s_hi, _, s_ids) = sort::sort_pairs_cpu(&hi, &lo, &ids);
         let want_ranges = sort::tile_ranges_cpu(&s_hi, (tiles.0 * tiles.1) as usize);
         for run in [None, Some(1), Some(32), Some(1000)] {
-            let (got_ids, got_ranges) =
-                depth_bin_gpu(&ctx, &means, &radii, &depths, tiles, run).unwrap();
-            assert_eq!(got_ids, s_ids, "n {n} run {run:?}");
-            assert_eq!(got_ranges, want_ranges, "n {n} run {run:?}");
+            for sort in VARIANTS.map(Some) {
+                let (got_ids, got_ranges) =
+                    depth_bin_gpu(&ctx, &means, &radii, &depths, tiles, run, sort).unwrap();
+                assert_eq!(got_ids, s_ids, "n {n} run {run:?} {sort:?}");
+                assert_eq!(got_ranges, want_ranges, "n {n} run {run:?} {sort:?}");
+            }
         }
     }
     gpu::assert_clean(&ctx);

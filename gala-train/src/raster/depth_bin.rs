@@ -6,7 +6,8 @@
 //!
 //! Steps (all deterministic, no atomics, no shared memory — lavapipe-first, DESIGN §7):
 //! 1. `bin_depth_keys`: key = f32 bits of the depth (culled: `0xffffffff`), value = index.
-//! 2. the depth sort: 8 passes of `sort_count` + scan + `sort_scatter_kv` (4-bit digits).
+//! 2. the depth sort: 32 / b passes of `sort_count` + scan + `sort_scatter_kv` with b-bit
+//!    digits ([`depth_sort_variant`]: 8 on lavapipe, 4 elsewhere).
 //! 3. `bin_tile_count`: the sorted Gaussians in chunks of `run`; thread `r` counts its
 //!    chunk's intersections per tile into `hist[tile · chunks + r]`; one exclusive scan.
 //! 4. `bin_tile_emit`: the same walk writes each id at its slot (bumping it): within a tile
@@ -15,16 +16,36 @@
 //! 5. `bin_tile_ranges`: per-tile `[start, end)` read off the histogram (no ranges pass
 //!    over the intersections, no tile keys stored).
 //!
-//! Work: 8 passes over N keys plus two walks over the intersections, against 11 passes
+//! Work: 4 or 8 passes over N keys plus two walks over the intersections, against 11 passes
 //! over all intersections (at 320×240) for the baseline; memory: 1 word per intersection
 //! plus `tiles · chunks` words, against 6.
 
-use super::sort::{Scan, SplatRefs};
+use super::sort::{Scan, SortVariant, SplatRefs};
 use crate::gpu::{self, Buffer, Context, Recorder};
 use crate::Result;
 
-/// Keys per thread of the depth sort (`RUN` of `sort_count`, 4-bit digits).
-const DEPTH_RUN: u32 = 64;
+/// Digit width of the depth sort on `info`; `GALA_SORT_VARIANT=4|8` overrides. On
+/// lavapipe 8-bit digits (4 passes instead of 8) sort the keys and indices faster at every
+/// size measured (`GALA_GPU_TRACE=1 bench raster`, depth sort medians: 100k Gaussians
+/// 10.8 vs 12.5–15.6 ms under load, 1M 78 vs 128 ms; docs/gpu.md); GPUs keep 4 bits
+/// (unmeasured).
+pub fn depth_sort_variant(info: &gpu::DeviceInfo) -> SortVariant {
+    match std::env::var("GALA_SORT_VARIANT").as_deref() {
+        Ok("8") => SortVariant::Digit8,
+        Ok("4") => SortVariant::Digit4,
+        _ if info.is_cpu() => SortVariant::Digit8,
+        _ => SortVariant::Digit4,
+    }
+}
+
+/// Words of the depth sort's digit histogram for `n` keys (room for either digit width).
+fn depth_hist_len(n: u32) -> u32 {
+    [SortVariant::Digit4, SortVariant::Digit8]
+        .iter()
+        .map(|v| (1u32 << v.bits()) * n.div_ceil(v.run()))
+        .max()
+        .unwrap_or(1)
+}
 
 /// How the pipeline bins and sorts intersections; both give identical lists.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -101,6 +122,7 @@ pub struct DepthBinner {
     n_cap: u32,
     hist_cap: u32,
     run: Option<u32>,
+    sort: Option<SortVariant>,
 }
 
 impl DepthBinner {
@@ -108,7 +130,7 @@ impl DepthBinner {
     pub fn new(ctx: &Context, n_cap: u32, hist_cap: u32) -> Result<DepthBinner> {
         let n_cap = n_cap.max(1);
         let hist_cap = hist_cap.max(1);
-        let dh = 16 * n_cap.div_ceil(DEPTH_RUN);
+        let dh = depth_hist_len(n_cap);
         Ok(DepthBinner {
             keys: ctx.buffer_uninit(n_cap as usize)?,
             order: ctx.buffer_uninit(n_cap as usize)?,
@@ -120,7 +142,14 @@ impl DepthBinner {
             n_cap,
             hist_cap,
             run: None,
+            sort: None,
         })
+    }
+
+    /// Fixes the depth sort's digit width (tests: both must give the same lists).
+    pub fn with_sort_variant(mut self, v: SortVariant) -> DepthBinner {
+        self.sort = Some(v);
+        self
     }
 
     /// Fixes the chunk length of the tile pass (tests: results must not depend on it).
@@ -222,17 +251,20 @@ impl DepthBinner {
         )
     }
 
-    /// Stable sort of `keys[0..n]` with `order` as values (8 passes of 4 bits: an even
-    /// count, so the result ends in `keys`/`order`).
+    /// Stable sort of `keys[0..n]` with `order` as values (32 / b passes of b-bit digits,
+    /// b = 4 or 8: an even count, so the result ends in `keys`/`order`).
     fn record_depth_sort<'a>(&'a self, rec: &mut Recorder<'a>, n: u32) -> Result<()> {
         let ctx = rec.ctx();
-        let count = ctx.kernel::<SortParams>(gpu::shaders::SORT_COUNT, "main", 3)?;
-        let scatter = ctx.kernel::<SortParams>(gpu::shaders::SORT_SCATTER_KV, "main", 5)?;
-        let runs = n.div_ceil(DEPTH_RUN);
+        let v = self.sort.unwrap_or_else(|| depth_sort_variant(ctx.info()));
+        let (count_spv, scatter_spv) = v.kv_shaders();
+        let count = ctx.kernel::<SortParams>(count_spv, "main", 3)?;
+        let scatter = ctx.kernel::<SortParams>(scatter_spv, "main", 5)?;
+        let (bits, bins) = (v.bits(), 1u32 << v.bits());
+        let runs = n.div_ceil(v.run());
         let groups = gpu::groups_for(runs, 64);
         let primary = [&self.keys, &self.order];
         let temp = [&self.tmp_keys, &self.tmp_order];
-        for pass in 0..8u32 {
+        for pass in 0..32 / bits {
             let (src, dst) = if pass % 2 == 0 {
                 (primary, temp)
             } else {
@@ -241,7 +273,7 @@ impl DepthBinner {
             let p = SortParams {
                 n,
                 runs,
-                shift: 4 * pass,
+                shift: bits * pass,
                 use_hi: 0,
             };
             rec.dispatch(
@@ -250,7 +282,7 @@ impl DepthBinner {
                 &p,
                 groups,
             )?;
-            self.scan.record(rec, &self.depth_hist, 16 * runs)?;
+            self.scan.record(rec, &self.depth_hist, bins * runs)?;
             rec.dispatch(
                 &scatter,
                 &[
@@ -269,7 +301,8 @@ impl DepthBinner {
 }
 
 /// Binning on the GPU in one submission (for tests): returns `(ids, ranges)` of the first
-/// `n` splats with [`BinVariant::DepthFirst`] (`run`: chunk length, default chosen).
+/// `n` splats with [`BinVariant::DepthFirst`] (`run`: chunk length, `sort`: the depth
+/// sort's digit width; `None`: the defaults).
 pub fn depth_bin_gpu(
     ctx: &Context,
     means2d: &[[f32; 2]],
@@ -277,6 +310,7 @@ pub fn depth_bin_gpu(
     depths: &[f32],
     tiles: (u32, u32),
     run: Option<u32>,
+    sort: Option<SortVariant>,
 ) -> Result<(Vec<u32>, Vec<[u32; 2]>)> {
     let n = means2d.len() as u32;
     let (m, r, d) = (
@@ -294,6 +328,9 @@ pub fn depth_bin_gpu(
     let mut binner = DepthBinner::new(ctx, n, hl)?;
     if let Some(r) = run {
         binner = binner.with_run(r);
+    }
+    if let Some(v) = sort {
+        binner = binner.with_sort_variant(v);
     }
     let ids = ctx.buffer::<u32>(total.max(1) as usize)?;
     let ranges = ctx.buffer::<[u32; 2]>(n_tiles.max(1) as usize)?;

@@ -169,13 +169,15 @@ impl SortVariant {
             _ => SortVariant::Digit4,
         }
     }
-    fn bits(self) -> u32 {
+    /// Bits per digit.
+    pub fn bits(self) -> u32 {
         match self {
             SortVariant::Digit4 => 4,
             SortVariant::Digit8 => 8,
         }
     }
-    fn run(self) -> u32 {
+    /// Keys per thread.
+    pub fn run(self) -> u32 {
         match self {
             SortVariant::Digit4 => RUN,
             SortVariant::Digit8 => 256,
@@ -185,6 +187,13 @@ impl SortVariant {
         match self {
             SortVariant::Digit4 => (gpu::shaders::SORT_COUNT, gpu::shaders::SORT_SCATTER),
             SortVariant::Digit8 => (gpu::shaders::SORT_COUNT8, gpu::shaders::SORT_SCATTER8),
+        }
+    }
+    /// `(count, scatter)` of the one-word key–value sort (`sort_scatter_kv*`).
+    pub(crate) fn kv_shaders(self) -> (&'static [u32], &'static [u32]) {
+        match self {
+            SortVariant::Digit4 => (gpu::shaders::SORT_COUNT, gpu::shaders::SORT_SCATTER_KV),
+            SortVariant::Digit8 => (gpu::shaders::SORT_COUNT8, gpu::shaders::SORT_SCATTER_KV8),
         }
     }
 }
