@@ -27,10 +27,11 @@ pub struct MlpTiming {
 }
 
 /// Times forward + backward of an MLP `dims` (ReLU hidden layers, identity output) over
-/// `batch` random rows, `iters` times each (best kept), on `ctx` with the device's default
-/// kernels and with [`LinearKernels::Uniform`] (the baseline, interleaved in the same run)
-/// and on the f32 twin; prints one line per kernel family with the ratios. Returns
-/// `[baseline, default]`.
+/// `batch` random rows, `iters` times each (best kept), on `ctx` with
+/// [`LinearKernels::Uniform`] (the baseline) and [`LinearKernels::Shuffle`] (where the
+/// device's subgroups allow it, else Uniform again), interleaved in the same run, and on
+/// the f32 twin; prints one line per kernel family with the ratios (the device's default,
+/// [`LinearKernels::Auto`], is one of the two). Returns `[uniform, shuffle]`.
 pub fn bench_mlp(ctx: &Context, dims: &[u32], batch: u32, iters: u32) -> Result<[MlpTiming; 2]> {
     let mut acts = vec![Activation::Relu; dims.len().saturating_sub(1)];
     if let Some(a) = acts.last_mut() {
@@ -38,6 +39,7 @@ pub fn bench_mlp(ctx: &Context, dims: &[u32], batch: u32, iters: u32) -> Result<
     }
     let mut mlps = [Mlp::new(dims, &acts, 0)?, Mlp::new(dims, &acts, 0)?];
     mlps[0].set_kernels(LinearKernels::Uniform);
+    mlps[1].set_kernels(LinearKernels::Shuffle);
     let mlp = &mlps[1];
     let mut params = vec![0f32; mlp.param_count()];
     mlp.init(&mut params, 7)?;
