@@ -17,12 +17,9 @@ struct Params {
 var<immediate> pc: Params;
 
 @group(0) @binding(0) var<storage, read> order: array<u32>;
-@group(0) @binding(1) var<storage, read> means2d: array<vec2<f32>>;
-@group(0) @binding(2) var<storage, read> radii: array<vec2<i32>>;
-@group(0) @binding(3) var<storage, read_write> hist: array<u32>;
-@group(0) @binding(4) var<storage, read_write> ids: array<u32>;
-
-#include "tile_rect.wgsl"
+@group(0) @binding(1) var<storage, read> rects: array<vec2<u32>>;  // from bin_tile_count
+@group(0) @binding(2) var<storage, read_write> hist: array<u32>;
+@group(0) @binding(3) var<storage, read_write> ids: array<u32>;
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -34,7 +31,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let end = min(start + pc.run, pc.n);
     for (var s = start; s < end; s++) {
         let g = order[s];
-        let t = tile_rect(means2d[g], radii[g]);
+        let rp = rects[s];
+        let t = vec4<u32>(rp.x & 0xffffu, rp.x >> 16u, rp.y & 0xffffu, rp.y >> 16u);
         for (var ty = t.z; ty < t.w; ty++) {
             for (var tx = t.x; tx < t.y; tx++) {
                 let at = (ty * pc.tiles_x + tx) * pc.chunks + r;

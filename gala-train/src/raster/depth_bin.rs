@@ -116,6 +116,7 @@ pub struct DepthBinner {
     order: Buffer<u32>,
     tmp_keys: Buffer<u32>,
     tmp_order: Buffer<u32>,
+    rects: Buffer<[u32; 2]>,
     depth_hist: Buffer<u32>,
     hist: Buffer<u32>,
     scan: Scan,
@@ -136,6 +137,7 @@ impl DepthBinner {
             order: ctx.buffer_uninit(n_cap as usize)?,
             tmp_keys: ctx.buffer_uninit(n_cap as usize)?,
             tmp_order: ctx.buffer_uninit(n_cap as usize)?,
+            rects: ctx.buffer_uninit(n_cap as usize)?,
             depth_hist: ctx.buffer_uninit(dh as usize)?,
             hist: ctx.buffer_uninit(hist_cap as usize)?,
             scan: Scan::new(ctx, dh.max(hist_cap))?,
@@ -166,6 +168,7 @@ impl DepthBinner {
     /// Device bytes of scratch.
     pub fn device_bytes(&self) -> u64 {
         self.keys.device_bytes() * 4
+            + self.rects.device_bytes()
             + self.depth_hist.device_bytes()
             + self.hist.device_bytes()
             + self.scan.device_bytes()
@@ -189,6 +192,12 @@ impl DepthBinner {
         let run = self.run.unwrap_or_else(|| chunk_run(n, n_tiles, total));
         let chunks = n.max(1).div_ceil(run);
         let hl = chunks * n_tiles;
+        // Tile rectangles are packed as 16-bit coordinates (`bin_tile_count`).
+        if tiles.0 >= 1 << 16 || tiles.1 >= 1 << 16 {
+            return Err(crate::Error::invalid(
+                "depth binning: over 65535 tiles per side",
+            ));
+        }
         if !self.fits(n, hl) || ids.len() < total as usize || ranges.len() < n_tiles as usize {
             return Err(crate::Error::Gpu(format!(
                 "depth binning of {n} splats / {hl} histogram words exceeds its scratch \
@@ -226,21 +235,26 @@ impl DepthBinner {
             rec.timestamp("bin.depth_sorted");
         }
         rec.fill(&self.hist, 0);
-        let count = ctx.kernel::<BinParams>(gpu::shaders::BIN_TILE_COUNT, "main", 4)?;
-        let emit = ctx.kernel::<BinParams>(gpu::shaders::BIN_TILE_EMIT, "main", 5)?;
+        let count = ctx.kernel::<BinParams>(gpu::shaders::BIN_TILE_COUNT, "main", 5)?;
+        let emit = ctx.kernel::<BinParams>(gpu::shaders::BIN_TILE_EMIT, "main", 4)?;
         let rk = ctx.kernel::<BinParams>(gpu::shaders::BIN_TILE_RANGES, "main", 2)?;
         let walk = [
             self.order.bind(),
             splats.means2d.bind(),
             splats.radii.bind(),
             self.hist.bind(),
+            self.rects.bind(),
         ];
         rec.dispatch(&count, &walk, &p, gpu::groups_for(chunks, 64))?;
         rec.timestamp("bin.counted");
         self.scan.record(rec, &self.hist, hl)?;
         rec.timestamp("bin.scanned");
-        let mut walk_emit = walk.to_vec();
-        walk_emit.push(ids.bind());
+        let walk_emit = [
+            self.order.bind(),
+            self.rects.bind(),
+            self.hist.bind(),
+            ids.bind(),
+        ];
         rec.dispatch(&emit, &walk_emit, &p, gpu::groups_for(chunks, 64))?;
         rec.timestamp("bin.emitted");
         rec.dispatch(
