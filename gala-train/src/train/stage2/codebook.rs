@@ -862,7 +862,7 @@ pub fn code_table(spec: &ModelSpec, views: &[Stage2View]) -> Result<(Vec<f32>, u
 mod tests {
     use super::*;
     use crate::train::head::head_forward;
-    use crate::train::stage2::{train_stage2, Stage2Config};
+    use crate::train::stage2::{train_stage2, Stage2Config, Stage2Result};
 
     /// `n` instances whose features sit in a narrow cone (as rendered instance features
     /// of one scene do: a shared offset plus a small per-instance direction), each with
@@ -898,7 +898,8 @@ mod tests {
     /// Trains on the toy and returns (codes used, fraction of pixels whose codebook-mode
     /// answer — the mean exact embedding of the pixel's code — picks the same target as
     /// the exact answer).
-    fn usage_and_agreement(cfg: &Stage2Config) -> (usize, f64) {
+    /// Trains the toy with `cfg`: codes used, codebook/exact agreement, the training.
+    fn usage_and_agreement(cfg: &Stage2Config) -> (usize, f64, Stage2Result) {
         let (n, dl) = (10, 24);
         let (views, table, _) = toy(n, 40, dl, 5);
         let r = train_stage2(&views, &table, dl, cfg, 3, |_, _| {}).unwrap();
@@ -939,7 +940,7 @@ mod tests {
         let mut used = codes.clone();
         used.sort_unstable();
         used.dedup();
-        (used.len(), same as f64 / codes.len() as f64)
+        (used.len(), same as f64 / codes.len() as f64, r)
     }
 
     fn toy_cfg() -> Stage2Config {
@@ -960,28 +961,25 @@ mod tests {
     /// exact mode does. With the paper's settings (random keys, no usage term, no restarts,
     /// uniform pixels) a few codes take every pixel: `paper_settings_collapse` records the
     /// failure this test guards against.
-    /// `--codebook-assign` is read (the trained attention changes) and keeps the toy's
-    /// instances on codes of their own.
     #[test]
-    fn assignment_term_changes_training_and_keeps_codes() {
-        let (views, table, _) = toy(10, 40, 24, 5);
-        let train =
-            |cfg: &Stage2Config| train_stage2(&views, &table, 24, cfg, 3, |_, _| {}).unwrap();
-        let cfg = Stage2Config {
-            assign: 1.0,
-            ..toy_cfg()
-        };
-        let (a, b) = (train(&toy_cfg()), train(&cfg));
-        let l = &a.layout;
-        assert_ne!(a.params[l.w_q.clone()], b.params[l.w_q.clone()]);
-        let (used, agree) = usage_and_agreement(&cfg);
+    fn codebook_separates_instances() {
+        let (used, agree, _) = usage_and_agreement(&toy_cfg());
         assert!(used >= 10, "codes used {used}");
         assert!(agree >= 0.9, "codebook/exact agreement {agree}");
     }
 
+    /// `--codebook-assign` is read (the trained attention changes) and keeps the toy's
+    /// instances on codes of their own.
     #[test]
-    fn codebook_separates_instances() {
-        let (used, agree) = usage_and_agreement(&toy_cfg());
+    fn assignment_term_changes_training_and_keeps_codes() {
+        let cfg = Stage2Config {
+            assign: 1.0,
+            ..toy_cfg()
+        };
+        let (_, _, a) = usage_and_agreement(&toy_cfg());
+        let (used, agree, b) = usage_and_agreement(&cfg);
+        let l = &a.layout;
+        assert_ne!(a.params[l.w_q.clone()], b.params[l.w_q.clone()]);
         assert!(used >= 10, "codes used {used}");
         assert!(agree >= 0.9, "codebook/exact agreement {agree}");
     }
@@ -996,7 +994,7 @@ mod tests {
             codebook_mask_balance: 0.0,
             ..toy_cfg()
         };
-        let (used, agree) = usage_and_agreement(&cfg);
+        let (used, agree, _) = usage_and_agreement(&cfg);
         assert!(used < 10 || agree < 0.9, "used {used}, agreement {agree}");
     }
 
