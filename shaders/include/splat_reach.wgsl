@@ -20,8 +20,21 @@ fn splat_reach(co: vec4<f32>) -> vec2<f32> {
     return sqrt(vec2<f32>(t2 * co.z, t2 * co.x)) * 1.001 + 0.01;
 }
 
-// True when the box of half extents `reach` around `mean` misses [lo, hi] (pixel centres
-// of the block); false for NaN, so a broken splat is never skipped here.
-fn splat_misses(mean: vec2<f32>, reach: vec2<f32>, lo: vec2<f32>, hi: vec2<f32>) -> bool {
-    return any(mean + reach < lo) || any(mean - reach > hi);
+// Pixel centres [lo, hi] of the subgroup's block: each lane's column `px` and rows
+// `py0 .. py0 + rows − 1` (pixels outside the image only widen it).
+struct Block {
+    lo: vec2<f32>,
+    hi: vec2<f32>,
+}
+
+fn subgroup_block(px: u32, py0: u32, rows: u32) -> Block {
+    let lo = vec2<f32>(f32(subgroupMin(px)), f32(subgroupMin(py0))) + 0.5;
+    let hi = vec2<f32>(f32(subgroupMax(px)), f32(subgroupMax(py0) + rows - 1u)) + 0.5;
+    return Block(lo, hi);
+}
+
+// True when the box of half extents `reach` around `mean` misses the block; false for NaN,
+// so a broken splat is never skipped here.
+fn splat_misses(mean: vec2<f32>, reach: vec2<f32>, blk: Block) -> bool {
+    return any(mean + reach < blk.lo) || any(mean - reach > blk.hi);
 }

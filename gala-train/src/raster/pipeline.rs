@@ -441,8 +441,8 @@ impl GpuRasterizer {
     }
 
     /// Extra compositing flags for the following forwards and backwards:
-    /// [`forward::SKIP_FEATURES`] (forward) and [`backward::FULL_FEATURE_PASS`] (backward);
-    /// other bits are refused.
+    /// [`forward::SKIP_FEATURES`] (forward), [`backward::FULL_FEATURE_PASS`] (backward) and
+    /// [`forward::WALK_ALL_SPLATS`] (either); other bits are refused.
     pub fn set_compose_flags(&mut self, forward_flags: u32, backward_flags: u32) -> Result<()> {
         let all = forward::WALK_ALL_SPLATS;
         if forward_flags & !(forward::SKIP_FEATURES | all) != 0
