@@ -105,12 +105,14 @@ pub fn bench_mlp(ctx: &Context, dims: &[u32], batch: u32, iters: u32) -> Result<
         std::hint::black_box((&dx, &grads));
         cpu_ms = cpu_ms.min(t0.elapsed().as_secs_f64() * 1e3);
     }
-    let base_ms = out[0].gpu_ms.min(out[0].gpu_wall_ms);
     for t in &mut out {
         t.cpu_ms = cpu_ms;
         if t.gpu_ms == f64::MAX {
             t.gpu_ms = t.gpu_wall_ms;
         }
+    }
+    let base_ms = out[0].gpu_ms;
+    for t in &out {
         eprintln!(
             "mlp {dims:?} B={batch} {:?}: GPU {:.2} ms (forward {:.2} + backward {:.2}; wall \
              {:.2}), CPU twin {cpu_ms:.2} ms, GPU/CPU {:.2}, baseline/this {:.2}x",
