@@ -114,6 +114,7 @@ fn main() -> Result<()> {
                 params: bytemuck::cast_slice(&bytes).to_vec(),
                 losses: vec![],
                 usage: vec![],
+                split: None,
             }
         }
         _ => {
@@ -149,6 +150,7 @@ fn main() -> Result<()> {
             if w.restarted > 0 { format!("+{}", w.restarted) } else { String::new() }))
             .collect::<Vec<_>>().join(" "),
         "seconds": secs,
+        "split": r.split,
     });
     println!(
         "{}",

@@ -70,6 +70,7 @@ fn attn_no_residual_model_evaluates_as_the_twin() {
         variant: HeadVariant::AttnNoResidual,
         losses: vec![],
         usage: vec![],
+        split: None,
     };
     let head = head_weights(&trained).unwrap();
     assert!(head.no_residual);

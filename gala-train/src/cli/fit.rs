@@ -150,6 +150,12 @@ pub fn run(args: Args) -> Result<()> {
             s2.ms_per_step,
             cfg.out.join("model.gala").display()
         );
+        if let Some(sp) = &s2.split {
+            println!(
+                "codebook: {} codes used, {} split; codebook-mode error {:.5} → {:.5}, exact loss {:.5} → {:.5}",
+                s2.codes_used, sp.splits, sp.error.0, sp.error.1, sp.exact_loss.0, sp.exact_loss.1
+            );
+        }
     }
     Ok(())
 }

@@ -39,6 +39,9 @@ pub struct Stage2Summary {
     pub codes_used: usize,
     /// Per usage window: (last step, codes used, codes restarted).
     pub usage: Vec<(u32, usize, usize)>,
+    /// The post-training code split (`--codebook-splits`): codes split, codebook mode's
+    /// error against exact mode and exact mode's loss before and after.
+    pub split: Option<crate::train::stage2::codebook::SplitReport>,
     /// Whether the head's forward and backward ran on the Vulkan device.
     pub on_device: bool,
     /// Seconds of stage 2 (data collection included).
@@ -139,6 +142,7 @@ pub fn train_and_write(
             .iter()
             .map(|w| (w.end, w.codes_used, w.restarted))
             .collect(),
+        split: trained.split.clone(),
         on_device,
         seconds: t0.elapsed().as_secs_f64(),
         ms_per_step: train_s * 1e3 / cfg.steps.max(1) as f64,

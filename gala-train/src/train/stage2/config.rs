@@ -116,6 +116,12 @@ pub struct Stage2Config {
     /// assignment has time to settle.
     #[arg(long = "codebook-restart-until", default_value_t = 0.8)]
     pub restart_until: f64,
+    /// After training, at most this many little-used codes are moved onto instances that
+    /// share a code with another, where that lowers codebook mode's error on a
+    /// mask-balanced pixel sample without costing exact mode
+    /// (`stage2::codebook::split_merged_codes`); 0 = off.
+    #[arg(long = "codebook-splits", default_value_t = 16)]
+    pub splits: u32,
     /// Weight of the codebook-usage term `−H(mean P)` relative to λ_ent: 1 makes the
     /// entropy term `λ_ent · (mean H(P) − H(mean P))`, minus the pixel–code mutual
     /// information, so sharpening P no longer pays for collapsing onto a few codes
@@ -173,6 +179,7 @@ impl Default for Stage2Config {
             kmeans_iters: 10,
             restart_every: 50,
             restart_until: 0.8,
+            splits: 16,
             balance: 1.0,
             balance_kind: UsageEntropy::Shannon,
             assign: 0.0,

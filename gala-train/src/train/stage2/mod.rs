@@ -49,6 +49,8 @@ pub struct Stage2Result {
     pub losses: Vec<f64>,
     /// Codebook usage per window of `restart_every` steps (50 when restarts are off).
     pub usage: Vec<UsageWindow>,
+    /// What the post-training code split did (`None`: off).
+    pub split: Option<codebook::SplitReport>,
 }
 
 /// Adam over the flat head vector with its own state per codebook row, so that a
@@ -385,13 +387,31 @@ pub fn train_stage2_on(
             usage.clear();
         }
     }
-    Ok(Stage2Result {
+    let mut result = Stage2Result {
         layout,
         variant: cfg.head,
         params,
         losses,
         usage: windows,
-    })
+        split: None,
+    };
+    if uses_codes && cfg.splits > 0 {
+        draw(
+            &cb_sampler,
+            &mut crng,
+            cfg.codebook_pixels.max(1) as usize,
+            &mut cms,
+            &mut cts,
+            &mut cpicked,
+        );
+        result.split = Some(codebook::split_merged_codes(
+            &mut result,
+            &cms,
+            &cts,
+            cfg.splits as usize,
+        )?);
+    }
+    Ok(result)
 }
 
 /// Draws pool entries (masked pixels) with probability ∝ `n_m^(−α)`, `n_m` the pool
