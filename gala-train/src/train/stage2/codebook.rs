@@ -284,9 +284,42 @@ pub fn spherical_kmeans(x: &[f32], d: usize, k: usize, iters: u32, rng: &mut Rng
     cent
 }
 
+/// `unit(g⊙q − mean)`: the direction in which query `q` scores keys. A key is
+/// `g⊙x̂ + b` with `x̂` the zero-mean, unit-variance normalised row of `C_ins`, so its logit
+/// `q·(g⊙x̂ + b)` is, up to the term `q·b` shared by all codes, this direction times `x̂`.
+fn effective_query(gain: &[f32], q: &[f32]) -> Vec<f32> {
+    let mut v: Vec<f32> = q.iter().zip(gain).map(|(a, g)| a * g).collect();
+    let mean = v.iter().sum::<f32>() / v.len().max(1) as f32;
+    v.iter_mut().for_each(|x| *x -= mean);
+    let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+    v.iter_mut().for_each(|x| *x /= norm);
+    v
+}
+
+/// Sets key row `k` of `C_ins` to `√d · unit(dir − mean)`, a row the key LayerNorm leaves
+/// as it is: of all keys, the one that scores highest for queries whose
+/// [`effective_query`] is `dir`.
+fn set_key_row(l: &HeadLayout, p: &mut [f32], k: usize, dir: &[f32]) {
+    let d = l.d;
+    let mean = dir.iter().sum::<f32>() / d as f32;
+    let norm = dir
+        .iter()
+        .map(|x| (x - mean) * (x - mean))
+        .sum::<f32>()
+        .sqrt()
+        .max(1e-12);
+    let scale = (d as f32).sqrt();
+    let row = &mut p[l.codebook_ins.start + k * d..][..d];
+    for (r, x) in row.iter_mut().zip(dir) {
+        *r = (x - mean) * scale / norm;
+    }
+}
+
 /// Sets the key row `j` so that `LN_k(C_ins[j])` points along `q` (the largest `q·k` a
-/// LayerNorm'd key can reach). Inverts the key LayerNorm's affine where its gain is
-/// non-zero; the head's LayerNorm then restores zero mean and unit variance.
+/// LayerNorm'd key can reach while the key LayerNorm's gains stay near 1). Inverts the
+/// key LayerNorm's affine where its gain is non-zero; the head's LayerNorm then restores
+/// zero mean and unit variance. (Placing restarted keys by [`set_key_row`] instead, which
+/// is exact for any gains, measured no better: docs/stage2-codebook.md.)
 fn set_key(l: &HeadLayout, p: &mut [f32], j: usize, q: &[f32]) {
     let d = l.d;
     let (g, b) = (
@@ -559,36 +592,15 @@ pub fn split_merged_codes(
             .sum::<f64>()
             / b as f64
     };
-    // The logit of code k is q·(g⊙x̂_k + b), x̂_k = the zero-mean, unit-variance
-    // normalised row of C_ins: up to a term common to all codes, (g⊙q − mean)·x̂_k. So
-    // a key row x̂ = √d · unit(g⊙q̄ − mean) wins the pixels nearest q̄ in that space.
-    let scale = (d as f32).sqrt();
+    // Moves are planned in effective-query space (`effective_query`), where a key row
+    // set by `set_key_row` wins the pixels nearest its direction.
     let q = queries(&l, &r.params, ms);
     let gain = r.params[l.k_norm[0].clone()].to_vec();
     let u: Vec<f32> = q
         .chunks_exact(d)
-        .flat_map(|qi| {
-            let mut v: Vec<f32> = qi.iter().zip(&gain).map(|(a, g)| a * g).collect();
-            let mean = v.iter().sum::<f32>() / d as f32;
-            v.iter_mut().for_each(|x| *x -= mean);
-            let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
-            v.iter_mut().for_each(|x| *x /= norm);
-            v
-        })
+        .flat_map(|qi| effective_query(&gain, qi))
         .collect();
-    let set_row = |p: &mut [f32], k: usize, dir: &[f32]| {
-        let mean = dir.iter().sum::<f32>() / d as f32;
-        let norm = dir
-            .iter()
-            .map(|x| (x - mean) * (x - mean))
-            .sum::<f32>()
-            .sqrt()
-            .max(1e-12);
-        let row = &mut p[l.codebook_ins.start + k * d..][..d];
-        for (r, x) in row.iter_mut().zip(dir) {
-            *r = (x - mean) * scale / norm;
-        }
-    };
+    let set_row = |p: &mut [f32], k: usize, dir: &[f32]| set_key_row(&l, p, k, dir);
     let (mut e, mut codes) = exact_outputs(r, &r.params, ms)?;
     let (_, mut err) = code_means(&e, &codes, n, dl);
     let mut loss = exact_loss(&e);
