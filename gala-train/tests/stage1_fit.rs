@@ -168,8 +168,10 @@ fn fit_learns_resumes_and_rejects_bad_input() {
             iterations: 120,
             eval_every: 10,
             checkpoint_every: 50,
-            // Densification from step 6 to 40 (30k-run units × 120 / 30 000).
+            // Densification from step 6 to 40 (30k-run units × 120 / 30 000), every 10
+            // steps (the window's floor is `update_interval` steps).
             update_until: 10_000,
+            update_interval: 10,
             ..Default::default()
         },
         stage2: Default::default(),

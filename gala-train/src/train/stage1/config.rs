@@ -186,16 +186,24 @@ pub struct Schedule {
 }
 
 impl Stage1Config {
-    /// Densification timing scaled from the 30k-iteration defaults to this run's length
-    /// (all four numbers times `iterations / 30000`, the interval at least 10 steps so a
-    /// window sees enough views).
+    /// Densification timing scaled from the 30k-iteration defaults to this run's length:
+    /// the start of the statistics, the first and the last refinement times
+    /// `iterations / 30000`; the interval (the statistics window) likewise but never
+    /// shorter than `update_interval` steps.
+    ///
+    /// Why the floor: growing thresholds each Gaussian's gradient averaged over the
+    /// window, and the count rules ask for a share of the window's steps, so a shorter
+    /// window averages fewer views and more Gaussians cross the threshold on noise. Scaled
+    /// down to 10 steps for a 3k run (the previous rule), the statue grew 15k anchors and
+    /// scored 19.5 dB held out; with Scaffold-GS's 100-step window 6.7k and 20.0 dB
+    /// (docs/stage1.md).
     pub fn schedule(&self) -> Schedule {
         let f = self.iterations as f64 / 30_000.0;
         let s = |v: u32| (v as f64 * f).round() as u32;
         Schedule {
             start_stat: s(self.start_stat),
             update_from: s(self.update_from),
-            interval: s(self.update_interval).max(10),
+            interval: s(self.update_interval).max(self.update_interval).max(1),
             update_until: s(self.update_until),
         }
     }
