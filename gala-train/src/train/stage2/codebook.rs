@@ -452,7 +452,6 @@ fn exact_outputs(
     params: &[f32],
     ms: &[f32],
 ) -> Result<(Vec<f32>, Vec<u32>)> {
-    use crate::data::npy::{NpyArray, NpyData};
     let head = super::head_weights(&super::Stage2Result {
         params: params.to_vec(),
         losses: Vec::new(),
@@ -468,9 +467,22 @@ fn exact_outputs(
     };
     let bytes = spec.encode(Precision::F32)?;
     let model = crate::model::decode(&bytes, Path::new("head"))?;
+    let out = exact_eval(&model, ms.to_vec(), r.layout.d, "codebook split")?;
+    Ok((out.lang, out.codes.iter().map(|&c| c as u32).collect()))
+}
+
+/// Exact mode on `features [B, d]` through a decoded model file (`what` names the data
+/// in errors).
+fn exact_eval(
+    model: &gala_formats::Model<'_>,
+    features: Vec<f32>,
+    d: usize,
+    what: &str,
+) -> Result<crate::model::eval::EvalResult> {
+    use crate::data::npy::{NpyArray, NpyData};
     let feats = NpyArray {
-        shape: vec![ms.len() / r.layout.d, r.layout.d],
-        data: NpyData::F32(ms.to_vec()),
+        shape: vec![features.len() / d.max(1), d],
+        data: NpyData::F32(features),
     };
     let eo = EvalOptions {
         mode: Mode::Exact,
@@ -478,8 +490,7 @@ fn exact_outputs(
         negatives: None,
         simd: Simd::detect(),
     };
-    let out = evaluate(&model, &feats, Path::new("codebook split"), &eo)?;
-    Ok((out.lang, out.codes.iter().map(|&c| c as u32).collect()))
+    evaluate(model, &feats, Path::new(what), &eo)
 }
 
 /// Unit mean of the rows `e [B, dl]` each code wins (`codes [B]`), `[n, dl]` (zero rows
@@ -1186,24 +1197,13 @@ pub fn table_grad(
 /// agreement with exact mode); codes no training pixel picks keep that lifted `V_k`.
 /// Returns the `[N_c, d_lang]` table and the number of codes used.
 pub fn code_table(spec: &ModelSpec, views: &[Stage2View]) -> Result<(Vec<f32>, usize)> {
-    use crate::data::npy::{NpyArray, NpyData};
     let bytes = spec.encode(Precision::F32)?;
     let model = crate::model::decode(&bytes, Path::new("head"))?;
     let (n, dl, d) = (spec.head.n_codes, spec.head.d_lang, spec.head.d_ins);
     let mut sum = vec![0f64; n * dl];
     let mut count = vec![0usize; n];
     for v in views {
-        let feats = NpyArray {
-            shape: vec![v.mask_ids.len(), d],
-            data: NpyData::F32(v.features.clone()),
-        };
-        let eo = EvalOptions {
-            mode: Mode::Exact,
-            text: None,
-            negatives: None,
-            simd: Simd::detect(),
-        };
-        let r = evaluate(&model, &feats, Path::new("training view"), &eo)?;
+        let r = exact_eval(&model, v.features.clone(), d, "training view")?;
         for (p, &id) in v.mask_ids.iter().enumerate() {
             if id < 0 {
                 continue;

@@ -222,18 +222,23 @@ pub fn train_stage2_on(
             ts.extend(t.iter().map(|x| x / n));
         }
     };
+    // The k-means, restart and split samples: `--codebook-pixels` from the codebook sampler.
+    let codebook_sample =
+        |rng: &mut Rng, ms: &mut Vec<f32>, ts: &mut Vec<f32>, picked: &mut Vec<u32>| {
+            draw(
+                &cb_sampler,
+                rng,
+                cfg.codebook_pixels.max(1) as usize,
+                ms,
+                ts,
+                picked,
+            )
+        };
     let mut crng = Rng::fork(seed, 3);
     let (mut cms, mut cts, mut cpicked) = (Vec::new(), Vec::new(), Vec::new());
     let mut picked = Vec::new();
     if uses_codes && cfg.codebook_init == CodebookInit::Kmeans {
-        draw(
-            &cb_sampler,
-            &mut crng,
-            cfg.codebook_pixels.max(1) as usize,
-            &mut cms,
-            &mut cts,
-            &mut cpicked,
-        );
+        codebook_sample(&mut crng, &mut cms, &mut cts, &mut cpicked);
         codebook::init_codebook(&layout, &mut params, &cms, cfg.kmeans_iters, &mut crng);
     }
     // The device path: pool and table uploaded once.
@@ -361,14 +366,7 @@ pub fn train_stage2_on(
                 restarted: 0,
             };
             if uses_codes && cfg.restart_every > 0 && step + 1 < restart_end {
-                draw(
-                    &cb_sampler,
-                    &mut crng,
-                    cfg.codebook_pixels.max(1) as usize,
-                    &mut cms,
-                    &mut cts,
-                    &mut cpicked,
-                );
+                codebook_sample(&mut crng, &mut cms, &mut cts, &mut cpicked);
                 let restarted = codebook::restart_dead_codes(
                     &layout,
                     &mut params,
@@ -396,14 +394,7 @@ pub fn train_stage2_on(
         split: None,
     };
     if uses_codes && cfg.splits > 0 {
-        draw(
-            &cb_sampler,
-            &mut crng,
-            cfg.codebook_pixels.max(1) as usize,
-            &mut cms,
-            &mut cts,
-            &mut cpicked,
-        );
+        codebook_sample(&mut crng, &mut cms, &mut cts, &mut cpicked);
         result.split = Some(codebook::split_merged_codes(
             &mut result,
             &cms,
