@@ -262,3 +262,33 @@ impl Stage1Config {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The densification times scale with the run's length; the statistics window does
+    /// not shrink below `update_interval` steps (and grows with runs longer than 30k).
+    #[test]
+    fn schedule_scales_times_but_not_the_window_below_its_floor() {
+        let at = |iterations: u32, update_interval: u32| {
+            Stage1Config {
+                iterations,
+                update_interval,
+                ..Default::default()
+            }
+            .schedule()
+        };
+        let s = at(3000, 100);
+        assert_eq!(
+            (s.start_stat, s.update_from, s.interval, s.update_until),
+            (50, 150, 100, 1500)
+        );
+        assert_eq!(at(30_000, 100).interval, 100);
+        assert_eq!(at(60_000, 100).interval, 200);
+        // A smaller configured window is honoured (tests/stage1_fit.rs densifies a
+        // 120-step run with it).
+        let s = at(120, 10);
+        assert_eq!((s.update_from, s.interval), (6, 10));
+    }
+}

@@ -452,12 +452,7 @@ fn exact_outputs(
     params: &[f32],
     ms: &[f32],
 ) -> Result<(Vec<f32>, Vec<u32>)> {
-    let head = super::head_weights(&super::Stage2Result {
-        params: params.to_vec(),
-        losses: Vec::new(),
-        usage: Vec::new(),
-        ..r.clone()
-    })?;
+    let head = super::head_weights_of(&r.layout, r.variant, params)?;
     let spec = ModelSpec {
         head,
         negatives: None,
@@ -1275,10 +1270,9 @@ mod tests {
         (vec![v], table, inst)
     }
 
-    /// Trains on the toy and returns (codes used, fraction of pixels whose codebook-mode
-    /// answer — the mean exact embedding of the pixel's code — picks the same target as
-    /// the exact answer).
-    /// Trains the toy with `cfg`: codes used, codebook/exact agreement, the training.
+    /// Trains the toy with `cfg` and returns (codes used, fraction of pixels whose
+    /// codebook-mode answer — the mean exact embedding of the pixel's code — picks the
+    /// same target as the exact answer, the training).
     fn usage_and_agreement(cfg: &Stage2Config) -> (usize, f64, Stage2Result) {
         let (n, dl) = (10, 24);
         let (views, table, _) = toy(n, 40, dl, 5);

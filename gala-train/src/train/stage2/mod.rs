@@ -456,9 +456,18 @@ impl PoolSampler {
 /// The trained head as model-file weights: the parameters through the same safetensors
 /// import users take, with the variant's residual flag (`attn-no-residual` → format 1.1).
 pub fn head_weights(r: &Stage2Result) -> Result<crate::model::HeadWeights> {
-    let st = head_to_safetensors(&r.layout, &r.params)?;
+    head_weights_of(&r.layout, r.variant, &r.params)
+}
+
+/// [`head_weights`] of parameters `params` of `layout` trained as `variant`.
+pub(crate) fn head_weights_of(
+    layout: &HeadLayout,
+    variant: HeadVariant,
+    params: &[f32],
+) -> Result<crate::model::HeadWeights> {
+    let st = head_to_safetensors(layout, params)?;
     let mut head = crate::model::safetensors_io::import(&st, std::path::Path::new("stage 2"))?;
-    head.no_residual = r.variant == HeadVariant::AttnNoResidual;
+    head.no_residual = variant == HeadVariant::AttnNoResidual;
     Ok(head)
 }
 
