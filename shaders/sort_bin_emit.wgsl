@@ -1,5 +1,7 @@
-// Tile binning, step 2: each splat writes its (tile, depth) keys and its index at its
-// scanned offset, tiles row-major: exactly the CPU twin's emit order (raster/sort.rs).
+// Tile binning, step 2: each splat writes its (tile, depth key) pair and its index at its
+// scanned offset, tiles row-major: exactly the CPU twin's emit order (raster/sort.rs). The
+// depth key is the depth-first binner's (include/depth_key.wgsl), so both variants give
+// the same lists; this baseline still sorts all 32 low bits, as issue 9 found it.
 struct Params {
     n: u32,
     tiles_x: u32,
@@ -18,6 +20,7 @@ var<immediate> pc: Params;
 @group(0) @binding(6) var<storage, read_write> ids: array<u32>;
 
 #include "tile_rect.wgsl"
+#include "depth_key.wgsl"
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -26,7 +29,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         return;
     }
     let t = tile_rect(means2d[i], radii[i]);
-    let depth = bitcast<u32>(depths[i]);
+    let depth = depth_key(depths[i]);
     var at = offsets[i];
     for (var ty = t.z; ty < t.w; ty++) {
         for (var tx = t.x; tx < t.y; tx++) {

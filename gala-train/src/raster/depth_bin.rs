@@ -1,22 +1,22 @@
-//! Depth-first binning: Gaussians are sorted by depth **once per Gaussian** (a 32-bit LSD
-//! radix sort of N keys), then a stable counting pass over the tiles places every
+//! Depth-first binning: Gaussians are sorted by depth **once per Gaussian** (an LSD radix
+//! sort of N 24-bit [`super::depth_key`]s), then a stable counting pass over the tiles places every
 //! tile–Gaussian intersection directly at its final slot. It replaces "emit all
 //! intersections with 64-bit (tile, depth) keys, radix-sort them" ([`super::sort`], kept as
 //! the baseline variant [`BinVariant::RadixAll`]), and gives the same lists exactly.
 //!
 //! Steps (all deterministic, no atomics, no shared memory — lavapipe-first, DESIGN §7):
-//! 1. `bin_depth_keys`: key = f32 bits of the depth (culled: `0xffffffff`), value = index.
-//! 2. the depth sort: 32 / b passes of `sort_count` + scan + `sort_scatter_kv` with b-bit
+//! 1. `bin_depth_keys`: key = the depth key (culled: `2^24 − 1`), value = index.
+//! 2. the depth sort: 24 / b passes of `sort_count` + scan + `sort_scatter_kv` with b-bit
 //!    digits ([`depth_sort_variant`]: 8 on lavapipe, 4 elsewhere).
 //! 3. `bin_tile_count`: the sorted Gaussians in chunks of `run`; thread `r` counts its
 //!    chunk's intersections per tile into `hist[tile · chunks + r]`; one exclusive scan.
 //! 4. `bin_tile_emit`: the same walk writes each id at its slot (bumping it): within a tile
 //!    chunks come in order and each chunk in depth order, so each tile's list is sorted by
-//!    (depth, index) — the stable `(tile << 32 | depth)` order of the twin.
+//!    (depth key, index) — the stable `(tile << 32 | depth key)` order of the twin.
 //! 5. `bin_tile_ranges`: per-tile `[start, end)` read off the histogram (no ranges pass
 //!    over the intersections, no tile keys stored).
 //!
-//! Work: 4 or 8 passes over N keys plus two walks over the intersections, against 11 passes
+//! Work: 3 or 6 passes over N keys plus two walks over the intersections, against 11 passes
 //! over all intersections (at 320×240) for the baseline; memory: 1 word per intersection
 //! plus `tiles · chunks` words, against 6.
 
@@ -47,7 +47,8 @@ fn depth_hist_len(n: u32) -> u32 {
         .unwrap_or(1)
 }
 
-/// How the pipeline bins and sorts intersections; both give identical lists.
+/// How the pipeline bins and sorts intersections; both give identical lists (both sort by
+/// [`super::depth_key`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum BinVariant {
     /// Baseline: every intersection with a 64-bit (tile, depth) key, LSD radix sort of all
@@ -217,6 +218,7 @@ impl DepthBinner {
             chunks,
             pad: [0; 3],
         };
+        let mut order = &self.order;
         if n > 0 {
             let keys_k = ctx.kernel::<BinParams>(gpu::shaders::BIN_DEPTH_KEYS, "main", 4)?;
             rec.dispatch(
@@ -231,7 +233,7 @@ impl DepthBinner {
                 gpu::groups_for(n, 64),
             )?;
             rec.timestamp("bin.keys");
-            self.record_depth_sort(rec, n)?;
+            order = self.record_depth_sort(rec, n)?;
             rec.timestamp("bin.depth_sorted");
         }
         rec.fill(&self.hist, 0);
@@ -239,7 +241,7 @@ impl DepthBinner {
         let emit = ctx.kernel::<BinParams>(gpu::shaders::BIN_TILE_EMIT, "main", 4)?;
         let rk = ctx.kernel::<BinParams>(gpu::shaders::BIN_TILE_RANGES, "main", 2)?;
         let walk = [
-            self.order.bind(),
+            order.bind(),
             splats.means2d.bind(),
             splats.radii.bind(),
             self.hist.bind(),
@@ -250,7 +252,7 @@ impl DepthBinner {
         self.scan.record(rec, &self.hist, hl)?;
         rec.timestamp("bin.scanned");
         let walk_emit = [
-            self.order.bind(),
+            order.bind(),
             self.rects.bind(),
             self.hist.bind(),
             ids.bind(),
@@ -265,9 +267,10 @@ impl DepthBinner {
         )
     }
 
-    /// Stable sort of `keys[0..n]` with `order` as values (32 / b passes of b-bit digits,
-    /// b = 4 or 8: an even count, so the result ends in `keys`/`order`).
-    fn record_depth_sort<'a>(&'a self, rec: &mut Recorder<'a>, n: u32) -> Result<()> {
+    /// Stable sort of `keys[0..n]` with `order` as values (24 / b passes of b-bit digits,
+    /// b = 4 or 8); returns the buffer the sorted values end in (`tmp_order` after an odd
+    /// pass count).
+    fn record_depth_sort<'a>(&'a self, rec: &mut Recorder<'a>, n: u32) -> Result<&'a Buffer<u32>> {
         let ctx = rec.ctx();
         let v = self.sort.unwrap_or_else(|| depth_sort_variant(ctx.info()));
         let (count_spv, scatter_spv) = v.kv_shaders();
@@ -278,7 +281,8 @@ impl DepthBinner {
         let groups = gpu::groups_for(runs, 64);
         let primary = [&self.keys, &self.order];
         let temp = [&self.tmp_keys, &self.tmp_order];
-        for pass in 0..32 / bits {
+        let passes = super::DEPTH_KEY_BITS.div_ceil(bits);
+        for pass in 0..passes {
             let (src, dst) = if pass % 2 == 0 {
                 (primary, temp)
             } else {
@@ -310,7 +314,11 @@ impl DepthBinner {
                 groups,
             )?;
         }
-        Ok(())
+        Ok(if passes % 2 == 0 {
+            &self.order
+        } else {
+            &self.tmp_order
+        })
     }
 }
 

@@ -12,7 +12,7 @@ pub struct TileBins {
     pub tiles_x: u32,
     /// Tiles down.
     pub tiles_y: u32,
-    /// Gaussian index per intersection, sorted by (tile, depth, index).
+    /// Gaussian index per intersection, sorted by (tile, depth key, index).
     pub gaussian_ids: Vec<u32>,
     /// Per tile (row-major), `[start, end)` into `gaussian_ids`.
     pub tile_ranges: Vec<[u32; 2]>,
@@ -23,11 +23,11 @@ pub fn tile_grid(width: u32, height: u32) -> (u32, u32) {
     (width.div_ceil(TILE_SIZE), height.div_ceil(TILE_SIZE))
 }
 
-/// The 64-bit sort key of one intersection: tile id in the high word, the depth's f32
-/// bits (positive, so their integer order is the float order) in the low word.
+/// The 64-bit sort key of one intersection: tile id in the high word, the depth's
+/// [`crate::raster::depth_key`] (monotone in depth) in the low word.
 #[inline]
 pub fn isect_key(tile: u32, depth: f32) -> u64 {
-    ((tile as u64) << 32) | depth.to_bits() as u64
+    ((tile as u64) << 32) | crate::raster::depth_key(depth) as u64
 }
 
 /// Per-splat intersection counts and their exclusive prefix sum (offsets), as the GPU
