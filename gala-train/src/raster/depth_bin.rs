@@ -5,7 +5,8 @@
 //! the baseline variant [`BinVariant::RadixAll`]), and gives the same lists exactly.
 //!
 //! Steps (all deterministic, no atomics, no shared memory — lavapipe-first, DESIGN §7):
-//! 1. `bin_depth_keys`: key = the depth key (culled: `2^24 − 1`), value = index.
+//! 1. `bin_depth_keys`: key = the depth key (culled: `2^24 − 1`), value = index; also
+//!    each Gaussian's packed tile rectangle, read in index order (the walks gather it).
 //! 2. the depth sort: 24 / b passes of `sort_count` + scan + `sort_scatter_kv` with b-bit
 //!    digits ([`depth_sort_variant`]: 8 on lavapipe, 4 elsewhere).
 //! 3. `bin_tile_count`: the sorted Gaussians in chunks of `run`; thread `r` counts its
@@ -118,6 +119,7 @@ pub struct DepthBinner {
     tmp_keys: Buffer<u32>,
     tmp_order: Buffer<u32>,
     rects: Buffer<[u32; 2]>,
+    rects_by_id: Buffer<[u32; 2]>,
     depth_hist: Buffer<u32>,
     hist: Buffer<u32>,
     scan: Scan,
@@ -139,6 +141,7 @@ impl DepthBinner {
             tmp_keys: ctx.buffer_uninit(n_cap as usize)?,
             tmp_order: ctx.buffer_uninit(n_cap as usize)?,
             rects: ctx.buffer_uninit(n_cap as usize)?,
+            rects_by_id: ctx.buffer_uninit(n_cap as usize)?,
             depth_hist: ctx.buffer_uninit(dh as usize)?,
             hist: ctx.buffer_uninit(hist_cap as usize)?,
             scan: Scan::new(ctx, dh.max(hist_cap))?,
@@ -169,7 +172,7 @@ impl DepthBinner {
     /// Device bytes of scratch.
     pub fn device_bytes(&self) -> u64 {
         self.keys.device_bytes() * 4
-            + self.rects.device_bytes()
+            + self.rects.device_bytes() * 2
             + self.depth_hist.device_bytes()
             + self.hist.device_bytes()
             + self.scan.device_bytes()
@@ -220,7 +223,7 @@ impl DepthBinner {
         };
         let mut order = &self.order;
         if n > 0 {
-            let keys_k = ctx.kernel::<BinParams>(gpu::shaders::BIN_DEPTH_KEYS, "main", 4)?;
+            let keys_k = ctx.kernel::<BinParams>(gpu::shaders::BIN_DEPTH_KEYS, "main", 6)?;
             rec.dispatch(
                 &keys_k,
                 &[
@@ -228,6 +231,8 @@ impl DepthBinner {
                     splats.depths.bind(),
                     self.keys.bind(),
                     self.order.bind(),
+                    splats.means2d.bind(),
+                    self.rects_by_id.bind(),
                 ],
                 &p,
                 gpu::groups_for(n, 64),
@@ -237,13 +242,12 @@ impl DepthBinner {
             rec.timestamp("bin.depth_sorted");
         }
         rec.fill(&self.hist, 0);
-        let count = ctx.kernel::<BinParams>(gpu::shaders::BIN_TILE_COUNT, "main", 5)?;
+        let count = ctx.kernel::<BinParams>(gpu::shaders::BIN_TILE_COUNT, "main", 4)?;
         let emit = ctx.kernel::<BinParams>(gpu::shaders::BIN_TILE_EMIT, "main", 4)?;
         let rk = ctx.kernel::<BinParams>(gpu::shaders::BIN_TILE_RANGES, "main", 2)?;
         let walk = [
             order.bind(),
-            splats.means2d.bind(),
-            splats.radii.bind(),
+            self.rects_by_id.bind(),
             self.hist.bind(),
             self.rects.bind(),
         ];
