@@ -1,6 +1,6 @@
 //! Depth-first binning: Gaussians are sorted by depth **once per Gaussian** (an LSD radix
-//! sort of N 24-bit [`super::depth_key`]s), then a stable counting pass over the tiles places every
-//! tile–Gaussian intersection directly at its final slot. It replaces "emit all
+//! sort of N 24-bit [`super::depth_key`]s), then a stable counting pass over the tiles
+//! places every tile–Gaussian intersection directly at its final slot. It replaces "emit all
 //! intersections with 64-bit (tile, depth) keys, radix-sort them" ([`super::sort`], kept as
 //! the baseline variant [`BinVariant::RadixAll`]), and gives the same lists exactly.
 //!

@@ -31,7 +31,7 @@ pub const FAR_PLANE: f32 = 1e10;
 pub const DEPTH_KEY_BITS: u32 = 24;
 /// Right shift of `bits(depth) − bits(NEAR_PLANE)` in [`depth_key`]: the span of
 /// [NEAR_PLANE, FAR_PLANE] is 0x13F1_2BEF < 2^29 in f32 bits, so 5 of the 23 mantissa bits
-/// go (depths one key apart differ by 2^-18 ≈ 3.8e-6 relative at most).
+/// go: depths more than 2^-18 ≈ 3.8e-6 apart (relative) never share a key.
 pub const DEPTH_KEY_SHIFT: u32 = 5;
 /// Largest depth key of a visible splat; `2^24 − 1` is the depth-first binner's "culled".
 pub const DEPTH_KEY_MAX: u32 = (1 << DEPTH_KEY_BITS) - 2;
