@@ -277,30 +277,29 @@ pub fn run_bench(gpu: Option<&mut GpuRasterizer>, cfg: &BenchConfig) -> Result<V
                         depth: &[],
                         alpha: &[],
                     };
-                    r.forward(&scene, &cam, bg)?;
-                    r.backward(&scene, &og, cfg.detach_features)?; // warm-up
-                    let mut ts = vec![];
-                    for _ in 0..iters {
-                        let t = Instant::now();
+                    // The default and the baseline binning alternate, so both see the
+                    // same load (this host's load moves a block of runs by up to 2×).
+                    let variants = [BinVariant::for_device(r.ctx().info()), BinVariant::RadixAll];
+                    for v in variants {
+                        r.set_bin_variant(v);
                         r.forward(&scene, &cam, bg)?;
-                        std::hint::black_box(r.backward(&scene, &og, cfg.detach_features)?);
-                        ts.push(t.elapsed().as_secs_f64() * 1e3);
+                        r.backward(&scene, &og, cfg.detach_features)?; // warm-up
                     }
-                    row.gpu_fwd_bwd_ms = Some(median(ts.clone()));
-                    row.gpu_fwd_bwd_best_ms = ts.iter().copied().fold(f64::INFINITY, f64::min);
-                    // The baseline binning in the same run.
-                    r.set_bin_variant(BinVariant::RadixAll);
-                    r.forward(&scene, &cam, bg)?;
-                    r.backward(&scene, &og, cfg.detach_features)?;
-                    let mut best = f64::INFINITY;
+                    let mut ts = [vec![], vec![]];
                     for _ in 0..iters {
-                        let t = Instant::now();
-                        r.forward(&scene, &cam, bg)?;
-                        std::hint::black_box(r.backward(&scene, &og, cfg.detach_features)?);
-                        best = best.min(t.elapsed().as_secs_f64() * 1e3);
+                        for (v, t_v) in variants.iter().zip(ts.iter_mut()) {
+                            r.set_bin_variant(*v);
+                            let t = Instant::now();
+                            r.forward(&scene, &cam, bg)?;
+                            std::hint::black_box(r.backward(&scene, &og, cfg.detach_features)?);
+                            t_v.push(t.elapsed().as_secs_f64() * 1e3);
+                        }
                     }
-                    row.gpu_fwd_bwd_baseline_best_ms = best;
-                    r.set_bin_variant(BinVariant::for_device(r.ctx().info()));
+                    r.set_bin_variant(variants[0]);
+                    let best = |t: &[f64]| t.iter().copied().fold(f64::INFINITY, f64::min);
+                    row.gpu_fwd_bwd_best_ms = best(&ts[0]);
+                    row.gpu_fwd_bwd_baseline_best_ms = best(&ts[1]);
+                    row.gpu_fwd_bwd_ms = Some(median(std::mem::take(&mut ts[0])));
                     row.raster_variants =
                         compare_raster_variants(r, &scene, &cam, &og, iters, cfg.detach_features)?;
                 }
@@ -308,19 +307,24 @@ pub fn run_bench(gpu: Option<&mut GpuRasterizer>, cfg: &BenchConfig) -> Result<V
                 let bin_sort = |st: &super::pipeline::FrameStats| {
                     st.timings.between("start", "ranges").unwrap_or(f64::NAN)
                 };
-                row.gpu_bin_sort_best_ms = samples
+                // The baseline binning in the same run, for the before/after ratio; the two
+                // alternate frame by frame, best of `iters` each plus the forward samples.
+                let variants = [BinVariant::for_device(r.ctx().info()), BinVariant::RadixAll];
+                let mut best = [f64::INFINITY; 2];
+                best[0] = samples
                     .iter()
                     .map(|s| bin_sort(&s.1))
                     .fold(f64::INFINITY, f64::min);
-                // The baseline binning in the same run, for the before/after ratio.
-                r.set_bin_variant(BinVariant::RadixAll);
-                r.forward(&scene, &cam, bg)?;
-                let mut best = f64::INFINITY;
+                r.set_bin_variant(variants[1]);
+                r.forward(&scene, &cam, bg)?; // warm-up
                 for _ in 0..iters {
-                    best = best.min(bin_sort(&r.forward(&scene, &cam, bg)?));
+                    for (v, b) in variants.iter().zip(best.iter_mut()) {
+                        r.set_bin_variant(*v);
+                        *b = b.min(bin_sort(&r.forward(&scene, &cam, bg)?));
+                    }
                 }
-                row.gpu_bin_sort_baseline_best_ms = best;
-                r.set_bin_variant(BinVariant::for_device(r.ctx().info()));
+                [row.gpu_bin_sort_best_ms, row.gpu_bin_sort_baseline_best_ms] = best;
+                r.set_bin_variant(variants[0]);
                 samples.sort_by(|a, b| a.0.total_cmp(&b.0));
                 let (ms, st) = &samples[samples.len() / 2];
                 if std::env::var_os("GALA_BENCH_MARKS").is_some() {
