@@ -144,9 +144,9 @@ pub const SKIP_FEATURES: u32 = 1 << 22;
 
 /// `flags` bit of [`RasterParams`] (stacked kernels, forward and backward): evaluate every
 /// splat of a tile at every pixel instead of skipping those whose reach misses the
-/// subgroup's block (`shaders/include/splat_reach.wgsl`), and run the feature terms for
-/// every pair of a lane's rows instead of skipping pairs no lane of the subgroup takes the
-/// splat at. Same result; the benchmark's reference for what the skips save.
+/// subgroup's block (`shaders/include/splat_reach.wgsl`), and (backward) run every row's
+/// terms instead of skipping rows no lane of the subgroup takes the splat at. Same result;
+/// the benchmark's reference for what the skips save.
 pub const WALK_ALL_SPLATS: u32 = 1 << 23;
 
 impl RasterParams {
