@@ -504,6 +504,12 @@ fn query_3d_writes_relevancy_selection_and_render() {
         assert!(!sel.is_empty() && sel.len() < n, "{} of {n}", sel.len());
         let png = gala_train::data::images::read_image(d.join(format!("{}.png", cats[0]))).unwrap();
         assert_eq!((png.width, png.height), (64, 48));
+        // The selection in its scene: the whole view, the unselected part greyed, so it
+        // is another picture than the selection alone.
+        let ctx = d.join("in_scene").join(format!("{}.png", cats[0]));
+        let ctx = gala_train::data::images::read_image(ctx).unwrap();
+        assert_eq!((ctx.width, ctx.height), (64, 48));
+        assert_ne!(ctx.rgb, png.rgb);
     }
 }
 

@@ -71,10 +71,38 @@ pub fn evaluate_3d(
     l3::evaluate(g, cams, labels, scores, &render)
 }
 
+/// `g` with instance feature 0 set to 1 where `keep` holds and every other feature 0:
+/// composited, that channel is the share of each pixel's colour the kept Gaussians give.
+pub fn indicator_features(g: &Gaussians, keep: &[bool]) -> Gaussians {
+    let fd = g.feature_dim as usize;
+    let mut o = g.clone();
+    for (f, &k) in o.features.chunks_exact_mut(fd.max(1)).zip(keep) {
+        f.fill(0.0);
+        f[0] = k as u8 as f32;
+    }
+    o
+}
+
+/// The full render `rgb` (`[H][W][3]`) with each pixel kept in colour by `share` (`[H][W]`,
+/// the selection's part of it) and faded to a dim grey for the rest: the selection as it
+/// shows in the scene, occlusion included (Gaussians hidden behind others add nothing).
+pub fn selection_in_scene(rgb: &[f32], share: &[f32]) -> Vec<f32> {
+    rgb.chunks_exact(3)
+        .zip(share)
+        .flat_map(|(c, &s)| {
+            let s = s.clamp(0.0, 1.0);
+            let grey = 0.2 + 0.3 * (0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2]);
+            [0, 1, 2].map(|k| s * c[k] + (1.0 - s) * grey)
+        })
+        .collect()
+}
+
 /// Writes one 3D query into `dir`: `<text>.npy` (the raw relevancy `r`, `[N]` f32 in `g`
 /// order), `<text>.ply` (the selected Gaussians, standard 3DGS layout) and, with a camera,
-/// `<text>.png` (the selection alone rendered over `background`). File names come from
-/// [`crate::data::names::path_inside`]. Returns the number of Gaussians selected.
+/// `<text>.png` (the selection alone rendered over `background`) and
+/// `in_scene/<text>.png` (the whole scene, what is not selected greyed,
+/// [`selection_in_scene`]). File names come from [`crate::data::names::path_inside`].
+/// Returns the number of Gaussians selected.
 pub fn write_selection(
     dir: &Path,
     text: &str,
@@ -103,6 +131,63 @@ pub fn write_selection(
         };
         let png = crate::raster::pipeline::encode_png(cam.width, cam.height, &rgb)?;
         crate::error::write_atomic(path_inside(dir, text, ".png")?, &png)?;
+        if g.feature_dim > 0 {
+            let scene = gpu.upload(&indicator_features(g, keep))?;
+            let out = gpu.render(&scene, cam, background)?;
+            let fd = g.feature_dim as usize;
+            let share: Vec<f32> = out.features.iter().step_by(fd).copied().collect();
+            let rgb = selection_in_scene(&out.color, &share);
+            let png = crate::raster::pipeline::encode_png(cam.width, cam.height, &rgb)?;
+            // A folder of its own: no phrase's file name can collide with it.
+            let sub = dir.join("in_scene");
+            std::fs::create_dir_all(&sub).map_err(|e| Error::io(&sub, e))?;
+            crate::error::write_atomic(path_inside(&sub, text, ".png")?, &png)?;
+        }
     }
     Ok(sel.len())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::raster::bench::{bench_camera, synthetic_scene};
+    use crate::raster::reference::render_gaussians;
+
+    /// The indicator channel is the kept Gaussians' share of each pixel (the CPU twin of
+    /// what `write_selection` renders on the GPU): all kept → the alpha, none → 0, and a
+    /// set plus its complement → the alpha again, so shares add up and nothing else leaks.
+    #[test]
+    fn indicator_share_splits_the_alpha() {
+        let g = synthetic_scene(400, 16, 5);
+        let cam = bench_camera(64, 48);
+        let share = |keep: &[bool]| -> Vec<f32> {
+            let out = render_gaussians(&indicator_features(&g, keep), &cam, [0.3; 3]).unwrap();
+            out.features.iter().step_by(16).copied().collect()
+        };
+        let alpha = render_gaussians(&g, &cam, [0.3; 3]).unwrap().alpha;
+        let keep: Vec<bool> = (0..g.len()).map(|i| i % 3 == 0).collect();
+        let rest: Vec<bool> = keep.iter().map(|k| !k).collect();
+        let (all, none) = (share(&vec![true; g.len()]), share(&vec![false; g.len()]));
+        let (a, b) = (share(&keep), share(&rest));
+        assert!(alpha.iter().any(|&x| x > 0.5), "the scene covers the view");
+        for p in 0..alpha.len() {
+            assert!(
+                (all[p] - alpha[p]).abs() < 1e-5,
+                "pixel {p}: {} vs {}",
+                all[p],
+                alpha[p]
+            );
+            assert_eq!(none[p], 0.0);
+            assert!((a[p] + b[p] - alpha[p]).abs() < 1e-5, "pixel {p}");
+        }
+        assert!(
+            a.iter().zip(&b).any(|(x, y)| (x - y).abs() > 0.1),
+            "the halves differ"
+        );
+        // The picture: full colour where the share is 1, grey where it is 0.
+        let rgb = [0.9, 0.1, 0.1, 0.9, 0.1, 0.1];
+        let out = selection_in_scene(&rgb, &[1.0, 0.0]);
+        assert_eq!(&out[..3], &rgb[..3]);
+        assert!((out[3] - out[4]).abs() < 1e-6 && (out[4] - out[5]).abs() < 1e-6);
+    }
 }
