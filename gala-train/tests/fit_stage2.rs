@@ -279,3 +279,78 @@ fn cli_config_takes_the_given_flags() {
     assert_eq!(saved.seed, 2, "given");
     assert_eq!(saved.out, out);
 }
+
+/// `--instance-mask-balance` reaches the stage-1 trainer: the same seeded fit logs another
+/// instance loss with the paper's uniform pixel draw (`false`) than with the default
+/// per-mask share, and the run's config.json records the choice.
+#[test]
+fn instance_mask_balance_changes_the_instance_loss() {
+    if gpu::test_context().is_none() {
+        return;
+    }
+    let dir = tmp("balance");
+    let scene = dir.join("scene");
+    let sc = SynthConfig {
+        width: 48,
+        height: 36,
+        views: 4,
+        points_per_view: 80,
+        dim: 16,
+        ..Default::default()
+    };
+    generate(&sc, &scene, false).unwrap();
+    // Fewer sampled pixels than the views have masked ones, so the two draws differ.
+    let file = FitConfig {
+        scene: scene.clone(),
+        out: dir.join("unused"),
+        holdout_every: Some(4),
+        holdout: None,
+        images_scale: 1,
+        background: [0.0; 3],
+        seed: 3,
+        ply: None,
+        stage1: Stage1Config {
+            iterations: 4,
+            instance_pixels: 400,
+            checkpoint_every: 0,
+            ..Default::default()
+        },
+        stage2: Stage2Config::default(),
+    };
+    let cfg_path = dir.join("cfg.json");
+    std::fs::write(&cfg_path, serde_json::to_string(&file).unwrap()).unwrap();
+    let mut curves = vec![];
+    for flag in ["true", "false"] {
+        let out = dir.join(format!("run-{flag}"));
+        let st = std::process::Command::new(env!("CARGO_BIN_EXE_gala-train"))
+            .arg("fit")
+            .arg("--config")
+            .arg(&cfg_path)
+            .arg("--scene")
+            .arg(&scene)
+            .arg("--out")
+            .arg(&out)
+            .args(["--stage1-only", "--instance-mask-balance", flag])
+            .output()
+            .unwrap();
+        assert!(
+            st.status.success(),
+            "{}",
+            String::from_utf8_lossy(&st.stderr)
+        );
+        let saved = gala_train::fit::read_run_config(&out).unwrap();
+        assert_eq!(saved.stage1.instance_mask_balance, flag == "true");
+        let ins: Vec<f64> = std::fs::read_to_string(out.join("log.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+            .filter_map(|v| v["instance"].as_f64())
+            .collect();
+        assert!(
+            !ins.is_empty() && ins.iter().all(|x| x.is_finite() && *x > 0.0),
+            "{ins:?}"
+        );
+        curves.push(ins);
+    }
+    assert_ne!(curves[0], curves[1], "the flag changed nothing");
+}

@@ -667,6 +667,7 @@ fn stage1_ply(
         dim: s.ins_dim as u32,
         lr: s.ply_feature_lr,
         pixels: s.instance_pixels,
+        mask_balance: s.instance_mask_balance,
         seed: cfg.seed,
     };
     obs.note(&format!(

@@ -144,17 +144,95 @@ pub fn sample_masked_pixels(
     (px, ids)
 }
 
+/// Up to `n` distinct masked pixels shared out equally between the masks (a mask smaller
+/// than its share gives all its pixels and the rest goes to the others: water-filling),
+/// each mask's drawn without replacement; all of them when fewer. With the uniform draw of
+/// [`sample_masked_pixels`] a mask's weight in the loss is its area, so the table and the
+/// floor decide the instance field and a book lying on the table barely moves from it;
+/// here every mask counts the same.
+pub fn sample_masked_pixels_balanced(
+    mask_ids: &[i32],
+    n: usize,
+    rng: &mut crate::rng::Rng,
+) -> (Vec<usize>, Vec<i32>) {
+    // Bucket the pixels by mask in one counting sort (neighbouring pixels mostly share a
+    // mask, so the id → slot lookups mostly hit the previous one): a few ms at 1 Mpx.
+    let mut distinct = std::collections::BTreeSet::new();
+    let mut prev = -1;
+    for &id in mask_ids {
+        if id >= 0 && id != prev {
+            distinct.insert(id);
+            prev = id;
+        }
+    }
+    let ids: Vec<i32> = distinct.into_iter().collect();
+    let mut slot_of = vec![usize::MAX; mask_ids.len()];
+    let (mut prev, mut prev_slot) = (-1, usize::MAX);
+    let mut count = vec![0usize; ids.len()];
+    for (p, &id) in mask_ids.iter().enumerate() {
+        if id < 0 {
+            continue;
+        }
+        if id != prev {
+            (prev, prev_slot) = (id, ids.binary_search(&id).unwrap_or(0));
+        }
+        slot_of[p] = prev_slot;
+        count[prev_slot] += 1;
+    }
+    let mut start: Vec<usize> = count
+        .iter()
+        .scan(0, |acc, &c| {
+            let s = *acc;
+            *acc += c;
+            Some(s)
+        })
+        .collect();
+    let bounds: Vec<(usize, usize)> = start.iter().zip(&count).map(|(&s, &c)| (s, c)).collect();
+    let mut flat = vec![0usize; count.iter().sum()];
+    for (p, &k) in slot_of.iter().enumerate() {
+        if k != usize::MAX {
+            flat[start[k]] = p;
+            start[k] += 1;
+        }
+    }
+    // Water-filling from the smallest mask up: each takes min(size, budget / masks left).
+    let mut order: Vec<usize> = (0..ids.len()).collect();
+    order.sort_by_key(|&k| (count[k], ids[k]));
+    let (mut left, mut budget) = (ids.len(), n);
+    let (mut px_out, mut ids_out) = (Vec::new(), Vec::new());
+    for k in order {
+        let (s, c) = bounds[k];
+        let px = &mut flat[s..s + c];
+        let take = c.min(budget / left.max(1));
+        for i in 0..take {
+            let j = i + rng.below(c - i);
+            px.swap(i, j);
+        }
+        px_out.extend_from_slice(&px[..take]);
+        ids_out.extend(std::iter::repeat_n(ids[k], take));
+        budget -= take;
+        left -= 1;
+    }
+    (px_out, ids_out)
+}
+
 /// The instance loss of a rendered feature image `[H·W][d]` with SAM ids `[H·W]`, on up to
-/// `pixels` sampled masked pixels, and its gradient as an image `[H·W][d]` (zero where not
-/// sampled).
+/// `pixels` sampled masked pixels (uniformly, or shared equally between masks when
+/// `balanced`: [`sample_masked_pixels_balanced`]), and its gradient as an image
+/// `[H·W][d]` (zero where not sampled).
 pub fn instance_image_grad(
     image: &[f32],
     mask_ids: &[i32],
     d: usize,
     pixels: usize,
+    balanced: bool,
     rng: &mut crate::rng::Rng,
 ) -> (f32, Vec<f32>) {
-    let (sampled, ids) = sample_masked_pixels(mask_ids, pixels, rng);
+    let (sampled, ids) = if balanced {
+        sample_masked_pixels_balanced(mask_ids, pixels, rng)
+    } else {
+        sample_masked_pixels(mask_ids, pixels, rng)
+    };
     let feats: Vec<f32> = sampled
         .iter()
         .flat_map(|&p| image[p * d..(p + 1) * d].iter().copied())
@@ -247,6 +325,30 @@ mod tests {
                 g[i]
             );
         }
+    }
+
+    /// Balanced sampling: distinct masked pixels, each mask gets min(size, its share) and
+    /// the budget is spent when the masks have enough pixels.
+    #[test]
+    fn balanced_sampling_shares_pixels_between_masks() {
+        // Mask 0: 1000 px, mask 1: 30 px, mask 2: 300 px, unmasked 100 px.
+        let mut ids = vec![0i32; 1000];
+        ids.extend(std::iter::repeat_n(1, 30));
+        ids.extend(std::iter::repeat_n(2, 300));
+        ids.extend(std::iter::repeat_n(-1, 100));
+        let mut rng = crate::rng::Rng::new(3);
+        let (px, got) = sample_masked_pixels_balanced(&ids, 600, &mut rng);
+        let count = |m: i32| got.iter().filter(|&&g| g == m).count();
+        // 600 / 3 = 200 each; mask 1 has 30, so 570 remain for two: 285 each.
+        assert_eq!((count(1), count(2), count(0)), (30, 285, 285));
+        let mut seen = px.clone();
+        seen.sort_unstable();
+        seen.dedup();
+        assert_eq!(seen.len(), px.len(), "pixels are distinct");
+        assert!(px.iter().zip(&got).all(|(&p, &g)| ids[p] == g));
+        // A budget past all masked pixels takes them all.
+        let (all, _) = sample_masked_pixels_balanced(&ids, 5000, &mut rng);
+        assert_eq!(all.len(), 1330);
     }
 
     /// Gradient descent on the features separates the masks (loss falls by half).

@@ -25,6 +25,8 @@ pub struct PlyFeatureConfig {
     pub lr: f32,
     /// SAM pixels sampled per step.
     pub pixels: u32,
+    /// Share them equally between masks (`Stage1Config::instance_mask_balance`).
+    pub mask_balance: bool,
     /// Seed of the initialisation, the view order and the pixel sampler.
     pub seed: u64,
 }
@@ -95,7 +97,14 @@ impl PlyFeatureTrainer {
             .gpu
             .read_features(cam.width, cam.height, self.cfg.dim)?;
         let mut rng = Rng::fork(self.cfg.seed, 0x1a5 ^ self.step as u64);
-        let (loss, dimg) = instance_image_grad(&image, sam, d, self.cfg.pixels as usize, &mut rng);
+        let (loss, dimg) = instance_image_grad(
+            &image,
+            sam,
+            d,
+            self.cfg.pixels as usize,
+            self.cfg.mask_balance,
+            &mut rng,
+        );
         if !loss.is_finite() {
             return Err(Error::invalid(format!(
                 "fit --ply: the instance loss became {loss} at step {}",

@@ -54,6 +54,13 @@ pub struct Stage1Config {
     /// Pixels sampled per step for the instance loss.
     #[arg(skip = 8192u32)]
     pub instance_pixels: u32,
+    /// Share the instance loss's pixels equally between the view's masks (default) instead
+    /// of drawing them uniformly (`false`: the paper), so every mask weighs the same in the
+    /// loss and small objects get instance features of their own
+    /// (`train::instance::sample_masked_pixels_balanced`; measured on the demo: 2D mIoU
+    /// +0.12, codebook +0.15, 3D +0.15, docs/stage1.md).
+    #[arg(long = "instance-mask-balance", default_value_t = true, action = clap::ArgAction::Set)]
+    pub instance_mask_balance: bool,
     /// Learning rates (Scaffold-GS; offsets scaled by the scene extent).
     #[command(flatten)]
     #[serde(flatten)]
@@ -159,6 +166,7 @@ impl Default for Stage1Config {
             lambda_scale: 0.01,
             lambda_ins: 0.001,
             instance_pixels: 8192,
+            instance_mask_balance: true,
             lr: LearningRates::default(),
             start_stat: 500,
             update_from: 1500,

@@ -644,6 +644,7 @@ impl Stage1Trainer {
                 sam,
                 d,
                 self.cfg.instance_pixels as usize,
+                self.cfg.instance_mask_balance,
                 &mut rng,
             );
             ins_loss = loss;
