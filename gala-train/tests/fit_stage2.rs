@@ -28,6 +28,61 @@ fn losses(run: &std::path::Path) -> Vec<f64> {
         .collect()
 }
 
+/// A 4-view synthetic scene of `w × h` pixels in `dir/scene` and a `fit --config` file for
+/// it (`dir/cfg.json`, held-out every 4th view) with these settings: (scene, file).
+fn scene_and_config(
+    dir: &Path,
+    (width, height, points_per_view): (u32, u32, u32),
+    seed: u64,
+    stage1: Stage1Config,
+    stage2: Stage2Config,
+) -> (PathBuf, PathBuf) {
+    let scene = dir.join("scene");
+    let sc = SynthConfig {
+        width,
+        height,
+        views: 4,
+        points_per_view,
+        dim: 16,
+        ..Default::default()
+    };
+    generate(&sc, &scene, false).unwrap();
+    let file = FitConfig {
+        scene: scene.clone(),
+        out: dir.join("unused"),
+        holdout_every: Some(4),
+        holdout: None,
+        images_scale: 1,
+        background: [0.0; 3],
+        seed,
+        ply: None,
+        stage1,
+        stage2,
+    };
+    let cfg_path = dir.join("cfg.json");
+    std::fs::write(&cfg_path, serde_json::to_string(&file).unwrap()).unwrap();
+    (scene, cfg_path)
+}
+
+/// `gala-train fit --config cfg --scene scene --out out` plus `args`; asserts success.
+fn fit_cli(cfg: &Path, scene: &Path, out: &Path, args: &[&str]) {
+    let st = std::process::Command::new(env!("CARGO_BIN_EXE_gala-train"))
+        .args(["fit", "--config"])
+        .arg(cfg)
+        .arg("--scene")
+        .arg(scene)
+        .arg("--out")
+        .arg(out)
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+}
+
 #[test]
 fn fit_trains_both_stages_and_retrains_the_head() {
     let Some(ctx) = gpu::test_context() else {
@@ -223,54 +278,24 @@ fn cli_config_takes_the_given_flags() {
         return;
     }
     let dir = tmp("cli");
-    let scene = dir.join("scene");
-    let sc = SynthConfig {
-        width: 32,
-        height: 24,
-        views: 4,
-        points_per_view: 60,
-        dim: 16,
+    let stage1 = Stage1Config {
+        iterations: 6,
+        checkpoint_every: 0,
         ..Default::default()
     };
-    generate(&sc, &scene, false).unwrap();
-    let file = FitConfig {
-        scene: scene.clone(),
-        out: dir.join("unused"),
-        holdout_every: Some(4),
-        holdout: None,
-        images_scale: 1,
-        background: [0.0; 3],
-        seed: 9,
-        ply: None,
-        stage1: Stage1Config {
-            iterations: 6,
-            checkpoint_every: 0,
-            ..Default::default()
-        },
-        stage2: Stage2Config {
-            steps: 3,
-            lr: 5e-3,
-            backend: Stage2Backend::Cpu,
-            ..Default::default()
-        },
+    let stage2 = Stage2Config {
+        steps: 3,
+        lr: 5e-3,
+        backend: Stage2Backend::Cpu,
+        ..Default::default()
     };
-    let cfg_path = dir.join("cfg.json");
-    std::fs::write(&cfg_path, serde_json::to_string(&file).unwrap()).unwrap();
+    let (scene, cfg_path) = scene_and_config(&dir, (32, 24, 60), 9, stage1, stage2);
     let out = dir.join("run");
-    let st = std::process::Command::new(env!("CARGO_BIN_EXE_gala-train"))
-        .args(["fit", "--config"])
-        .arg(&cfg_path)
-        .arg("--scene")
-        .arg(&scene)
-        .arg("--out")
-        .arg(&out)
-        .args(["--stage1-only", "--stage2-iters", "15000", "--seed", "2"])
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
+    fit_cli(
+        &cfg_path,
+        &scene,
+        &out,
+        &["--stage1-only", "--stage2-iters", "15000", "--seed", "2"],
     );
     let saved = gala_train::fit::read_run_config(&out).unwrap();
     assert_eq!(saved.stage1.iterations, 6, "from the file");
@@ -289,54 +314,23 @@ fn instance_mask_balance_changes_the_instance_loss() {
         return;
     }
     let dir = tmp("balance");
-    let scene = dir.join("scene");
-    let sc = SynthConfig {
-        width: 48,
-        height: 36,
-        views: 4,
-        points_per_view: 80,
-        dim: 16,
+    // Fewer sampled pixels than the views have masked ones, so the two draws differ.
+    let stage1 = Stage1Config {
+        iterations: 4,
+        instance_pixels: 400,
+        checkpoint_every: 0,
         ..Default::default()
     };
-    generate(&sc, &scene, false).unwrap();
-    // Fewer sampled pixels than the views have masked ones, so the two draws differ.
-    let file = FitConfig {
-        scene: scene.clone(),
-        out: dir.join("unused"),
-        holdout_every: Some(4),
-        holdout: None,
-        images_scale: 1,
-        background: [0.0; 3],
-        seed: 3,
-        ply: None,
-        stage1: Stage1Config {
-            iterations: 4,
-            instance_pixels: 400,
-            checkpoint_every: 0,
-            ..Default::default()
-        },
-        stage2: Stage2Config::default(),
-    };
-    let cfg_path = dir.join("cfg.json");
-    std::fs::write(&cfg_path, serde_json::to_string(&file).unwrap()).unwrap();
+    let (scene, cfg_path) =
+        scene_and_config(&dir, (48, 36, 80), 3, stage1, Stage2Config::default());
     let mut curves = vec![];
     for flag in ["true", "false"] {
         let out = dir.join(format!("run-{flag}"));
-        let st = std::process::Command::new(env!("CARGO_BIN_EXE_gala-train"))
-            .arg("fit")
-            .arg("--config")
-            .arg(&cfg_path)
-            .arg("--scene")
-            .arg(&scene)
-            .arg("--out")
-            .arg(&out)
-            .args(["--stage1-only", "--instance-mask-balance", flag])
-            .output()
-            .unwrap();
-        assert!(
-            st.status.success(),
-            "{}",
-            String::from_utf8_lossy(&st.stderr)
+        fit_cli(
+            &cfg_path,
+            &scene,
+            &out,
+            &["--stage1-only", "--instance-mask-balance", flag],
         );
         let saved = gala_train::fit::read_run_config(&out).unwrap();
         assert_eq!(saved.stage1.instance_mask_balance, flag == "true");
