@@ -155,8 +155,9 @@ pub fn sample_masked_pixels_balanced(
     n: usize,
     rng: &mut crate::rng::Rng,
 ) -> (Vec<usize>, Vec<i32>) {
-    // Bucket the pixels by mask in one counting sort (neighbouring pixels mostly share a
-    // mask, so the id → slot lookups mostly hit the previous one): a few ms at 1 Mpx.
+    // Bucket the pixels by mask in a counting sort (neighbouring pixels mostly share a
+    // mask, so the id → slot lookups mostly hit the previous one). Measured at 1 Mpx with
+    // 100 masks (a throwaway example, 3 runs): 6–15 ms, the uniform draw 2–12 ms.
     let mut distinct = std::collections::BTreeSet::new();
     let mut prev = -1;
     for &id in mask_ids {
@@ -166,18 +167,23 @@ pub fn sample_masked_pixels_balanced(
         }
     }
     let ids: Vec<i32> = distinct.into_iter().collect();
-    let mut slot_of = vec![usize::MAX; mask_ids.len()];
-    let (mut prev, mut prev_slot) = (-1, usize::MAX);
+    // Slot of each masked pixel, in pixel order (the same walk counts, then fills).
+    let ids_ref = &ids;
+    let slots = || {
+        let (mut prev, mut slot) = (-1, 0usize);
+        mask_ids.iter().enumerate().filter_map(move |(p, &id)| {
+            if id < 0 {
+                return None;
+            }
+            if id != prev {
+                (prev, slot) = (id, ids_ref.binary_search(&id).unwrap_or(0));
+            }
+            Some((p, slot))
+        })
+    };
     let mut count = vec![0usize; ids.len()];
-    for (p, &id) in mask_ids.iter().enumerate() {
-        if id < 0 {
-            continue;
-        }
-        if id != prev {
-            (prev, prev_slot) = (id, ids.binary_search(&id).unwrap_or(0));
-        }
-        slot_of[p] = prev_slot;
-        count[prev_slot] += 1;
+    for (_, k) in slots() {
+        count[k] += 1;
     }
     let mut start: Vec<usize> = count
         .iter()
@@ -189,11 +195,9 @@ pub fn sample_masked_pixels_balanced(
         .collect();
     let bounds: Vec<(usize, usize)> = start.iter().zip(&count).map(|(&s, &c)| (s, c)).collect();
     let mut flat = vec![0usize; count.iter().sum()];
-    for (p, &k) in slot_of.iter().enumerate() {
-        if k != usize::MAX {
-            flat[start[k]] = p;
-            start[k] += 1;
-        }
+    for (p, k) in slots() {
+        flat[start[k]] = p;
+        start[k] += 1;
     }
     // Water-filling from the smallest mask up: each takes min(size, budget / masks left).
     let mut order: Vec<usize> = (0..ids.len()).collect();
