@@ -462,3 +462,166 @@ fn linear_parameterisation_and_given_colours_match_cpu_twin() {
     assert_grads_close("linear opacities", &v_op.read(&ctx).unwrap(), &cop);
     gpu::assert_clean(&ctx);
 }
+
+#[test]
+fn compositing_backward_with_other_channel_counts_matches_cpu_twin() {
+    // The compositing kernels carry 1..=4 colour channels; the stacked ones loop over a
+    // fixed 4 and mask past `channels` (so NIR unrolls them). Every variant against the
+    // twin with 1, 2 and 4 channels, colours given, all four image gradients.
+    use gala_train::raster::backward::{self as bw, record_backward_variant, ImageGradBuffers};
+    use gala_train::raster::forward::{RasterVariant, STACKED_PIXELS};
+    let Some(ctx) = gpu::test_context() else {
+        return;
+    };
+    let native = ctx.info().float_atomic_add;
+    let mut rng = Rng(23);
+    let (w, h, n, d) = (53u32, 41u32, 400usize, 6usize);
+    let cam = camera(w, h, Vec3::new(0.2, -0.1, 2.5));
+    let g = scene(&mut rng, n, 0, d);
+    let cm = CameraModel::<f32>::new(&cam);
+    let scales: Vec<[f32; 3]> = g.log_scales.iter().map(|s| s.map(f32::exp)).collect();
+    let opac: Vec<f32> = g
+        .opacity_logits
+        .iter()
+        .map(|&l| 1.0 / (1.0 + (-l).exp()))
+        .collect();
+    let splats = r::project(&cm, &g.means, &g.rotations, &scales, &opac);
+    let bins = r::bin(&splats, w, h);
+    let np = (w * h) as usize;
+    for c in [1usize, 2, 4] {
+        let colors: Vec<f32> = (0..n * c).map(|_| rng.range(0.0, 1.0)).collect();
+        let bg = [0.2f32, 0.5, 0.7, 0.9];
+        let inp = RasterInputs {
+            splats: &splats,
+            colors: &colors,
+            channels: c,
+            features: &g.features,
+            feature_dim: d,
+            background: &bg[..c],
+            width: w,
+            height: h,
+        };
+        let out = r::rasterize(&inp, &bins);
+        let gc: Vec<f32> = (0..np * c).map(|_| rng.range(-1.0, 1.0)).collect();
+        let gf: Vec<f32> = (0..np * d).map(|_| rng.range(-1.0, 1.0)).collect();
+        let gd: Vec<f32> = (0..np).map(|_| rng.range(-1.0, 1.0)).collect();
+        let ga: Vec<f32> = (0..np).map(|_| rng.range(-1.0, 1.0)).collect();
+        let og = r::OutputGrads {
+            color: &gc,
+            features: &gf,
+            depth: &gd,
+            alpha: &ga,
+        };
+        let cpu = r::rasterize_backward(&inp, &bins, &out, &og, false);
+
+        let one = |v: &[f32]| {
+            let mut v = v.to_vec();
+            v.push(0.0);
+            ctx.upload(&v).unwrap()
+        };
+        let sp = upload_splats(&ctx, &splats);
+        let b_col = ctx.upload(&colors).unwrap();
+        let feats = ctx.upload(&pack_features(&g.features, d, false)).unwrap();
+        let mut ids = bins.gaussian_ids.clone();
+        ids.push(0);
+        let ids = ctx.upload(&ids).unwrap();
+        let ranges = ctx.upload(&bins.tile_ranges).unwrap();
+        let (o_c, o_f, o_d, o_a, o_t) = (
+            one(&out.color),
+            one(&out.features),
+            one(&out.depth),
+            one(&out.alpha),
+            one(&out.final_t),
+        );
+        let o_n = ctx.upload(&out.n_contrib).unwrap();
+        let (b_gc, b_gf, b_gd, b_ga) = (one(&gc), one(&gf), one(&gd), one(&ga));
+        let stride = bw::grad_stride(c as u32, d as u32) as usize;
+        let grads: Buffer<f32> = ctx.buffer(n * stride).unwrap();
+        let dummy = ctx.buffer::<f32>(1).unwrap();
+        let sb = SplatBuffers {
+            means2d: &sp.means2d,
+            radii: &sp.radii,
+            depths: &sp.depths,
+            conic_opacity: &sp.conic_opacity,
+            colors: &dummy,
+        };
+        let rb = RasterBuffers {
+            ranges: &ranges,
+            ids: &ids,
+            colors: &b_col,
+            features: &feats,
+        };
+        let ib = ImageBuffers {
+            color: &o_c,
+            features: &o_f,
+            depth: &o_d,
+            alpha: &o_a,
+            final_t: &o_t,
+            n_contrib: &o_n,
+        };
+        let gb = ImageGradBuffers {
+            color: &b_gc,
+            features: &b_gf,
+            depth: &b_gd,
+            alpha: &b_ga,
+        };
+        let mut background = [0.0f32; 4];
+        background[..c].copy_from_slice(&bg[..c]);
+        let rp = RasterParams {
+            width: w,
+            height: h,
+            tiles_x: bins.tiles_x,
+            channels: c as u32,
+            feature_dim: d as u32,
+            flags: bw::HAS_COLOR_GRAD
+                | bw::HAS_FEATURE_GRAD
+                | bw::HAS_DEPTH_GRAD
+                | bw::HAS_ALPHA_GRAD,
+            pad: [0; 2],
+            background,
+        };
+        let variants = std::iter::once(RasterVariant::PerPixel)
+            .chain(STACKED_PIXELS.map(RasterVariant::Stacked));
+        for variant in variants {
+            let what = format!("C={c} {variant:?}");
+            let mut rec = ctx.record().unwrap();
+            rec.fill(&grads, 0);
+            record_backward_variant(&mut rec, &rp, &sb, &rb, &ib, &gb, &grads, !native, variant)
+                .unwrap();
+            rec.submit_wait().unwrap();
+            let rec_g = grads.read(&ctx).unwrap();
+            let col = |slot: usize, len: usize| -> Vec<f32> {
+                (0..n)
+                    .flat_map(|i| rec_g[i * stride + slot..i * stride + slot + len].to_vec())
+                    .collect()
+            };
+            let cpu_m2: Vec<f32> = cpu.splats.iter().flat_map(|x| x.mean2d).collect();
+            let cpu_con: Vec<f32> = cpu.splats.iter().flat_map(|x| x.conic).collect();
+            let cpu_op: Vec<f32> = cpu.splats.iter().map(|x| x.opacity).collect();
+            let cpu_z: Vec<f32> = cpu.splats.iter().map(|x| x.depth).collect();
+            assert_grads_close(
+                &format!("{what} mean2d"),
+                &col(bw::slot::MEAN2D, 2),
+                &cpu_m2,
+            );
+            assert_grads_close(&format!("{what} conic"), &col(bw::slot::CONIC, 3), &cpu_con);
+            assert_grads_close(
+                &format!("{what} opacity"),
+                &col(bw::slot::OPACITY, 1),
+                &cpu_op,
+            );
+            assert_grads_close(&format!("{what} depth"), &col(bw::slot::DEPTH, 1), &cpu_z);
+            assert_grads_close(
+                &format!("{what} colour"),
+                &col(bw::slot::COLOR, c),
+                &cpu.colors,
+            );
+            assert_grads_close(
+                &format!("{what} features"),
+                &col(bw::slot::COLOR + c, d),
+                &cpu.features,
+            );
+        }
+    }
+    gpu::assert_clean(&ctx);
+}
