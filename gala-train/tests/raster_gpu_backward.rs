@@ -36,9 +36,188 @@ fn assert_grads_close(what: &str, gpu: &[f32], cpu: &[f32]) {
     );
 }
 
+/// Linear scales and opacities of `g` (the parameterisation decoders such as Scaffold-GS's
+/// hand the projection).
+fn linear_scales_and_opacities(g: &gala_train::Gaussians) -> (Vec<[f32; 3]>, Vec<f32>) {
+    let scales = g.log_scales.iter().map(|s| s.map(f32::exp)).collect();
+    let opac = g
+        .opacity_logits
+        .iter()
+        .map(|&l| 1.0 / (1.0 + (-l).exp()))
+        .collect();
+    (scales, opac)
+}
+
+/// The GPU's per-Gaussian gradient record (`n` records of `9 + c + d` floats, the
+/// twin's slot order) against the twin's gradients, group by group.
+fn assert_record_matches(
+    what: &str,
+    record: &[f32],
+    (n, c, d): (usize, usize, usize),
+    cpu: &r::RasterGrads<f32>,
+) {
+    use gala_train::raster::backward::{grad_stride, slot};
+    let s = grad_stride(c as u32, d as u32) as usize;
+    let col = |at: usize, len: usize| -> Vec<f32> {
+        (0..n)
+            .flat_map(|i| record[i * s + at..i * s + at + len].to_vec())
+            .collect()
+    };
+    let m2: Vec<f32> = cpu.splats.iter().flat_map(|x| x.mean2d).collect();
+    let conic: Vec<f32> = cpu.splats.iter().flat_map(|x| x.conic).collect();
+    let op: Vec<f32> = cpu.splats.iter().map(|x| x.opacity).collect();
+    let z: Vec<f32> = cpu.splats.iter().map(|x| x.depth).collect();
+    let abs: Vec<f32> = cpu.mean2d_abs.iter().flatten().copied().collect();
+    assert_grads_close(&format!("{what} mean2d"), &col(slot::MEAN2D, 2), &m2);
+    assert_grads_close(&format!("{what} conic"), &col(slot::CONIC, 3), &conic);
+    assert_grads_close(&format!("{what} opacity"), &col(slot::OPACITY, 1), &op);
+    assert_grads_close(&format!("{what} depth"), &col(slot::DEPTH, 1), &z);
+    assert_grads_close(&format!("{what} |mean2d|"), &col(slot::MEAN2D_ABS, 2), &abs);
+    assert_grads_close(&format!("{what} colour"), &col(slot::COLOR, c), &cpu.colors);
+    assert_grads_close(
+        &format!("{what} features"),
+        &col(slot::COLOR + c, d),
+        &cpu.features,
+    );
+}
+
+/// The twin's forward state and the image gradients on the device: what every
+/// compositing-backward variant reads. `features` are packed as the kernels read them.
+/// Random upstream gradients in [-1, 1) for every output of a `np`-pixel image with `c`
+/// colour channels and `d` features; `view` lends them as the twin's `OutputGrads`.
+struct RandomOutputGrads {
+    color: Vec<f32>,
+    features: Vec<f32>,
+    depth: Vec<f32>,
+    alpha: Vec<f32>,
+}
+
+impl RandomOutputGrads {
+    fn new(rng: &mut Rng, np: usize, c: usize, d: usize) -> Self {
+        let mut draw = |len: usize| (0..len).map(|_| rng.range(-1.0, 1.0)).collect::<Vec<f32>>();
+        let color = draw(np * c);
+        let features = draw(np * d);
+        let depth = draw(np);
+        let alpha = draw(np);
+        Self {
+            color,
+            features,
+            depth,
+            alpha,
+        }
+    }
+
+    fn view(&self) -> r::OutputGrads<'_, f32> {
+        r::OutputGrads {
+            color: &self.color,
+            features: &self.features,
+            depth: &self.depth,
+            alpha: &self.alpha,
+        }
+    }
+}
+
+struct BackwardInputs {
+    splats: common::SplatData,
+    colors: Buffer<f32>,
+    features: Buffer<u32>,
+    ids: Buffer<u32>,
+    ranges: Buffer<[u32; 2]>,
+    image: [Buffer<f32>; 5],
+    n_contrib: Buffer<u32>,
+    grads_in: [Buffer<f32>; 4],
+    dummy: Buffer<f32>,
+}
+
+impl BackwardInputs {
+    fn upload(
+        ctx: &gpu::Context,
+        splats: &[r::Splat<f32>],
+        bins: &r::TileBins,
+        colors: &[f32],
+        features: &[u32],
+        out: &r::RenderOutput<f32>,
+        og: &r::OutputGrads<'_, f32>,
+    ) -> Self {
+        // A trailing zero so that no buffer is empty (D = 0, no gradient given).
+        let one = |v: &[f32]| {
+            let mut v = v.to_vec();
+            v.push(0.0);
+            ctx.upload(&v).unwrap()
+        };
+        let mut ids = bins.gaussian_ids.clone();
+        ids.push(0);
+        Self {
+            splats: upload_splats(ctx, splats),
+            colors: ctx.upload(colors).unwrap(),
+            features: ctx.upload(features).unwrap(),
+            ids: ctx.upload(&ids).unwrap(),
+            ranges: ctx.upload(&bins.tile_ranges).unwrap(),
+            image: [
+                one(&out.color),
+                one(&out.features),
+                one(&out.depth),
+                one(&out.alpha),
+                one(&out.final_t),
+            ],
+            n_contrib: ctx.upload(&out.n_contrib).unwrap(),
+            grads_in: [
+                one(og.color),
+                one(og.features),
+                one(og.depth),
+                one(og.alpha),
+            ],
+            dummy: ctx.buffer::<f32>(1).unwrap(),
+        }
+    }
+
+    /// Records `variant`'s backward into `grads` (zeroed first).
+    fn record<'a>(
+        &'a self,
+        rec: &mut gpu::Recorder<'a>,
+        rp: &RasterParams,
+        grads: &'a Buffer<f32>,
+        cas: bool,
+        variant: gala_train::raster::forward::RasterVariant,
+    ) {
+        use gala_train::raster::backward::{record_backward_variant, ImageGradBuffers};
+        let sb = SplatBuffers {
+            means2d: &self.splats.means2d,
+            radii: &self.splats.radii,
+            depths: &self.splats.depths,
+            conic_opacity: &self.splats.conic_opacity,
+            colors: &self.dummy,
+        };
+        let rb = RasterBuffers {
+            ranges: &self.ranges,
+            ids: &self.ids,
+            colors: &self.colors,
+            features: &self.features,
+        };
+        let [c, f, d, a, t] = &self.image;
+        let ib = ImageBuffers {
+            color: c,
+            features: f,
+            depth: d,
+            alpha: a,
+            final_t: t,
+            n_contrib: &self.n_contrib,
+        };
+        let [gc, gf, gd, ga] = &self.grads_in;
+        let gb = ImageGradBuffers {
+            color: gc,
+            features: gf,
+            depth: gd,
+            alpha: ga,
+        };
+        rec.fill(grads, 0);
+        record_backward_variant(rec, rp, &sb, &rb, &ib, &gb, grads, cas, variant).unwrap();
+    }
+}
+
 #[test]
 fn backward_matches_cpu_twin() {
-    use gala_train::raster::backward::{self as bw, record_backward_variant, ImageGradBuffers};
+    use gala_train::raster::backward as bw;
     use gala_train::raster::forward::{RasterVariant, DETACH_FEATURE_GEOMETRY, STACKED_PIXELS};
     use gala_train::raster::project::{record_project_backward, GaussianGradBuffers};
     let Some(ctx) = gpu::test_context() else {
@@ -74,23 +253,15 @@ fn backward_matches_cpu_twin() {
         let bg = [0.3f32, 0.6, 0.1];
         let fwd = r::render(&p, &cm, bg);
         let np = (w * h) as usize;
-        let gc: Vec<f32> = (0..np * 3).map(|_| rng.range(-1.0, 1.0)).collect();
-        let mut gf: Vec<f32> = (0..np * d).map(|_| rng.range(-1.0, 1.0)).collect();
+        let mut grads_out = RandomOutputGrads::new(&mut rng, np, 3, d);
         if sparse && d > 0 {
-            for px in gf.chunks_exact_mut(d) {
+            for px in grads_out.features.chunks_exact_mut(d) {
                 if rng.range(0.0, 1.0) > 0.03 {
                     px.fill(0.0);
                 }
             }
         }
-        let gd: Vec<f32> = (0..np).map(|_| rng.range(-1.0, 1.0)).collect();
-        let ga: Vec<f32> = (0..np).map(|_| rng.range(-1.0, 1.0)).collect();
-        let og = r::OutputGrads {
-            color: &gc,
-            features: &gf,
-            depth: &gd,
-            alpha: &ga,
-        };
+        let og = grads_out.view();
         let inp = RasterInputs {
             splats: &fwd.splats,
             colors: &fwd.colors,
@@ -105,62 +276,18 @@ fn backward_matches_cpu_twin() {
         let cpu_pg = r::render_backward(&p, &cm, bg, &fwd, &og, detach);
 
         // Upload the twin's forward state.
-        let o = &fwd.output;
-        let sp = upload_splats(&ctx, &fwd.splats);
-        let colors = ctx.upload(&fwd.colors).unwrap();
-        let feats = ctx.upload(&pack_features(&p.features, d, f16f)).unwrap();
-        let mut ids = fwd.bins.gaussian_ids.clone();
-        ids.push(0);
-        let ids = ctx.upload(&ids).unwrap();
-        let ranges = ctx.upload(&fwd.bins.tile_ranges).unwrap();
-        let one = |v: &[f32]| {
-            ctx.upload(
-                &v.iter()
-                    .copied()
-                    .chain(std::iter::once(0.0))
-                    .collect::<Vec<_>>(),
-            )
-            .unwrap()
-        };
-        let (o_c, o_f, o_d, o_a, o_t) = (
-            one(&o.color),
-            one(&o.features),
-            one(&o.depth),
-            one(&o.alpha),
-            one(&o.final_t),
+        let packed = pack_features(&p.features, d, f16f);
+        let bi = BackwardInputs::upload(
+            &ctx,
+            &fwd.splats,
+            &fwd.bins,
+            &fwd.colors,
+            &packed,
+            &fwd.output,
+            &og,
         );
-        let o_n = ctx.upload(&o.n_contrib).unwrap();
-        let (b_gc, b_gf, b_gd, b_ga) = (one(&gc), one(&gf), one(&gd), one(&ga));
         let stride = bw::grad_stride(3, d as u32);
         let grads: Buffer<f32> = ctx.buffer(n * stride as usize).unwrap();
-        let dummy = ctx.buffer::<f32>(1).unwrap();
-        let sb = SplatBuffers {
-            means2d: &sp.means2d,
-            radii: &sp.radii,
-            depths: &sp.depths,
-            conic_opacity: &sp.conic_opacity,
-            colors: &dummy,
-        };
-        let rb = RasterBuffers {
-            ranges: &ranges,
-            ids: &ids,
-            colors: &colors,
-            features: &feats,
-        };
-        let ib = ImageBuffers {
-            color: &o_c,
-            features: &o_f,
-            depth: &o_d,
-            alpha: &o_a,
-            final_t: &o_t,
-            n_contrib: &o_n,
-        };
-        let gb = ImageGradBuffers {
-            color: &b_gc,
-            features: &b_gf,
-            depth: &b_gd,
-            alpha: &b_ga,
-        };
         let mut flags =
             bw::HAS_COLOR_GRAD | bw::HAS_FEATURE_GRAD | bw::HAS_DEPTH_GRAD | bw::HAS_ALPHA_GRAD;
         if detach {
@@ -187,7 +314,7 @@ fn backward_matches_cpu_twin() {
             scales: &gd.scales,
             opacities: &gd.opacities,
             sh: &gd.sh,
-            features: &feats,
+            features: &bi.features,
         };
         let v_means = ctx.buffer::<f32>(n * 3).unwrap();
         let v_quats = ctx.buffer::<[f32; 4]>(n).unwrap();
@@ -210,50 +337,12 @@ fn backward_matches_cpu_twin() {
         for variant in variants {
             let what = format!("{what} {variant:?}");
             let mut rec = ctx.record().unwrap();
-            rec.fill(&grads, 0);
-            record_backward_variant(&mut rec, &rp, &sb, &rb, &ib, &gb, &grads, cas, variant)
+            bi.record(&mut rec, &rp, &grads, cas, variant);
+            record_project_backward(&mut rec, &pp, &gbufs, &bi.splats.radii, &grads, &outg)
                 .unwrap();
-            record_project_backward(&mut rec, &pp, &gbufs, &sp.radii, &grads, &outg).unwrap();
             rec.submit_wait().unwrap();
             let rec_g = grads.read(&ctx).unwrap();
-            let s = stride as usize;
-            let col = |slot: usize, len: usize| -> Vec<f32> {
-                (0..n)
-                    .flat_map(|i| rec_g[i * s + slot..i * s + slot + len].to_vec())
-                    .collect()
-            };
-            let cpu_m2: Vec<f32> = cpu_rg.splats.iter().flat_map(|x| x.mean2d).collect();
-            let cpu_con: Vec<f32> = cpu_rg.splats.iter().flat_map(|x| x.conic).collect();
-            let cpu_op: Vec<f32> = cpu_rg.splats.iter().map(|x| x.opacity).collect();
-            let cpu_z: Vec<f32> = cpu_rg.splats.iter().map(|x| x.depth).collect();
-            let cpu_abs: Vec<f32> = cpu_rg.mean2d_abs.iter().flatten().copied().collect();
-            assert_grads_close(
-                &format!("{what} mean2d"),
-                &col(bw::slot::MEAN2D, 2),
-                &cpu_m2,
-            );
-            assert_grads_close(&format!("{what} conic"), &col(bw::slot::CONIC, 3), &cpu_con);
-            assert_grads_close(
-                &format!("{what} opacity"),
-                &col(bw::slot::OPACITY, 1),
-                &cpu_op,
-            );
-            assert_grads_close(&format!("{what} depth"), &col(bw::slot::DEPTH, 1), &cpu_z);
-            assert_grads_close(
-                &format!("{what} |mean2d|"),
-                &col(bw::slot::MEAN2D_ABS, 2),
-                &cpu_abs,
-            );
-            assert_grads_close(
-                &format!("{what} colour"),
-                &col(bw::slot::COLOR, 3),
-                &cpu_rg.colors,
-            );
-            assert_grads_close(
-                &format!("{what} features"),
-                &col(bw::slot::COLOR + 3, d),
-                &cpu_rg.features,
-            );
+            assert_record_matches(&what, &rec_g, (n, 3, d), &cpu_rg);
             let flat3 = |v: &[[f32; 3]]| v.iter().flatten().copied().collect::<Vec<f32>>();
             assert_grads_close(
                 &format!("{what} means"),
@@ -309,12 +398,7 @@ fn linear_parameterisation_and_given_colours_match_cpu_twin() {
     let cam = camera(w, h, Vec3::new(0.3, 0.1, 2.5));
     let g = scene(&mut rng, n, 0, d);
     let cm = CameraModel::<f32>::new(&cam);
-    let scales: Vec<[f32; 3]> = g.log_scales.iter().map(|s| s.map(f32::exp)).collect();
-    let opac: Vec<f32> = g
-        .opacity_logits
-        .iter()
-        .map(|&l| 1.0 / (1.0 + (-l).exp()))
-        .collect();
+    let (scales, opac) = linear_scales_and_opacities(&g);
     let colors: Vec<f32> = (0..n * 3).map(|_| rng.range(0.0, 1.0)).collect();
     let splats = r::project(&cm, &g.means, &g.rotations, &scales, &opac);
     let bins = r::bin(&splats, w, h);
@@ -468,7 +552,7 @@ fn compositing_backward_with_other_channel_counts_matches_cpu_twin() {
     // The compositing kernels carry 1..=4 colour channels; the stacked ones loop over a
     // fixed 4 and mask past `channels` (so NIR unrolls them). Every variant against the
     // twin with 1, 2 and 4 channels, colours given, all four image gradients.
-    use gala_train::raster::backward::{self as bw, record_backward_variant, ImageGradBuffers};
+    use gala_train::raster::backward as bw;
     use gala_train::raster::forward::{RasterVariant, STACKED_PIXELS};
     let Some(ctx) = gpu::test_context() else {
         return;
@@ -479,12 +563,7 @@ fn compositing_backward_with_other_channel_counts_matches_cpu_twin() {
     let cam = camera(w, h, Vec3::new(0.2, -0.1, 2.5));
     let g = scene(&mut rng, n, 0, d);
     let cm = CameraModel::<f32>::new(&cam);
-    let scales: Vec<[f32; 3]> = g.log_scales.iter().map(|s| s.map(f32::exp)).collect();
-    let opac: Vec<f32> = g
-        .opacity_logits
-        .iter()
-        .map(|&l| 1.0 / (1.0 + (-l).exp()))
-        .collect();
+    let (scales, opac) = linear_scales_and_opacities(&g);
     let splats = r::project(&cm, &g.means, &g.rotations, &scales, &opac);
     let bins = r::bin(&splats, w, h);
     let np = (w * h) as usize;
@@ -502,69 +581,14 @@ fn compositing_backward_with_other_channel_counts_matches_cpu_twin() {
             height: h,
         };
         let out = r::rasterize(&inp, &bins);
-        let gc: Vec<f32> = (0..np * c).map(|_| rng.range(-1.0, 1.0)).collect();
-        let gf: Vec<f32> = (0..np * d).map(|_| rng.range(-1.0, 1.0)).collect();
-        let gd: Vec<f32> = (0..np).map(|_| rng.range(-1.0, 1.0)).collect();
-        let ga: Vec<f32> = (0..np).map(|_| rng.range(-1.0, 1.0)).collect();
-        let og = r::OutputGrads {
-            color: &gc,
-            features: &gf,
-            depth: &gd,
-            alpha: &ga,
-        };
+        let grads_out = RandomOutputGrads::new(&mut rng, np, c, d);
+        let og = grads_out.view();
         let cpu = r::rasterize_backward(&inp, &bins, &out, &og, false);
 
-        let one = |v: &[f32]| {
-            let mut v = v.to_vec();
-            v.push(0.0);
-            ctx.upload(&v).unwrap()
-        };
-        let sp = upload_splats(&ctx, &splats);
-        let b_col = ctx.upload(&colors).unwrap();
-        let feats = ctx.upload(&pack_features(&g.features, d, false)).unwrap();
-        let mut ids = bins.gaussian_ids.clone();
-        ids.push(0);
-        let ids = ctx.upload(&ids).unwrap();
-        let ranges = ctx.upload(&bins.tile_ranges).unwrap();
-        let (o_c, o_f, o_d, o_a, o_t) = (
-            one(&out.color),
-            one(&out.features),
-            one(&out.depth),
-            one(&out.alpha),
-            one(&out.final_t),
-        );
-        let o_n = ctx.upload(&out.n_contrib).unwrap();
-        let (b_gc, b_gf, b_gd, b_ga) = (one(&gc), one(&gf), one(&gd), one(&ga));
+        let packed = pack_features(&g.features, d, false);
+        let bi = BackwardInputs::upload(&ctx, &splats, &bins, &colors, &packed, &out, &og);
         let stride = bw::grad_stride(c as u32, d as u32) as usize;
         let grads: Buffer<f32> = ctx.buffer(n * stride).unwrap();
-        let dummy = ctx.buffer::<f32>(1).unwrap();
-        let sb = SplatBuffers {
-            means2d: &sp.means2d,
-            radii: &sp.radii,
-            depths: &sp.depths,
-            conic_opacity: &sp.conic_opacity,
-            colors: &dummy,
-        };
-        let rb = RasterBuffers {
-            ranges: &ranges,
-            ids: &ids,
-            colors: &b_col,
-            features: &feats,
-        };
-        let ib = ImageBuffers {
-            color: &o_c,
-            features: &o_f,
-            depth: &o_d,
-            alpha: &o_a,
-            final_t: &o_t,
-            n_contrib: &o_n,
-        };
-        let gb = ImageGradBuffers {
-            color: &b_gc,
-            features: &b_gf,
-            depth: &b_gd,
-            alpha: &b_ga,
-        };
         let mut background = [0.0f32; 4];
         background[..c].copy_from_slice(&bg[..c]);
         let rp = RasterParams {
@@ -585,42 +609,10 @@ fn compositing_backward_with_other_channel_counts_matches_cpu_twin() {
         for variant in variants {
             let what = format!("C={c} {variant:?}");
             let mut rec = ctx.record().unwrap();
-            rec.fill(&grads, 0);
-            record_backward_variant(&mut rec, &rp, &sb, &rb, &ib, &gb, &grads, !native, variant)
-                .unwrap();
+            bi.record(&mut rec, &rp, &grads, !native, variant);
             rec.submit_wait().unwrap();
             let rec_g = grads.read(&ctx).unwrap();
-            let col = |slot: usize, len: usize| -> Vec<f32> {
-                (0..n)
-                    .flat_map(|i| rec_g[i * stride + slot..i * stride + slot + len].to_vec())
-                    .collect()
-            };
-            let cpu_m2: Vec<f32> = cpu.splats.iter().flat_map(|x| x.mean2d).collect();
-            let cpu_con: Vec<f32> = cpu.splats.iter().flat_map(|x| x.conic).collect();
-            let cpu_op: Vec<f32> = cpu.splats.iter().map(|x| x.opacity).collect();
-            let cpu_z: Vec<f32> = cpu.splats.iter().map(|x| x.depth).collect();
-            assert_grads_close(
-                &format!("{what} mean2d"),
-                &col(bw::slot::MEAN2D, 2),
-                &cpu_m2,
-            );
-            assert_grads_close(&format!("{what} conic"), &col(bw::slot::CONIC, 3), &cpu_con);
-            assert_grads_close(
-                &format!("{what} opacity"),
-                &col(bw::slot::OPACITY, 1),
-                &cpu_op,
-            );
-            assert_grads_close(&format!("{what} depth"), &col(bw::slot::DEPTH, 1), &cpu_z);
-            assert_grads_close(
-                &format!("{what} colour"),
-                &col(bw::slot::COLOR, c),
-                &cpu.colors,
-            );
-            assert_grads_close(
-                &format!("{what} features"),
-                &col(bw::slot::COLOR + c, d),
-                &cpu.features,
-            );
+            assert_record_matches(&what, &rec_g, (n, c, d), &cpu);
         }
     }
     gpu::assert_clean(&ctx);
