@@ -421,3 +421,89 @@ fn blender_scene_starts_in_the_visual_hull_and_learns() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The instance decoder's parameters and `f_s` before and after each of `steps` training
+/// steps over `views` (in order), from the same seed and anchors, and whether the trainer
+/// runs the instance field.
+#[allow(clippy::type_complexity)]
+fn instance_params_per_step(
+    data: &gala_train::data::dataset::Dataset,
+    views: &[gala_train::train::stage1::trainer::TrainView<'_>],
+    variant: gala_train::train::stage1::trainer::StepVariant,
+    steps: usize,
+) -> (Vec<(Vec<f32>, Vec<f32>)>, bool) {
+    let ctx = gpu::test_context().unwrap();
+    let cfg = Stage1Config::default();
+    let voxel = median_nn_distance(&data.points).unwrap() * 2.0;
+    let a = init_anchors(&data.points, voxel, 3, 16, 16, 5).unwrap();
+    let mut t = Stage1Trainer::new(ctx, &cfg, a, views, voxel, 1.0, 5).unwrap();
+    t.set_step_variant(variant);
+    let ins = &t.decoders().ins;
+    let range = ins.offset() as usize..ins.end() as usize;
+    let mut out = Vec::new();
+    for s in 0..=steps {
+        if s > 0 {
+            t.train_step(views, (s - 1) % views.len(), [0.0; 3])
+                .unwrap();
+        }
+        let state = t.state().unwrap();
+        out.push((
+            state.decoders[range.clone()].to_vec(),
+            state.anchors.seg_feats,
+        ));
+    }
+    gpu::assert_clean(t.ctx());
+    (out, t.trains_instance_field())
+}
+
+/// Without SAM masks the fast path leaves the instance decoder and `f_s` out of the step;
+/// the baseline, which runs them, must leave them exactly where they started (their
+/// gradients and Adam moments are zero), so the skip changes no value. With masks on the
+/// first view only, the step on the second (no masks) still moves them (Adam's momentum):
+/// the skip is per scene, never per view.
+#[test]
+fn instance_field_is_skipped_only_when_no_view_has_masks() {
+    use gala_train::train::stage1::trainer::StepVariant;
+    let Some(_) = gpu::test_context() else {
+        return;
+    };
+    let dir = tmp("ins-skip");
+    let data = load_dataset(&scene(&dir), &DatasetOptions::default()).unwrap();
+    let with_masks = train_views(&data);
+    assert!(with_masks.iter().all(|v| v.sam.is_some()));
+    let mut none = with_masks.clone();
+    for v in &mut none {
+        v.sam = None;
+    }
+    let (fast, trains_fast) = instance_params_per_step(&data, &none, StepVariant::Fast, 3);
+    let (base, trains_base) = instance_params_per_step(&data, &none, StepVariant::Baseline, 3);
+    assert!(!trains_fast && trains_base);
+    assert_eq!(fast[0], base[0], "different starting points");
+    for s in 1..=3 {
+        assert!(
+            base[s] == base[0],
+            "baseline moved the instance field without masks"
+        );
+        assert!(
+            fast[s] == fast[0],
+            "fast path moved the instance field without masks"
+        );
+    }
+
+    let mut mixed = none.clone();
+    mixed[0].sam = with_masks[0].sam;
+    let (steps, trains) = instance_params_per_step(&data, &mixed, StepVariant::Fast, 2);
+    assert!(trains);
+    assert!(
+        steps[1].0 != steps[0].0,
+        "the step with masks left the instance decoder"
+    );
+    assert!(
+        steps[2].0 != steps[1].0,
+        "the maskless step after it skipped the decoder"
+    );
+    assert!(
+        steps[2].1 != steps[1].1,
+        "the maskless step after it skipped f_s"
+    );
+}

@@ -275,6 +275,10 @@ pub struct Stage1Trainer {
     seed: u64,
     adam: AdamConfig,
     variant: StepVariant,
+    /// Whether any training view has SAM masks (and the instance loss is on): without,
+    /// the instance decoder and `f_s` get exactly zero gradients and zero Adam moments
+    /// every step, so the fast path skips their forward, backward and Adam step.
+    instance_field: bool,
 }
 
 fn work(ctx: &Context, d: &Decoders, dims: &DecodeDims) -> Result<Work> {
@@ -388,6 +392,9 @@ impl Stage1Trainer {
             seed,
             adam: AdamConfig::default(),
             variant: StepVariant::Fast,
+            instance_field: cfg.lambda_ins > 0.0
+                && cfg.ins_dim > 0
+                && views.iter().any(|v| v.sam.is_some()),
         };
         t.set_step_variant(StepVariant::from_env()?);
         Ok(t)
@@ -420,6 +427,14 @@ impl Stage1Trainer {
     /// The step path this trainer runs.
     pub fn step_variant(&self) -> StepVariant {
         self.variant
+    }
+
+    /// Whether training steps run the instance decoder and `f_s` (forward, backward,
+    /// Adam). False on the fast path when no training view has SAM masks: their gradients
+    /// would be exactly zero, so skipping them changes no value. Renders always decode the
+    /// instance features.
+    pub fn trains_instance_field(&self) -> bool {
+        self.instance_field || self.variant == StepVariant::Baseline
     }
 
     /// Sets the rasterizer's compositing flags for the next forward + backward:
@@ -490,7 +505,10 @@ impl Stage1Trainer {
     /// backward); returns the decoded dims. With `cull` on the fast path, anchors that
     /// cannot be seen from `cam` are culled first (`decode::record_cull`; one word read
     /// back) and only the kept ones are gathered, decoded and rendered, in anchor order.
-    fn decode(&mut self, cam: &Camera, cull: bool) -> Result<DecodeDims> {
+    /// `instance` off leaves the instance decoder (and the gather of `f_s` rows) out: the
+    /// feature slots of the scene then hold the last decode's values, which only a render
+    /// (always `instance` on) reads.
+    fn decode(&mut self, cam: &Camera, cull: bool, instance: bool) -> Result<DecodeDims> {
         let full = self.dims();
         let mut cull = cull && self.variant == StepVariant::Fast && full.n > 0;
         let ctx = self.raster.ctx();
@@ -535,11 +553,13 @@ impl Stage1Trainer {
             for (src, dst, width) in [
                 (&self.positions, &c.positions, 3),
                 (&self.feats.value, &c.feats, f),
-                (&self.seg.value, &c.seg, sd),
+                (&self.seg.value, &c.seg, if instance { sd } else { 0 }),
                 (&self.offsets.value, &c.offsets, 3 * k),
                 (&self.scaling.value, &c.scaling, 6),
             ] {
-                record_gather_rows(&mut rec, src, dst, &c.rows, n, width)?;
+                if width > 0 {
+                    record_gather_rows(&mut rec, src, dst, &c.rows, n, width)?;
+                }
             }
             (&c.positions, &c.feats, &c.seg, &c.offsets, &c.scaling)
         } else {
@@ -559,8 +579,10 @@ impl Stage1Trainer {
             .record_forward(&mut rec, &self.mlp_params, &w.inputs, &w.ws[1], n)?;
         d.color
             .record_forward(&mut rec, &self.mlp_params, &w.inputs, &w.ws[2], n)?;
-        d.ins
-            .record_forward(&mut rec, &self.mlp_params, seg, &w.ws[3], n)?;
+        if instance {
+            d.ins
+                .record_forward(&mut rec, &self.mlp_params, seg, &w.ws[3], n)?;
+        }
         let m = dims.gaussians();
         if m > 0 {
             rec.copy_range(w.ws[0].output(), 0, sb.opacities, 0, m)?;
@@ -592,7 +614,7 @@ impl Stage1Trainer {
         cam: &Camera,
         background: [f32; 3],
     ) -> Result<crate::raster::reference::RenderOutput<f32>> {
-        self.decode(cam, true)?;
+        self.decode(cam, true, true)?;
         self.compose_for(true)?;
         self.raster.render(&self.work.scene, cam, background)
     }
@@ -617,7 +639,8 @@ impl Stage1Trainer {
             phase[k] = clock.elapsed().as_secs_f64() * 1e3;
             *clock = std::time::Instant::now();
         };
-        let decoded = self.decode(cam, true)?;
+        let instance = self.trains_instance_field();
+        let decoded = self.decode(cam, true, instance)?;
         lap(0, &mut clock);
         let instance_on = v.sam.is_some() && self.cfg.lambda_ins > 0.0 && self.cfg.ins_dim > 0;
         self.compose_for(instance_on)?;
@@ -665,9 +688,9 @@ impl Stage1Trainer {
         let in_window =
             self.step >= self.schedule.start_stat && self.step < self.schedule.update_until;
         lap(4, &mut clock);
-        self.backward(cam, &decoded, &dims, in_window)?;
+        self.backward(cam, &decoded, &dims, in_window, instance)?;
         lap(5, &mut clock);
-        self.adam_step(&dims)?;
+        self.adam_step(&dims, instance)?;
         lap(6, &mut clock);
         self.step += 1;
         let mut report = StepReport {
@@ -708,7 +731,7 @@ impl Stage1Trainer {
             .ok_or_else(|| Error::invalid("view index out of range"))?;
         let cam = v.camera;
         let dims = self.dims();
-        let decoded = self.decode(cam, true)?;
+        let decoded = self.decode(cam, true, true)?;
         self.compose_for(false)?;
         self.raster.forward(&self.work.scene, cam, background)?;
         // Photometric loss on the device, its gradient straight into the rasterizer's input.
@@ -721,7 +744,7 @@ impl Stage1Trainer {
         };
         self.raster
             .backward_with(&self.work.scene, &og, true, true)?;
-        self.backward(cam, &decoded, &dims, false)?;
+        self.backward(cam, &decoded, &dims, false, true)?;
         let ctx = self.raster.ctx();
         let n = dims.n;
         Ok((
@@ -749,7 +772,7 @@ impl Stage1Trainer {
         background: [f32; 3],
     ) -> Result<f32> {
         let cam = views[view].camera;
-        self.decode(cam, true)?;
+        self.decode(cam, true, true)?;
         self.compose_for(false)?;
         self.raster.forward(&self.work.scene, cam, background)?;
         Ok(self.photometric(view, cam)?.total)
@@ -808,6 +831,7 @@ impl Stage1Trainer {
         dims: &DecodeDims,
         full: &DecodeDims,
         stats: bool,
+        instance: bool,
     ) -> Result<()> {
         let ctx = self.raster.ctx();
         let stride = grad_stride(3, dims.ins_dim as u32);
@@ -894,17 +918,19 @@ impl Stage1Trainer {
             n,
             false,
         )?;
-        d.ins.record_backward(
-            &mut rec,
-            pp,
-            seg,
-            &w.d_ins,
-            Some(g_seg),
-            gr,
-            &w.ws[3],
-            n,
-            false,
-        )?;
+        if instance {
+            d.ins.record_backward(
+                &mut rec,
+                pp,
+                seg,
+                &w.d_ins,
+                Some(g_seg),
+                gr,
+                &w.ws[3],
+                n,
+                false,
+            )?;
+        }
         dec::record_inputs_backward(
             &mut rec,
             &p,
@@ -920,7 +946,9 @@ impl Stage1Trainer {
                 (&c.g_seg, &self.seg),
                 (&c.g_scaling, &self.scaling),
             ] {
-                record_gather_rows(&mut rec, src, &grp.grad, &c.slot, rows, grp.width as u32)?;
+                if instance || !std::ptr::eq(grp, &self.seg) {
+                    record_gather_rows(&mut rec, src, &grp.grad, &c.slot, rows, grp.width as u32)?;
+                }
             }
         }
         if stats {
@@ -945,7 +973,9 @@ impl Stage1Trainer {
     }
 
     /// Adam, one dispatch per parameter group, learning rates on Scaffold-GS's schedules.
-    fn adam_step(&mut self, dims: &DecodeDims) -> Result<()> {
+    /// `instance` off leaves the instance decoder and `f_s` (zero gradients and moments:
+    /// Adam would not move them) out.
+    fn adam_step(&mut self, dims: &DecodeDims, instance: bool) -> Result<()> {
         let ctx = self.raster.ctx();
         let d = &self.decoders;
         let (pp, gr) = (&self.mlp_params, &self.mlp_grads);
@@ -953,9 +983,11 @@ impl Stage1Trainer {
         let t = self.step + 1;
         let rates = group_rates(&self.cfg, self.step, self.extent);
         let cfg = self.adam;
-        for (m, &rate) in [&d.opacity, &d.cov, &d.color, &d.ins]
+        let mlps = [&d.opacity, &d.cov, &d.color, &d.ins];
+        for (m, &rate) in mlps
             .into_iter()
             .zip(&rates)
+            .take(if instance { 4 } else { 3 })
         {
             self.mlp_adam.record_step(
                 &mut rec,
@@ -977,6 +1009,9 @@ impl Stage1Trainer {
             .into_iter()
             .zip(&rates[4..])
         {
+            if !instance && std::ptr::eq(grp, &self.seg) {
+                continue;
+            }
             let len = (dims.n * grp.width) as u32;
             grp.adam
                 .record_step(&mut rec, &grp.value, &grp.grad, 0, len, rate, t, &cfg)?;
@@ -1204,7 +1239,7 @@ impl Stage1Trainer {
 
     /// Decodes for `cam` and reads the neural Gaussians back ([`Decoded`]).
     pub fn decoded(&mut self, cam: &Camera) -> Result<Decoded> {
-        self.decode(cam, false)?;
+        self.decode(cam, false, true)?;
         self.read_decoded()
     }
 
@@ -1238,7 +1273,7 @@ impl Stage1Trainer {
     /// content). The colour backward of a unit ∂L/∂red: the compositor's colour slot then
     /// holds exactly Σ_p w(p).
     pub fn blend_weights(&mut self, cam: &Camera) -> Result<Vec<f32>> {
-        self.decode(cam, false)?;
+        self.decode(cam, false, true)?;
         self.compose_for(false)?;
         self.raster.forward(&self.work.scene, cam, [0.0; 3])?;
         let px = cam.width as usize * cam.height as usize;
