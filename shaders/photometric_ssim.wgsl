@@ -1,8 +1,8 @@
 // Photometric loss, pass 2: vertical 11-tap blur of pass 1's maps → μx, μy, E[x²], E[y²],
 // E[xy]; the SSIM map and its partials with respect to μx, E[x²] and E[xy]. One lane per
 // run of RUN rows of one element column (consecutive lanes: consecutive elements of a
-// row), its RUN + 10 taps loaded once (same per-output order of sums as one lane per
-// element).
+// row), each of its RUN + 10 taps loaded once into a sliding window (same per-output
+// order of sums as one lane per element).
 #include "photometric_common.wgsl"
 
 @group(0) @binding(0) var<storage, read> h4: array<vec4<f32>>;   // (x, y, x², y²) row-blurred
@@ -22,9 +22,12 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let e = t - rr * cols;
     let row0 = i32(rr * RUN);
     let h = i32(pc.height);
-    var w4: array<vec4<f32>, SPAN>;
-    var wxy: array<f32, SPAN>;
-    for (var k = 0u; k < SPAN; k++) {
+    // An 11-row window that slides down the run: every index below is a constant once the
+    // short loops unroll, so the window stays in registers (lavapipe keeps a private array
+    // indexed by a loop counter of the rolled RUN loop on the stack and gathers it per lane).
+    var w4: array<vec4<f32>, 11>;
+    var wxy: array<f32, 11>;
+    for (var k = 0u; k < 10u; k++) {
         let r = row0 + i32(k) - RADIUS;
         var a = vec4<f32>(0.0);
         var b = 0.0;
@@ -33,18 +36,35 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             a = h4[j];
             b = hxy[j];
         }
-        w4[k] = a;
-        wxy[k] = b;
+        w4[k + 1u] = a;
+        wxy[k + 1u] = b;
     }
     for (var q = 0u; q < RUN; q++) {
         let row = row0 + i32(q);
-        if row < h {
+        if row >= h {
+            break;
+        }
+        for (var k = 0u; k < 10u; k++) {
+            w4[k] = w4[k + 1u];
+            wxy[k] = wxy[k + 1u];
+        }
+        let r = row + RADIUS;
+        var a = vec4<f32>(0.0);
+        var b = 0.0;
+        if r < h {
+            let j = u32(r) * cols + e;
+            a = h4[j];
+            b = hxy[j];
+        }
+        w4[10] = a;
+        wxy[10] = b;
+        {
             var e4 = vec4<f32>(0.0);
             var exy = 0.0;
             for (var k = 0u; k < 11u; k++) {
                 let g = WIN[k];
-                e4 += g * w4[q + k];
-                exy += g * wxy[q + k];
+                e4 += g * w4[k];
+                exy += g * wxy[k];
             }
             let mx = e4.x;
             let my = e4.y;
