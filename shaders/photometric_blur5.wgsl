@@ -3,8 +3,8 @@
 // (x, y, x², y²) and a scalar map (xy): fewer, wider loads in pass 2 (lavapipe is bound by
 // the number of storage loads). One lane per run of RUN consecutive pixels of one channel
 // in a row: it loads each of the RUN + 10 pixels the run's windows cover once, into a
-// sliding window (RUN + 10 loads per map instead of 11·RUN); each output sums its 11 taps in the same
-// order as before (an out-of-image tap adds an exact 0).
+// sliding window (RUN + 10 loads per map instead of 11·RUN); each output sums its 11 taps
+// in the same order as before (an out-of-image tap adds an exact 0).
 #include "photometric_common.wgsl"
 
 @group(0) @binding(0) var<storage, read> rendered: array<f32>;   // [H][W][3]
@@ -64,25 +64,23 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         let xy = masked_pair(base, col + RADIUS, ch);
         wx[10] = xy.x;
         wy[10] = xy.y;
-        {
-            var sx = 0.0;
-            var sy = 0.0;
-            var sxx = 0.0;
-            var syy = 0.0;
-            var sxy = 0.0;
-            for (var k = 0u; k < 11u; k++) {
-                let x = wx[k];
-                let y = wy[k];
-                let g = WIN[k];
-                sx += g * x;
-                sy += g * y;
-                sxx += g * (x * x);
-                syy += g * (y * y);
-                sxy += g * (x * y);
-            }
-            let i = (base + u32(col)) * 3u + ch;
-            h4[i] = vec4<f32>(sx, sy, sxx, syy);
-            hxy[i] = sxy;
+        var sx = 0.0;
+        var sy = 0.0;
+        var sxx = 0.0;
+        var syy = 0.0;
+        var sxy = 0.0;
+        for (var k = 0u; k < 11u; k++) {
+            let x = wx[k];
+            let y = wy[k];
+            let g = WIN[k];
+            sx += g * x;
+            sy += g * y;
+            sxx += g * (x * x);
+            syy += g * (y * y);
+            sxy += g * (x * y);
         }
+        let i = (base + u32(col)) * 3u + ch;
+        h4[i] = vec4<f32>(sx, sy, sxx, syy);
+        hxy[i] = sxy;
     }
 }

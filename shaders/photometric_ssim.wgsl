@@ -10,6 +10,20 @@
 @group(0) @binding(2) var<storage, read_write> d3: array<vec4<f32>>; // (∂S/∂μx, ∂S/∂E[x²], ∂S/∂E[xy], 0)
 @group(0) @binding(3) var<storage, read_write> smap: array<f32>;   // S
 
+// Pass 1's maps of element column `e` at row `r`; zeros outside the image (zero padding).
+struct Taps {
+    m: vec4<f32>,
+    xy: f32,
+}
+
+fn taps_at_row(r: i32, cols: u32, e: u32) -> Taps {
+    if r < 0 || r >= i32(pc.height) {
+        return Taps(vec4<f32>(0.0), 0.0);
+    }
+    let j = u32(r) * cols + e;
+    return Taps(h4[j], hxy[j]);
+}
+
 @compute @workgroup_size(256)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let t = linear(gid, nwg);
@@ -28,16 +42,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     var w4: array<vec4<f32>, 11>;
     var wxy: array<f32, 11>;
     for (var k = 0u; k < 10u; k++) {
-        let r = row0 + i32(k) - RADIUS;
-        var a = vec4<f32>(0.0);
-        var b = 0.0;
-        if r >= 0 && r < h {
-            let j = u32(r) * cols + e;
-            a = h4[j];
-            b = hxy[j];
-        }
-        w4[k + 1u] = a;
-        wxy[k + 1u] = b;
+        let tap = taps_at_row(row0 + i32(k) - RADIUS, cols, e);
+        w4[k + 1u] = tap.m;
+        wxy[k + 1u] = tap.xy;
     }
     for (var q = 0u; q < RUN; q++) {
         let row = row0 + i32(q);
@@ -48,43 +55,34 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             w4[k] = w4[k + 1u];
             wxy[k] = wxy[k + 1u];
         }
-        let r = row + RADIUS;
-        var a = vec4<f32>(0.0);
-        var b = 0.0;
-        if r < h {
-            let j = u32(r) * cols + e;
-            a = h4[j];
-            b = hxy[j];
+        let tap = taps_at_row(row + RADIUS, cols, e);
+        w4[10] = tap.m;
+        wxy[10] = tap.xy;
+        var e4 = vec4<f32>(0.0);
+        var exy = 0.0;
+        for (var k = 0u; k < 11u; k++) {
+            let g = WIN[k];
+            e4 += g * w4[k];
+            exy += g * wxy[k];
         }
-        w4[10] = a;
-        wxy[10] = b;
-        {
-            var e4 = vec4<f32>(0.0);
-            var exy = 0.0;
-            for (var k = 0u; k < 11u; k++) {
-                let g = WIN[k];
-                e4 += g * w4[k];
-                exy += g * wxy[k];
-            }
-            let mx = e4.x;
-            let my = e4.y;
-            let exx = e4.z;
-            let eyy = e4.w;
-            let mx2 = mx * mx;
-            let my2 = my * my;
-            let mxy = mx * my;
-            let a1 = 2.0 * mxy + C1;
-            let a2 = 2.0 * (exy - mxy) + C2;
-            let b1 = mx2 + my2 + C1;
-            let b2 = (exx - mx2) + (eyy - my2) + C2;
-            let den = b1 * b2;
-            let s = (a1 * a2) / den;
-            let d_mu = (2.0 * my * (a2 - a1)) / den - 2.0 * mx * s * (1.0 / b1 - 1.0 / b2);
-            let d_xx = -s / b2;
-            let d_xy = (2.0 * a1) / den;
-            let i = u32(row) * cols + e;
-            d3[i] = vec4<f32>(d_mu, d_xx, d_xy, 0.0);
-            smap[i] = s;
-        }
+        let mx = e4.x;
+        let my = e4.y;
+        let exx = e4.z;
+        let eyy = e4.w;
+        let mx2 = mx * mx;
+        let my2 = my * my;
+        let mxy = mx * my;
+        let a1 = 2.0 * mxy + C1;
+        let a2 = 2.0 * (exy - mxy) + C2;
+        let b1 = mx2 + my2 + C1;
+        let b2 = (exx - mx2) + (eyy - my2) + C2;
+        let den = b1 * b2;
+        let s = (a1 * a2) / den;
+        let d_mu = (2.0 * my * (a2 - a1)) / den - 2.0 * mx * s * (1.0 / b1 - 1.0 / b2);
+        let d_xx = -s / b2;
+        let d_xy = (2.0 * a1) / den;
+        let i = u32(row) * cols + e;
+        d3[i] = vec4<f32>(d_mu, d_xx, d_xy, 0.0);
+        smap[i] = s;
     }
 }

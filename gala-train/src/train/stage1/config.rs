@@ -216,6 +216,12 @@ impl Stage1Config {
         }
     }
 
+    /// Whether the instance loss runs at all (on views with SAM masks): `λ_ins > 0` and an
+    /// instance feature to train.
+    pub fn instance_loss_on(&self) -> bool {
+        self.lambda_ins > 0.0 && self.ins_dim > 0
+    }
+
     /// Checks ranges (one-line errors).
     pub fn validate(&self) -> crate::Result<()> {
         let bad = |m: String| Err(crate::Error::invalid(m));

@@ -392,9 +392,7 @@ impl Stage1Trainer {
             seed,
             adam: AdamConfig::default(),
             variant: StepVariant::Fast,
-            instance_field: cfg.lambda_ins > 0.0
-                && cfg.ins_dim > 0
-                && views.iter().any(|v| v.sam.is_some()),
+            instance_field: cfg.instance_loss_on() && views.iter().any(|v| v.sam.is_some()),
         };
         t.set_step_variant(StepVariant::from_env()?);
         Ok(t)
@@ -550,14 +548,14 @@ impl Stage1Trainer {
         let (positions, feats, seg, offsets, scaling) = if cull {
             let k = dims.k as u32;
             let (f, sd) = (dims.feat_dim as u32, self.decoders.ins.inputs());
-            for (src, dst, width) in [
-                (&self.positions, &c.positions, 3),
-                (&self.feats.value, &c.feats, f),
-                (&self.seg.value, &c.seg, if instance { sd } else { 0 }),
-                (&self.offsets.value, &c.offsets, 3 * k),
-                (&self.scaling.value, &c.scaling, 6),
+            for (src, dst, width, wanted) in [
+                (&self.positions, &c.positions, 3, true),
+                (&self.feats.value, &c.feats, f, true),
+                (&self.seg.value, &c.seg, sd, instance),
+                (&self.offsets.value, &c.offsets, 3 * k, true),
+                (&self.scaling.value, &c.scaling, 6, true),
             ] {
-                if width > 0 {
+                if wanted {
                     record_gather_rows(&mut rec, src, dst, &c.rows, n, width)?;
                 }
             }
@@ -642,8 +640,9 @@ impl Stage1Trainer {
         let instance = self.trains_instance_field();
         let decoded = self.decode(cam, true, instance)?;
         lap(0, &mut clock);
-        let instance_on = v.sam.is_some() && self.cfg.lambda_ins > 0.0 && self.cfg.ins_dim > 0;
-        self.compose_for(instance_on)?;
+        // The instance loss reads this view's feature image (implies `instance`).
+        let sam = v.sam.filter(|_| self.cfg.instance_loss_on());
+        self.compose_for(sam.is_some())?;
         let stats = self.raster.forward(&self.work.scene, cam, background)?;
         lap(1, &mut clock);
         // Photometric loss on the device, its gradient straight into the rasterizer's input.
@@ -659,7 +658,7 @@ impl Stage1Trainer {
         let d = self.cfg.ins_dim;
         let mut ins_loss = 0.0;
         let mut feat_grad = Vec::new();
-        if let (Some(sam), true) = (v.sam, self.cfg.lambda_ins > 0.0 && d > 0) {
+        if let Some(sam) = sam {
             let features = self.raster.read_features(w, h, d as u32)?;
             let mut rng = Rng::fork(self.seed, 0x1a5 ^ self.step as u64);
             let (loss, mut g) = instance_image_grad(
@@ -940,13 +939,13 @@ impl Stage1Trainer {
         if culled {
             // Back to anchor rows: slot[a] = kept row or u32::MAX (a zero row).
             let rows = full.n as u32;
-            for (src, grp) in [
-                (&c.g_offsets, &self.offsets),
-                (&c.g_feats, &self.feats),
-                (&c.g_seg, &self.seg),
-                (&c.g_scaling, &self.scaling),
+            for (src, grp, wanted) in [
+                (&c.g_offsets, &self.offsets, true),
+                (&c.g_feats, &self.feats, true),
+                (&c.g_seg, &self.seg, instance),
+                (&c.g_scaling, &self.scaling, true),
             ] {
-                if instance || !std::ptr::eq(grp, &self.seg) {
+                if wanted {
                     record_gather_rows(&mut rec, src, &grp.grad, &c.slot, rows, grp.width as u32)?;
                 }
             }
@@ -983,12 +982,16 @@ impl Stage1Trainer {
         let t = self.step + 1;
         let rates = group_rates(&self.cfg, self.step, self.extent);
         let cfg = self.adam;
-        let mlps = [&d.opacity, &d.cov, &d.color, &d.ins];
-        for (m, &rate) in mlps
-            .into_iter()
-            .zip(&rates)
-            .take(if instance { 4 } else { 3 })
-        {
+        let mlps = [
+            (&d.opacity, true),
+            (&d.cov, true),
+            (&d.color, true),
+            (&d.ins, instance),
+        ];
+        for ((m, wanted), &rate) in mlps.into_iter().zip(&rates) {
+            if !wanted {
+                continue;
+            }
             self.mlp_adam.record_step(
                 &mut rec,
                 pp,
@@ -1005,11 +1008,14 @@ impl Stage1Trainer {
         // invisible anchors get zero gradients). A sparse step (`record_step_masked`)
         // measured −0.17 dB training-view PSNR on a fixed-seed 60-step synthetic fit
         // against the baseline; this one +0.005 dB (docs/gpu.md).
-        for (grp, &rate) in [&self.offsets, &self.feats, &self.seg, &self.scaling]
-            .into_iter()
-            .zip(&rates[4..])
-        {
-            if !instance && std::ptr::eq(grp, &self.seg) {
+        let groups = [
+            (&self.offsets, true),
+            (&self.feats, true),
+            (&self.seg, instance),
+            (&self.scaling, true),
+        ];
+        for ((grp, wanted), &rate) in groups.into_iter().zip(&rates[4..]) {
+            if !wanted {
                 continue;
             }
             let len = (dims.n * grp.width) as u32;
